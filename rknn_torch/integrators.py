@@ -1,0 +1,110 @@
+"""Explicit Runge–Kutta schemes as data, and one generic batched step.
+
+A scheme is its Butcher tableau ``(a, b, c)``; :func:`rk_step` advances any batched
+``f(x, u, p) -> dx/dt`` by one step of size ``h`` with the input ``u`` held (zero-order
+hold). RK4 (the paper's eqs. 19–24, 57–58) is the default everywhere.
+
+    k_i = f(x + h Σ_j a_ij k_j, u, p),   x⁺ = x + h Σ_i b_i k_i
+
+The paper writes the slopes already multiplied by T_s (``K_{mX} = T_s f(...)``, eq. 21–24);
+that is the same scheme with ``K_m = h k_m``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+Dynamics = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class ButcherTableau:
+    """An explicit Runge–Kutta scheme: strictly lower-triangular ``a``, weights ``b``, nodes ``c``.
+
+    ``order`` is the classical order of accuracy (the global error shrinks as ``h**order``).
+    """
+
+    name: str
+    a: tuple[tuple[float, ...], ...]
+    b: tuple[float, ...]
+    c: tuple[float, ...]
+    order: int
+
+    def __post_init__(self) -> None:
+        s = len(self.b)
+        if len(self.c) != s or len(self.a) != s:
+            raise ValueError(f"tableau {self.name}: a, b, c must all have {s} stages")
+        for i, row in enumerate(self.a):
+            if len(row) != i:
+                raise ValueError(
+                    f"tableau {self.name}: row {i} of a must have {i} entries (explicit scheme), "
+                    f"got {len(row)}"
+                )
+            if abs(sum(row) - self.c[i]) > 1e-12:
+                raise ValueError(f"tableau {self.name}: row {i} of a must sum to c[{i}]")
+        if abs(sum(self.b) - 1.0) > 1e-12:
+            raise ValueError(f"tableau {self.name}: weights b must sum to 1")
+
+    @property
+    def stages(self) -> int:
+        return len(self.b)
+
+
+EULER = ButcherTableau("euler", a=((),), b=(1.0,), c=(0.0,), order=1)
+MIDPOINT = ButcherTableau("midpoint", a=((), (0.5,)), b=(0.0, 1.0), c=(0.0, 0.5), order=2)
+HEUN = ButcherTableau("heun", a=((), (1.0,)), b=(0.5, 0.5), c=(0.0, 1.0), order=2)
+RK4 = ButcherTableau(
+    "rk4",
+    a=((), (0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)),
+    b=(1 / 6, 1 / 3, 1 / 3, 1 / 6),
+    c=(0.0, 0.5, 0.5, 1.0),
+    order=4,
+)
+RK38 = ButcherTableau(
+    "rk38",
+    a=((), (1 / 3,), (-1 / 3, 1.0), (1.0, -1.0, 1.0)),
+    b=(1 / 8, 3 / 8, 3 / 8, 1 / 8),
+    c=(0.0, 1 / 3, 2 / 3, 1.0),
+    order=4,
+)
+
+TABLEAUX: dict[str, ButcherTableau] = {t.name: t for t in (EULER, MIDPOINT, HEUN, RK4, RK38)}
+
+
+def get_tableau(name: str) -> ButcherTableau:
+    """Look a scheme up by name (``euler``, ``midpoint``, ``heun``, ``rk4``, ``rk38``)."""
+    try:
+        return TABLEAUX[name]
+    except KeyError:
+        raise ValueError(f"unknown Runge–Kutta scheme {name!r}; known: {sorted(TABLEAUX)}") from None
+
+
+def rk_step(
+    f: Dynamics,
+    x: torch.Tensor,
+    u: torch.Tensor,
+    p: torch.Tensor,
+    h: float,
+    tableau: ButcherTableau = RK4,
+) -> torch.Tensor:
+    """One explicit RK step of ``dx/dt = f(x, u, p)`` with ``u`` held.
+
+    Args:
+        f: batched dynamics, ``(B, n_x), (B, n_u), (B, n_p) -> (B, n_x)``.
+        x: state ``(B, n_x)``; u: input ``(B, n_u)``; p: parameters ``(B, n_p)``.
+        h: step size (same time unit as ``f``).
+    Returns:
+        ``x⁺ (B, n_x)`` — eqs. (19)–(24) for RK4.
+    """
+    ks: list[torch.Tensor] = []
+    for i in range(tableau.stages):
+        xi = x
+        for aij, kj in zip(tableau.a[i], ks, strict=True):
+            if aij != 0.0:
+                xi = xi + (h * aij) * kj
+        ks.append(f(xi, u, p))
+    incr = sum((bi * ki for bi, ki in zip(tableau.b, ks, strict=True) if bi != 0.0))
+    return x + h * incr

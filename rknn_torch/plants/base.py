@@ -1,0 +1,202 @@
+"""The plant contract: a stateless, batched continuous-time model ``dx/dt = f(x, u, p)``, ``y = g(x, u)``.
+
+A plant is an ``nn.Module`` without state of its own (paper eqs. 14–18). Everything that
+varies per environment is passed in: the state ``x (B, n_x)``, the input ``u (B, n_u)`` and
+the physical parameters ``p (B, n_p)``. The class carries the metadata that the rest of the
+framework needs — names, units, input bounds, nominal parameters with units, which
+parameters may be estimated and within which physical bounds, and the scales the
+controller uses to work in O(1) coordinates.
+
+The simulated "real" plant and the RK model are the same class with different parameters
+and integration settings (see :mod:`rknn_torch.model` and :mod:`rknn_torch.simulator`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import ClassVar
+
+import torch
+from torch import nn
+
+from .._checks import check_float, check_shape
+
+
+@dataclass(frozen=True)
+class Signal:
+    """Name, unit and description of one state, input, output or parameter."""
+
+    name: str
+    unit: str
+    description: str = ""
+
+
+class Plant(nn.Module):
+    """Base class of every plant. Subclasses set the class variables and implement ``f`` and ``g``.
+
+    Class variables
+        name:            registry key (``three_tank``, ``van_de_vusse``).
+        states, inputs, outputs, params:  tuples of :class:`Signal`.
+        nominal:         frozen dataclass instance with the nominal parameter values (units in
+                         ``params``); field order = parameter order in ``p``.
+        estimable:       names of the parameters an estimator may adapt.
+        param_bounds:    physical bounds ``{name: (lo, hi)}`` used to clip estimates.
+        u_min, u_max:    input bounds, physical units.
+        x_min, x_max:    physical state bounds the true plant keeps (``None`` = unbounded).
+        T_s:             sampling time, in the plant's time unit.
+        time_unit:       ``"s"`` or ``"h"``.
+        y_offset, y_scale: controller coordinates ``y_s = (y - y_offset) / y_scale``.
+        x0:              a steady state (also the default initial state).
+        u0:              the input that holds ``x0`` steady.
+    """
+
+    name: ClassVar[str]
+    states: ClassVar[tuple[Signal, ...]]
+    inputs: ClassVar[tuple[Signal, ...]]
+    outputs: ClassVar[tuple[Signal, ...]]
+    params: ClassVar[tuple[Signal, ...]]
+    nominal: ClassVar[object]
+    estimable: ClassVar[tuple[str, ...]]
+    param_bounds: ClassVar[dict[str, tuple[float, float]]]
+    u_min: ClassVar[tuple[float, ...]]
+    u_max: ClassVar[tuple[float, ...]]
+    x_min: ClassVar[tuple[float | None, ...]]
+    x_max: ClassVar[tuple[float | None, ...]]
+    T_s: ClassVar[float]
+    time_unit: ClassVar[str]
+    y_offset: ClassVar[tuple[float, ...]]
+    y_scale: ClassVar[tuple[float, ...]]
+    x0: ClassVar[tuple[float, ...]]
+    u0: ClassVar[tuple[float, ...]]
+
+    # ---- sizes -----------------------------------------------------------------------------
+    @property
+    def n_x(self) -> int:
+        return len(self.states)
+
+    @property
+    def n_u(self) -> int:
+        return len(self.inputs)
+
+    @property
+    def n_y(self) -> int:
+        return len(self.outputs)
+
+    @property
+    def n_p(self) -> int:
+        return len(self.params)
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.params)
+
+    # ---- the model -------------------------------------------------------------------------
+    def f(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """State derivative ``dx/dt (B, n_x)`` from ``x (B, n_x)``, ``u (B, n_u)``, ``p (B, n_p)``."""
+        raise NotImplementedError
+
+    def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Measured outputs ``y (B, n_y)`` from ``x (B, n_x)`` and ``u (B, n_u)`` (eq. 17)."""
+        raise NotImplementedError
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """Checked ``f``: validates shapes and dtypes, then returns ``dx/dt (B, n_x)``."""
+        self.check_inputs(x, u, p)
+        return self.f(x, u, p)
+
+    def check_inputs(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor | None = None) -> None:
+        """Raise a clear error unless ``x, u, p`` have the plant's shapes, one batch and a float dtype."""
+        check_shape("x", x, ("B", self.n_x))
+        check_shape("u", u, (x.shape[0], self.n_u))
+        check_float("x", x)
+        if u.dtype != x.dtype:
+            raise TypeError(f"u: expected dtype {x.dtype} (same as x), got {u.dtype}")
+        if p is not None:
+            check_shape("p", p, (x.shape[0], self.n_p))
+            if p.dtype != x.dtype:
+                raise TypeError(f"p: expected dtype {x.dtype} (same as x), got {p.dtype}")
+
+    # ---- parameters ------------------------------------------------------------------------
+    def nominal_params(
+        self, batch: int = 1, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"
+    ) -> torch.Tensor:
+        """Nominal parameters repeated over the batch: ``(batch, n_p)``."""
+        vals = [getattr(self.nominal, fl.name) for fl in fields(self.nominal)]
+        return torch.tensor(vals, dtype=dtype, device=device).expand(batch, -1).clone()
+
+    def param_index(self, names: str | tuple[str, ...] | list[str]) -> list[int]:
+        """Indices of the named parameters in ``p``; raises on an unknown name."""
+        if isinstance(names, str):
+            names = [names]
+        idx = []
+        for n in names:
+            if n not in self.param_names:
+                raise ValueError(
+                    f"plant {self.name!r} has no parameter {n!r}; parameters: {list(self.param_names)}"
+                )
+            idx.append(self.param_names.index(n))
+        return idx
+
+    def check_estimable(self, names: tuple[str, ...] | list[str]) -> None:
+        """Raise unless every name is one of the plant's estimable parameters."""
+        for n in names:
+            if n not in self.estimable:
+                raise ValueError(
+                    f"parameter {n!r} of plant {self.name!r} is not estimable; "
+                    f"estimable: {list(self.estimable)}"
+                )
+
+    # ---- bounds and scales -----------------------------------------------------------------
+    def _vec(self, vals, like: torch.Tensor) -> torch.Tensor:
+        return torch.tensor(vals, dtype=like.dtype, device=like.device)
+
+    def u_bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(u_min, u_max)`` as ``(n_u,)`` tensors of ``like``'s dtype and device."""
+        return self._vec(self.u_min, like), self._vec(self.u_max, like)
+
+    def clip_u(self, u: torch.Tensor) -> torch.Tensor:
+        """Clip a physical input ``(…, n_u)`` to the input bounds (eq. 15–16)."""
+        lo, hi = self.u_bounds(u)
+        return torch.maximum(torch.minimum(u, hi), lo)
+
+    def clip_x(self, x: torch.Tensor) -> torch.Tensor:
+        """Keep a physical state inside the plant's physical bounds (e.g. levels ≥ 0)."""
+        lo = [(-torch.inf if v is None else v) for v in self.x_min]
+        hi = [(torch.inf if v is None else v) for v in self.x_max]
+        return torch.maximum(torch.minimum(x, self._vec(hi, x)), self._vec(lo, x))
+
+    def scale_u(self, u: torch.Tensor) -> torch.Tensor:
+        """Physical input → controller coordinates in [0, 1] by the bounds."""
+        lo, hi = self.u_bounds(u)
+        return (u - lo) / (hi - lo)
+
+    def unscale_u(self, u_s: torch.Tensor) -> torch.Tensor:
+        """Controller coordinates → physical input (inverse of :meth:`scale_u`)."""
+        lo, hi = self.u_bounds(u_s)
+        return lo + u_s * (hi - lo)
+
+    def scale_y(self, y: torch.Tensor) -> torch.Tensor:
+        """Physical output → controller coordinates ``(y - y_offset) / y_scale``."""
+        return (y - self._vec(self.y_offset, y)) / self._vec(self.y_scale, y)
+
+    def unscale_y(self, y_s: torch.Tensor) -> torch.Tensor:
+        """Controller coordinates → physical output."""
+        return self._vec(self.y_offset, y_s) + y_s * self._vec(self.y_scale, y_s)
+
+    def steady_state(
+        self, batch: int = 1, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The documented steady state ``(x0 (batch, n_x), u0 (batch, n_u))``."""
+        x0 = torch.tensor(self.x0, dtype=dtype, device=device).expand(batch, -1).clone()
+        u0 = torch.tensor(self.u0, dtype=dtype, device=device).expand(batch, -1).clone()
+        return x0, u0
+
+    def describe(self) -> str:
+        """A one-paragraph summary with names and units."""
+        def fmt(sig):
+            return ", ".join(f"{s.name} [{s.unit}]" for s in sig)
+
+        return (
+            f"{self.name}: states {fmt(self.states)}; inputs {fmt(self.inputs)}; "
+            f"outputs {fmt(self.outputs)}; T_s = {self.T_s} {self.time_unit}"
+        )

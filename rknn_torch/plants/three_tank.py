@@ -1,0 +1,152 @@
+"""Three-tank system (paper section 5.1, eqs. 77–78, Table 1).
+
+Description
+    Three cylindrical tanks in series; pumps feed tanks 1 and 2, tank 3 sits between them.
+    The levels of tanks 1 and 2 are measured and controlled, the level of tank 3 is not.
+
+State (n_x = 3)
+
+    | Num | State | Unit | Description        | Bounds    |
+    |-----|-------|------|--------------------|-----------|
+    | 0   | h1    | m    | level of tank 1    | [0, ∞)    |
+    | 1   | h2    | m    | level of tank 2    | [0, ∞)    |
+    | 2   | h3    | m    | level of tank 3 (unmeasured) | [0, ∞) |
+
+Inputs (n_u = 2)
+
+    | Num | Input | Unit  | Min | Max  |
+    |-----|-------|-------|-----|------|
+    | 0   | u1    | m³/s  | 0   | 1e-4 |
+    | 1   | u2    | m³/s  | 0   | 1e-4 |
+
+Outputs (n_y = 2): y1 = h1, y2 = h2 [m].
+
+Parameters (Table 1; order of ``p``)
+
+    | Num | Name | Value  | Unit | Description                          | Estimable |
+    |-----|------|--------|------|--------------------------------------|-----------|
+    | 0   | az13 | 0.52   | –    | outflow coefficient tank 1 → 3       | yes       |
+    | 1   | az32 | 0.55   | –    | outflow coefficient tank 3 → 2       | yes       |
+    | 2   | az10 | 0.26   | –    | outflow coefficient tank 1 → reservoir | yes     |
+    | 3   | az20 | 0.28   | –    | outflow coefficient tank 2 → reservoir | yes     |
+    | 4   | az30 | 0.45   | –    | outflow coefficient tank 3 → reservoir | yes     |
+    | 5   | A    | 0.0154 | m²   | cross-section of the cylinders       | no        |
+    | 6   | Sn   | 5e-5   | m²   | section of the connection pipes      | no        |
+    | 7   | g    | 9.81   | m/s² | gravitational acceleration           | no        |
+
+Steady state (default initial state)
+    h = (0.2, 0.15, 0.142999) m held by u = (5.32474e-5, 3.42092e-5) m³/s
+    (solved from eqs. 77–78 with Table 1; the test suite re-solves it).
+
+Time unit: seconds, T_s = 1 s.
+
+Smoothing (a decision; the paper is silent)
+    ``sgn(d)·sqrt(|d|)`` has an infinite derivative at ``d = 0``; its autograd gradient is NaN
+    there, and ``h1 = h3`` or an empty tank are common. With ``flow_eps > 0`` the model uses
+    ``d·(d² + ε²)^(-1/4)``, smooth everywhere, with slope ``ε^(-1/2)`` at 0 and a relative error
+    ``≈ ε²/(4 d²)`` elsewhere (2.5e-7 at d = 0.1 m for ε = 1e-4 m). ``flow_eps = 0`` gives the
+    paper's exact formula, used by the simulated true plant, which needs no derivatives.
+
+Example
+    >>> import torch
+    >>> from rknn_torch.plants import ThreeTank
+    >>> plant = ThreeTank(flow_eps=0.0)  # the exact flows of eq. (78)
+    >>> x, u = plant.steady_state()
+    >>> bool(plant(x, u, plant.nominal_params()).abs().max() < 1e-12)
+    True
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .base import Plant, Signal
+from .registry import register_plant
+
+
+@dataclass(frozen=True)
+class ThreeTankParams:
+    az13: float = 0.52  # –, tank 1 → 3
+    az32: float = 0.55  # –, tank 3 → 2
+    az10: float = 0.26  # –, tank 1 → reservoir
+    az20: float = 0.28  # –, tank 2 → reservoir
+    az30: float = 0.45  # –, tank 3 → reservoir
+    A: float = 0.0154  # m², cylinder cross-section
+    Sn: float = 5e-5  # m², connection pipe section
+    g: float = 9.81  # m/s²
+
+
+def signed_sqrt(d: torch.Tensor, eps: float) -> torch.Tensor:
+    """``sgn(d)·sqrt(|d|)``, smoothed to ``d·(d² + ε²)^(-1/4)`` when ``eps > 0`` (finite gradient)."""
+    if eps > 0.0:
+        return d * (d * d + eps * eps).pow(-0.25)
+    return torch.sign(d) * torch.sqrt(torch.abs(d))
+
+
+@register_plant
+class ThreeTank(Plant):
+    name = "three_tank"
+    states = (
+        Signal("h1", "m", "level of tank 1"),
+        Signal("h2", "m", "level of tank 2"),
+        Signal("h3", "m", "level of tank 3 (unmeasured)"),
+    )
+    inputs = (Signal("u1", "m^3/s", "pump 1 flow"), Signal("u2", "m^3/s", "pump 2 flow"))
+    outputs = (Signal("y1", "m", "level of tank 1"), Signal("y2", "m", "level of tank 2"))
+    params = (
+        Signal("az13", "-", "outflow coefficient tank 1 -> 3"),
+        Signal("az32", "-", "outflow coefficient tank 3 -> 2"),
+        Signal("az10", "-", "outflow coefficient tank 1 -> reservoir"),
+        Signal("az20", "-", "outflow coefficient tank 2 -> reservoir"),
+        Signal("az30", "-", "outflow coefficient tank 3 -> reservoir"),
+        Signal("A", "m^2", "cross-section of the cylinders"),
+        Signal("Sn", "m^2", "section of the connection pipes"),
+        Signal("g", "m/s^2", "gravitational acceleration"),
+    )
+    nominal = ThreeTankParams()
+    estimable = ("az13", "az32", "az10", "az20", "az30")
+    # Outflow coefficients are fractions of an ideal orifice flow: physically in (0, 1].
+    param_bounds = {n: (0.01, 1.0) for n in estimable}
+    u_min = (0.0, 0.0)
+    u_max = (1e-4, 1e-4)
+    x_min = (0.0, 0.0, 0.0)
+    x_max = (None, None, None)
+    T_s = 1.0
+    time_unit = "s"
+    # Controller coordinates: levels in tenths of a metre around a mid-range operating point.
+    y_offset = (0.2, 0.15)
+    y_scale = (0.1, 0.1)
+    x0 = (0.2, 0.15, 0.14299910804198854)
+    u0 = (5.324744548906206e-05, 3.420923132183096e-05)
+
+    def __init__(self, flow_eps: float = 1e-4) -> None:
+        super().__init__()
+        if flow_eps < 0:
+            raise ValueError(f"flow_eps must be ≥ 0 (m), got {flow_eps}")
+        self.flow_eps = float(flow_eps)
+
+    def f(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """Eq. (77)–(78): ``dh/dt (B, 3)`` in m/s."""
+        # Slices with kept dimensions (not scalar indexing): avoids a torch 2.13 forward-mode
+        # dtype bug for float32 (see ECOSYSTEM.md) and keeps every term (B, 1).
+        h1, h2, h3 = x[:, 0:1], x[:, 1:2], x[:, 2:3]
+        az13, az32, az10, az20, az30 = (p[:, i : i + 1] for i in range(5))
+        area, sn, grav = p[:, 5:6], p[:, 6:7], p[:, 7:8]
+        c = sn * torch.sqrt(2.0 * grav)
+        e = self.flow_eps
+        q13 = az13 * c * signed_sqrt(h1 - h3, e)
+        q32 = az32 * c * signed_sqrt(h3 - h2, e)
+        q10 = az10 * c * signed_sqrt(h1, e)
+        q20 = az20 * c * signed_sqrt(h2, e)
+        q30 = az30 * c * signed_sqrt(h3, e)
+        u1, u2 = u[:, 0:1], u[:, 1:2]
+        dh1 = (u1 - q13 - q10) / area
+        dh2 = (u2 + q32 - q20) / area
+        dh3 = (q13 - q32 - q30) / area
+        return torch.cat([dh1, dh2, dh3], dim=1)
+
+    def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Measured levels ``(h1, h2)``: ``(B, 2)``."""
+        return x[:, 0:2]

@@ -1,0 +1,151 @@
+"""Van de Vusse reactor (paper section 5.2, eq. 81, Table 2).
+
+Description
+    A continuous stirred-tank reactor with the reactions A → B → C and 2A → D. The product
+    concentration C_B and the reactor temperature T are measured and controlled through the
+    dilution rate F/V and the heat removal Q. Non-minimum-phase, strongly coupled.
+
+State (n_x = 3)
+
+    | Num | State | Unit  | Description                 |
+    |-----|-------|-------|-----------------------------|
+    | 0   | C_A   | mol/l | concentration of A          |
+    | 1   | C_B   | mol/l | concentration of B          |
+    | 2   | T     | K     | reactor temperature         |
+
+Inputs (n_u = 2)
+
+    | Num | Input | Unit      | Min   | Max |
+    |-----|-------|-----------|-------|-----|
+    | 0   | F/V   | 1/h       | 0     | 500 |
+    | 1   | Q     | kJ/(l·h)  | −1000 | 0   |
+
+Outputs (n_y = 2): y1 = C_B [mol/l], y2 = T [K].
+
+Parameters (Table 2; order of ``p``)
+
+    | Num | Name | Value     | Unit     | Description                      | Estimable |
+    |-----|------|-----------|----------|----------------------------------|-----------|
+    | 0   | k10  | 1.287e12  | 1/h      | collision factor, reaction 1     | yes       |
+    | 1   | k20  | 1.287e12  | 1/h      | collision factor, reaction 2     | yes       |
+    | 2   | k30  | 9.043e9   | l/(mol·h)| collision factor, reaction 3     | yes       |
+    | 3   | E1   | 9758.3    | K        | activation energy (÷ R), reaction 1 | no     |
+    | 4   | E2   | 9758.3    | K        | activation energy (÷ R), reaction 2 | no     |
+    | 5   | E3   | 8560.0    | K        | activation energy (÷ R), reaction 3 | no     |
+    | 6   | dH1  | 4.2       | kJ/mol   | reaction enthalpy 1              | no        |
+    | 7   | dH2  | −11.0     | kJ/mol   | reaction enthalpy 2              | no        |
+    | 8   | dH3  | −41.85    | kJ/mol   | reaction enthalpy 3              | no        |
+    | 9   | C_A0 | 5.0       | mol/l    | feed concentration of A          | yes       |
+    | 10  | T0   | 403.15    | K        | feed temperature                 | yes       |
+    | 11  | rho  | 0.9342    | kg/l     | density                          | no        |
+    | 12  | Cp   | 3.01      | kJ/(kg·K)| heat capacity                    | no        |
+
+    (Table 2 also lists V = 10 l; it does not enter eq. (81), whose input is F/V.)
+
+Steady state (default initial state)
+    C_B = 0.95 mol/l, T = 407.25 K → C_A = 1.37759 mol/l, held by F/V = 22.7279 1/h and
+    Q = −507.807 kJ/(l·h) (solved from eq. 81 with Table 2; the test suite re-solves it).
+
+Time unit: hours, T_s = 0.01 h.
+
+Guard (a decision; the paper is silent)
+    The Arrhenius factors ``exp(−E/T)`` overflow for T ≤ 0 (a diverging estimate can get
+    there). The rates use ``T_safe = max(T, T_floor)`` with ``T_floor = 200 K``, far below any
+    operating point, so every value and gradient stays finite.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .base import Plant, Signal
+from .registry import register_plant
+
+
+@dataclass(frozen=True)
+class VanDeVusseParams:
+    k10: float = 1.287e12  # 1/h
+    k20: float = 1.287e12  # 1/h
+    k30: float = 9.043e9  # l/(mol h)
+    E1: float = 9758.3  # K
+    E2: float = 9758.3  # K
+    E3: float = 8560.0  # K
+    dH1: float = 4.2  # kJ/mol
+    dH2: float = -11.0  # kJ/mol
+    dH3: float = -41.85  # kJ/mol
+    C_A0: float = 5.0  # mol/l
+    T0: float = 403.15  # K
+    rho: float = 0.9342  # kg/l
+    Cp: float = 3.01  # kJ/(kg K)
+
+
+@register_plant
+class VanDeVusse(Plant):
+    name = "van_de_vusse"
+    states = (
+        Signal("C_A", "mol/l", "concentration of A"),
+        Signal("C_B", "mol/l", "concentration of B"),
+        Signal("T", "K", "reactor temperature"),
+    )
+    inputs = (Signal("F/V", "1/h", "dilution rate"), Signal("Q", "kJ/(l h)", "heat added"))
+    outputs = (Signal("C_B", "mol/l", "concentration of B"), Signal("T", "K", "temperature"))
+    params = (
+        Signal("k10", "1/h", "collision factor, reaction 1"),
+        Signal("k20", "1/h", "collision factor, reaction 2"),
+        Signal("k30", "l/(mol h)", "collision factor, reaction 3"),
+        Signal("E1", "K", "activation energy / R, reaction 1"),
+        Signal("E2", "K", "activation energy / R, reaction 2"),
+        Signal("E3", "K", "activation energy / R, reaction 3"),
+        Signal("dH1", "kJ/mol", "reaction enthalpy 1"),
+        Signal("dH2", "kJ/mol", "reaction enthalpy 2"),
+        Signal("dH3", "kJ/mol", "reaction enthalpy 3"),
+        Signal("C_A0", "mol/l", "feed concentration of A"),
+        Signal("T0", "K", "feed temperature"),
+        Signal("rho", "kg/l", "density"),
+        Signal("Cp", "kJ/(kg K)", "heat capacity"),
+    )
+    nominal = VanDeVusseParams()
+    estimable = ("k10", "k20", "k30", "C_A0", "T0")
+    param_bounds = {
+        "k10": (1e11, 1e13),
+        "k20": (1e11, 1e13),
+        "k30": (1e9, 1e11),
+        "C_A0": (0.5, 10.0),  # mol/l
+        "T0": (273.15, 473.15),  # K
+    }
+    u_min = (0.0, -1000.0)
+    u_max = (500.0, 0.0)
+    x_min = (0.0, 0.0, None)
+    x_max = (None, None, None)
+    T_s = 0.01
+    time_unit = "h"
+    # Controller coordinates: C_B in tenths of mol/l, T in kelvin, around the operating point.
+    y_offset = (0.95, 407.25)
+    y_scale = (0.1, 1.0)
+    x0 = (1.3775924344848713, 0.95, 407.25)
+    u0 = (22.72793544935542, -507.8067540928104)
+
+    T_floor = 200.0  # K, see the module docstring
+
+    def f(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """Eq. (81): ``d(C_A, C_B, T)/dt (B, 3)`` in mol/(l·h), mol/(l·h), K/h."""
+        ca, cb, temp = x[:, 0:1], x[:, 1:2], x[:, 2:3]
+        k10, k20, k30, e1, e2, e3, dh1, dh2, dh3, ca0, t0, rho, cp = (
+            p[:, i : i + 1] for i in range(13)
+        )
+        dil, heat = u[:, 0:1], u[:, 1:2]
+        t_safe = torch.clamp(temp, min=self.T_floor)
+        r1 = k10 * torch.exp(-e1 / t_safe) * ca
+        r2 = k20 * torch.exp(-e2 / t_safe) * cb
+        r3 = k30 * torch.exp(-e3 / t_safe) * ca * ca
+        dca = dil * (ca0 - ca) - r1 - r3
+        dcb = -dil * cb + r1 - r2
+        rcp = rho * cp
+        dtemp = (r1 * (-dh1) + r2 * (-dh2) + r3 * (-dh3)) / rcp + dil * (t0 - temp) + heat / rcp
+        return torch.cat([dca, dcb, dtemp], dim=1)
+
+    def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Measured ``(C_B, T)``: ``(B, 2)``."""
+        return x[:, 1:3]
