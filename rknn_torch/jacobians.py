@@ -57,9 +57,7 @@ def state_jacobian(
     return batched_jacobian(lambda xx: model.step(xx, u, p), x)
 
 
-def output_jacobian(
-    model: RKModel, x: torch.Tensor, u: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
+def output_jacobian(model: RKModel, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Measurement Jacobian ``H = ∂g/∂x`` — eq. (30). Returns ``(H (B, n_y, n_x), y (B, n_y))``."""
     return batched_jacobian(lambda xx: model.plant.g(xx, u), x)
 

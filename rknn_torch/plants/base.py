@@ -193,6 +193,7 @@ class Plant(nn.Module):
 
     def describe(self) -> str:
         """A one-paragraph summary with names and units."""
+
         def fmt(sig):
             return ", ".join(f"{s.name} [{s.unit}]" for s in sig)
 

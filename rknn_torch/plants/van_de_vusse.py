@@ -132,9 +132,7 @@ class VanDeVusse(Plant):
     def f(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """Eq. (81): ``d(C_A, C_B, T)/dt (B, 3)`` in mol/(l·h), mol/(l·h), K/h."""
         ca, cb, temp = x[:, 0:1], x[:, 1:2], x[:, 2:3]
-        k10, k20, k30, e1, e2, e3, dh1, dh2, dh3, ca0, t0, rho, cp = (
-            p[:, i : i + 1] for i in range(13)
-        )
+        k10, k20, k30, e1, e2, e3, dh1, dh2, dh3, ca0, t0, rho, cp = (p[:, i : i + 1] for i in range(13))
         dil, heat = u[:, 0:1], u[:, 1:2]
         t_safe = torch.clamp(temp, min=self.T_floor)
         r1 = k10 * torch.exp(-e1 / t_safe) * ca
