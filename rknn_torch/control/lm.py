@@ -1,0 +1,169 @@
+"""Levenberg–Marquardt adaptation of the RK-NN weights (paper eqs. 3–6, 69–70).
+
+    Θ⁺ = Θ⁻ + ΔΘ,   ΔΘ = −(JᵀJ + μI)⁻¹ Jᵀ ê,   J = ∂ê/∂Θ  ((QK+R) × Z)          (69)–(70)
+
+Structure (DESIGN.md, the paper's own eq. 6): ê depends on Θ only through u[n] (R numbers),
+so J = J_m G with J_m = ∂ê/∂u (needed for δu anyway) and G = ∂u/∂Θ (R × Z). With
+M = J_mᵀJ_m and the push-through identity (μI_Z + GᵀMG)⁻¹Gᵀ = Gᵀ(μI_R + MGGᵀ)⁻¹,
+
+    ΔΘ = −Gᵀ (μ I_R + M G Gᵀ)⁻¹ J_mᵀ ê                                          (structured)
+
+an R × R solve instead of Z × Z. ``jacobian="full"`` builds J by torch.func over Θ and solves
+the Z × Z normal equations — the reference the tests compare against.
+
+Damping (the paper gives no rule): per-environment trust-region LM after Nielsen (1999).
+The gain ratio ρ = (F(Θ⁻) − F(Θ⁻+ΔΘ)) / (F(Θ⁻) − ‖ê + JΔΘ‖²) decides: ρ > ``accept_ratio``
+accepts the step and lowers μ by max(1/3, 1 − (2ρ − 1)³); otherwise the step is rejected, Θ
+kept, and μ multiplied by ν (ν doubles on each consecutive rejection). μ stays in
+[``mu_min``, ``mu_max``]. A non-finite step or objective is a rejection, counted.
+Where F ≤ ε the environment is skipped (step 5.2 of the pseudocode).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from ..jacobians import batched_jacobian
+from .objective import PredictionProblem, objective
+from .rknn import RKNNController
+
+
+@dataclass
+class LMConfig:
+    """Hyperparameters of the LM adaptation (defaults chosen by the sweep in the README)."""
+
+    mu0: float = 1e-2
+    mu_min: float = 1e-8
+    mu_max: float = 1e8
+    iterations: int = 1
+    accept_ratio: float = 1e-4
+    epsilon: float = 0.0
+    jacobian: str = "structured"  # or "full"
+
+    def __post_init__(self) -> None:
+        if self.jacobian not in ("structured", "full"):
+            raise ValueError(f"jacobian must be 'structured' or 'full', got {self.jacobian!r}")
+        if self.iterations < 1:
+            raise ValueError(f"iterations must be ≥ 1, got {self.iterations}")
+        if not 0 < self.mu_min <= self.mu0 <= self.mu_max:
+            raise ValueError("need 0 < mu_min ≤ mu0 ≤ mu_max")
+
+
+@dataclass
+class LMState:
+    """Per-environment damping μ and its growth factor ν, plus event counters."""
+
+    mu: torch.Tensor  # (B,)
+    nu: torch.Tensor  # (B,)
+    rejected: torch.Tensor = field(default=None)  # (B,) long, cumulative
+    nonfinite: torch.Tensor = field(default=None)  # (B,) long, cumulative
+
+    @classmethod
+    def new(cls, batch: int, cfg: LMConfig, dtype: torch.dtype, device) -> LMState:
+        z = torch.zeros(batch, dtype=torch.long, device=device)
+        return cls(
+            mu=torch.full((batch,), cfg.mu0, dtype=dtype, device=device),
+            nu=torch.full((batch,), 2.0, dtype=dtype, device=device),
+            rejected=z.clone(),
+            nonfinite=z.clone(),
+        )
+
+
+def lm_direction(
+    controller: RKNNController,
+    problem: PredictionProblem,
+    theta: torch.Tensor,
+    c: torch.Tensor,
+    e: torch.Tensor,
+    jm: torch.Tensor,
+    mu: torch.Tensor,
+    jacobian: str = "structured",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The LM step ``ΔΘ (B, Z)`` and the linearised residual ``ê + JΔΘ (B, QK+R)`` at Θ.
+
+    ``e``/``jm`` are ê and J_m at u = f_NN(Θ, C) (used by the structured path).
+    """
+    if jacobian == "structured":
+        g, _ = batched_jacobian(lambda th: controller.control(th, c), theta)  # (B, R, Z)
+        m = jm.transpose(1, 2) @ jm  # (B, R, R)
+        R = m.shape[-1]
+        eye = torch.eye(R, dtype=m.dtype, device=m.device)
+        a = mu[:, None, None] * eye + m @ (g @ g.transpose(1, 2))
+        rhs = (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)  # J_mᵀ ê
+        v = torch.linalg.solve(a, rhs)
+        dtheta = -(g.transpose(1, 2) @ v.unsqueeze(-1)).squeeze(-1)
+        e_lin = e + (jm @ (g @ dtheta.unsqueeze(-1))).squeeze(-1)
+        return dtheta, e_lin
+    j, _ = batched_jacobian(lambda th: problem.residual(controller.control(th, c)), theta)
+    Z = j.shape[-1]
+    eye = torch.eye(Z, dtype=j.dtype, device=j.device)
+    a = j.transpose(1, 2) @ j + mu[:, None, None] * eye
+    rhs = (j.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)
+    dtheta = -torch.linalg.solve(a, rhs)
+    e_lin = e + (j @ dtheta.unsqueeze(-1)).squeeze(-1)
+    return dtheta, e_lin
+
+
+@dataclass
+class LMResult:
+    theta: torch.Tensor  # Θ⁺ (B, Z)
+    u: torch.Tensor  # u⁺ = f_NN(Θ⁺, C) (B, R), scaled
+    F: torch.Tensor  # F at Θ⁺ (B,)
+    accepted: torch.Tensor  # (B,) bool, last iteration
+    active: torch.Tensor  # (B,) bool, F > ε
+
+
+def lm_update(
+    controller: RKNNController,
+    problem: PredictionProblem,
+    theta: torch.Tensor,
+    c: torch.Tensor,
+    state: LMState,
+    cfg: LMConfig,
+    u: torch.Tensor | None = None,
+    e: torch.Tensor | None = None,
+    jm: torch.Tensor | None = None,
+) -> LMResult:
+    """``cfg.iterations`` trust-region LM iterations on Θ (pseudocode steps 5.2, 6, 7, 8).
+
+    ``u, e, jm`` — u⁻ = f_NN(Θ⁻, C) with its ê and J_m — may be passed in when the caller has
+    them already (the loop computes them for δu); otherwise they are computed here.
+    ``state`` (μ, ν, counters) is updated in place. Returns Θ⁺ and u⁺ = f_NN(Θ⁺, C).
+    """
+    if u is None:
+        u = controller.control(theta, c)
+    if e is None or jm is None:
+        e, jm = problem.residual_and_jacobian(u)
+    f_old = objective(e)
+    active = f_old > cfg.epsilon
+    accepted = torch.zeros_like(active)
+    for it in range(cfg.iterations):
+        if it > 0:
+            e, jm = problem.residual_and_jacobian(u)
+            f_old = objective(e)
+        dtheta, e_lin = lm_direction(controller, problem, theta, c, e, jm, state.mu, cfg.jacobian)
+        theta_new = theta + dtheta
+        u_new = controller.control(theta_new, c)
+        f_new = objective(problem.residual(u_new))
+        predicted = f_old - objective(e_lin)
+        ratio = (f_old - f_new) / torch.clamp(predicted, min=torch.finfo(f_old.dtype).tiny)
+        finite = torch.isfinite(f_new) & torch.isfinite(dtheta).all(-1) & torch.isfinite(u_new).all(-1)
+        accepted = active & finite & (predicted > 0) & (ratio > cfg.accept_ratio)
+        # μ: Nielsen's rule on acceptance, ν-growth on rejection (active environments only).
+        shrink = torch.clamp(1.0 - (2.0 * ratio - 1.0) ** 3, min=1.0 / 3.0)
+        shrink = torch.where(torch.isfinite(shrink), shrink, torch.ones_like(shrink))
+        rejected = active & ~accepted
+        mu = torch.where(accepted, state.mu * shrink, state.mu)
+        mu = torch.where(rejected, state.mu * state.nu, mu)
+        state.mu = torch.clamp(mu, cfg.mu_min, cfg.mu_max)
+        state.nu = torch.where(accepted, torch.full_like(state.nu, 2.0), state.nu)
+        state.nu = torch.where(rejected, torch.clamp(state.nu * 2.0, max=1e6), state.nu)
+        state.rejected += rejected.long()
+        state.nonfinite += (active & ~finite).long()
+        keep = accepted.unsqueeze(-1)
+        theta = torch.where(keep, theta_new, theta)
+        u = torch.where(keep, u_new, u)
+        f_old = torch.where(accepted, f_new, f_old)
+    return LMResult(theta=theta, u=u, F=f_old, accepted=accepted, active=active)

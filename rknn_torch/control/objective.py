@@ -1,0 +1,94 @@
+"""The K-step prediction objective (paper eqs. 2, 5, 10–11, 71).
+
+For one sampling step, with the state estimate x̃[n], the parameter estimate θ̂, the future
+references r[n+1..n+K] and the previous control u[n−1] fixed, the residual is a function of
+the (held) control u[n] alone:
+
+    ê(u) = [ r_1[n+1] − ŷ_1[n+1], …, r_1[n+K] − ŷ_1[n+K], …, r_Q[n+K] − ŷ_Q[n+K],
+             √λ_1 (u_1 − u_1[n−1]), …, √λ_R (u_R − u_R[n−1]) ]                 (5), (71)
+    F(u) = ‖ê(u)‖²                                                             (2)
+
+Decisions (DESIGN.md):
+- eq. (71) writes √λ(Δu[n] − Δu[n−1]); eq. (2) and (5) write √λ(u[n] − u[n−1]): we follow (2).
+- u[n−1] is the control *applied* at n−1 (clipped u*), not the network's own output: the
+  penalty is on actuator moves, and a clipped u[n−1] keeps the incremental controller from
+  winding up.
+- The prediction uses u[n] unclipped: clipping inside the model would zero the gradient
+  whenever an input saturates and stall the LM adaptation; the bounds are applied to u*.
+- Everything is in the controller's scaled coordinates (u ∈ [0,1], y by the plant's scale).
+
+``J_m = ∂ê/∂u`` (eq. 11) comes from torch.func; its last R rows are diag(√λ) (eq. 11 writes a
+full row of √λ_r — the derivative of √λ_r (u_r − u_r[n−1]) is diagonal).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..jacobians import batched_jacobian
+from ..model import RKModel
+
+
+@dataclass
+class PredictionProblem:
+    """The fixed data of one step's objective.
+
+    Attributes:
+        model: the RK model (plant + scheme), physical units.
+        x: x̃[n] ``(B, n_x)``, physical.
+        p: θ̂ ``(B, n_p)``, physical.
+        r: r[n+1..n+K] ``(B, K, Q)``, scaled.
+        u_prev: u*[n−1] ``(B, R)``, scaled.
+        sqrt_lam: √λ ``(R,)``.
+    """
+
+    model: RKModel
+    x: torch.Tensor
+    p: torch.Tensor
+    r: torch.Tensor
+    u_prev: torch.Tensor
+    sqrt_lam: torch.Tensor
+
+    @property
+    def horizon(self) -> int:
+        return self.r.shape[1]
+
+    def predict(self, u_s: torch.Tensor) -> torch.Tensor:
+        """ŷ[n+1..n+K] scaled, ``(B, K, Q)``, for the held scaled control ``u_s (B, R)`` (eq. 45)."""
+        plant = self.model.plant
+        _, y = self.model.rollout(self.x, plant.unscale_u(u_s), self.p, self.horizon)
+        return plant.scale_y(y)
+
+    def residual(self, u_s: torch.Tensor) -> torch.Tensor:
+        """ê ``(B, QK + R)`` in the paper's order (5): output-major errors, then √λ Δu."""
+        e = self.r - self.predict(u_s)  # (B, K, Q)
+        e = e.transpose(1, 2).reshape(e.shape[0], -1)  # q-major: e_1[n+1..n+K], e_2[…]
+        return torch.cat([e, self.sqrt_lam * (u_s - self.u_prev)], dim=1)
+
+    def residual_and_jacobian(self, u_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(ê (B, QK+R), J_m = ∂ê/∂u (B, QK+R, R))`` — eqs. (5), (11), (50)–(55)."""
+        jm, e = batched_jacobian(self.residual, u_s)
+        return e, jm
+
+
+def objective(e: torch.Tensor) -> torch.Tensor:
+    """F = ‖ê‖² per environment, ``(B,)`` — eq. (2)."""
+    return (e * e).sum(-1)
+
+
+def correction(e: torch.Tensor, jm: torch.Tensor, reg: float = 1e-8) -> torch.Tensor:
+    """The second-order correction ``δu = −(J_mᵀJ_m + η I)⁻¹ J_mᵀ ê`` — eqs. (9)–(13).
+
+    Decision: J_mᵀJ_m is singular when an input has no effect inside the horizon and λ = 0
+    (eq. 13 divides by it). With λ > 0 the √λ rows already make it positive definite; the extra
+    η = ``reg``·(1 + trace/R) keeps the solve well posed in every case, scaled to the matrix so it
+    is negligible when J_mᵀJ_m is well conditioned. Returns ``δu (B, R)`` (scaled).
+    """
+    m = jm.transpose(1, 2) @ jm  # (B, R, R)
+    R = m.shape[-1]
+    eye = torch.eye(R, dtype=m.dtype, device=m.device)
+    eta = reg * (1.0 + torch.diagonal(m, dim1=1, dim2=2).sum(-1) / R)
+    rhs = (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)
+    return -torch.linalg.solve(m + eta[:, None, None] * eye, rhs)

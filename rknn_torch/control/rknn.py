@@ -1,0 +1,95 @@
+"""The RK-NN controller: a Runge–Kutta integration of an RBF "control dynamics" (eqs. 61–63).
+
+    u[n] = u[n−1] + T_c/6 (K1 + 2K2 + 2K3 + K4)                                  (62)
+    K_m  = N_u([u[n−1] + a_m T_c K_{m−1}; Ω[n]], Θ)                              (63)
+
+i.e. one explicit RK step of ``du/dt = N_u([u; Ω], Θ)`` of size T_c from u[n−1], with Ω[n]
+held — which is exactly :func:`rknn_torch.integrators.rk_step` with the state u, the held
+input Ω and the parameters Θ. The four subnets share their weights (section 4.1).
+
+All signals are in the controller's scaled coordinates (u ∈ [0, 1] by the bounds).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .._checks import check_shape
+from ..integrators import RK4, ButcherTableau, get_tableau, rk_step
+from .rbf import RBFLayout, rbf_forward
+
+
+class RKNNController(nn.Module):
+    """Batched RK-NN control law ``u[n] = f_NN(Θ, C[n])``.
+
+    Args:
+        n_u: R, the number of control inputs.
+        n_features: N, the length of ``C[n]`` (u[n−1] first, then Ω[n]).
+        neurons: S, RBF neurons.
+        T_c: the controller's RK step size (dimensionless: u is scaled).
+        tableau: RK scheme of the controller (RK4 in the paper).
+    """
+
+    def __init__(
+        self,
+        n_u: int,
+        n_features: int,
+        neurons: int = 2,
+        T_c: float = 1.0,
+        tableau: ButcherTableau | str = RK4,
+    ) -> None:
+        super().__init__()
+        if n_features <= n_u:
+            raise ValueError(f"n_features ({n_features}) must exceed n_u ({n_u}): C[n] = [u[n−1]; Ω[n]]")
+        if T_c <= 0:
+            raise ValueError(f"T_c must be > 0, got {T_c}")
+        self.layout = RBFLayout(S=neurons, R=n_u, N=n_features)
+        self.T_c = float(T_c)
+        self.tableau = get_tableau(tableau) if isinstance(tableau, str) else tableau
+
+    @property
+    def Z(self) -> int:
+        return self.layout.Z
+
+    def _slope(self, u: torch.Tensor, omega: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        return rbf_forward(self.layout, torch.cat([u, omega], dim=1), theta)
+
+    def control(self, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """Eq. (62)–(63) without checks (the hot path): ``u[n] (B, R)``."""
+        R = self.layout.R
+        return rk_step(self._slope, c[:, :R], c[:, R:], theta, self.T_c, self.tableau)
+
+    def forward(self, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """``u[n] (B, R)`` from weights ``Θ (B, Z)`` and features ``C[n] (B, N)``."""
+        check_shape("theta", theta, ("B", self.Z))
+        check_shape("features", c, (theta.shape[0], self.layout.N))
+        return self.control(theta, c)
+
+    def init_weights(
+        self,
+        batch: int,
+        sigma0: float = 2.0,
+        center_scale: float = 0.5,
+        weight_scale: float = 0.0,
+        generator: torch.Generator | None = None,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str = "cpu",
+        center_offset: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Initial ``Θ (batch, Z)``.
+
+        Decision (the paper gives no initial weights): output weights W = ``weight_scale``·N(0,1)
+        (0 by default, so the network starts by holding u[n−1] and δu does the first moves, as in
+        the paper's figures); centres ρ = ``center_offset`` + ``center_scale``·N(0,1); widths σ0.
+        """
+        if sigma0 <= 1e-3:
+            raise ValueError(f"sigma0 must exceed σ_min = 1e-3, got {sigma0}")
+        S, R, N = self.layout.S, self.layout.R, self.layout.N
+        g = generator
+        w = weight_scale * torch.randn(batch, R, S, generator=g, dtype=dtype, device=device)
+        rho = center_scale * torch.randn(batch, S, N, generator=g, dtype=dtype, device=device)
+        if center_offset is not None:
+            rho = rho + center_offset.to(dtype=dtype, device=device).reshape(1, 1, N)
+        sigma = torch.full((batch, S), float(sigma0), dtype=dtype, device=device)
+        return self.layout.join(w, rho, sigma)

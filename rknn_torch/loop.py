@@ -1,0 +1,354 @@
+"""The closed loop over B environments (paper section 4.3, pseudocode steps 1–12).
+
+One sampling step n, at t = n T_s (the numbers are the pseudocode's steps):
+
+    measure    y[n] = g(x[n]) + v[n]           (the case's noise; counter-based, B-independent)
+    3  EKF     predict with u*[n−1], correct with y[n]                → x̃[n]      (27–36)
+    10 estim.  θ̂ from (x̃[n−1], u*[n−1], x̃[n])                        → θ̂[n]      (37–44)
+    2  law     C[n] = [u*[n−1]; Ω[n]],  u⁻[n] = f_NN(Θ⁻, C[n])                      (61–63)
+    5  predict ŷ[n+1..n+K] from x̃[n], θ̂[n] with u⁻ held; ê, F, J_m           (45–55, 71)
+    5.2        environments with F ≤ ε keep Θ and get δu = 0
+    5.4 δu     δu = −(J_mᵀJ_m)⁻¹J_mᵀê at u⁻                                      (10–13)
+    6–7 LM     Θ⁻ → Θ⁺                                                          (69–70)
+    8  law     u⁺[n] = f_NN(Θ⁺, C[n])
+    9  apply   u*[n] = clip(u⁺[n] + δu[n]) to the true plant over T_s
+
+Decisions (the paper's step 10 runs after step 9; running it at the start of the next step
+uses the same data — x̃[n−1], u*[n−1], x̃[n] — and makes θ̂[n] available to step 5 of the same
+step). Faults never propagate: an environment whose u* is non-finite holds u*[n−1] and keeps
+its previous weights; the event is counted.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from .config import LoopConfig
+from .control.features import PAPER_FEATURES, FeatureSpec
+from .control.lm import LMState, lm_update
+from .control.objective import PredictionProblem, correction, objective
+from .control.rknn import RKNNController
+from .estimation import RKEKF, RKParameterEstimator
+from .model import RKModel
+from .noise import counter_normal
+from .plants import Plant, make_plant
+from .scenarios.cases import Case
+from .simulator import PlantSimulator
+
+OPERATIONS = ("ekf", "estimator", "prediction", "lm", "control_law", "misc")
+"""Table 3's operations, timed every step (ms): EKF state estimation, parameter estimator,
+K-step prediction (ŷ, ê, J_m, δu), LM training, control law (u⁻ and u⁺), miscellaneous."""
+
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+@dataclass
+class Trajectory:
+    """What a run records, batch first. Physical units unless noted.
+
+    t (T,); y (B,T,Q) true outputs; y_meas (B,T,Q); r (B,T,Q); u (B,T,R) applied u*;
+    u_nn (B,T,R) network's u⁺; du (B,T,R) δu; theta_hat (B,T,n_θ) and theta_true (B,T,n_θ) for the
+    estimated parameters; F (B,T); mu (B,T); times_ms {op: (T,)}; nonfinite (B,) count of steps
+    with a non-finite control; x_hat (B,T,n_x); x (B,T,n_x).
+    """
+
+    t: torch.Tensor
+    y: torch.Tensor
+    y_meas: torch.Tensor
+    r: torch.Tensor
+    u: torch.Tensor
+    u_nn: torch.Tensor
+    du: torch.Tensor
+    theta_hat: torch.Tensor
+    theta_true: torch.Tensor
+    F: torch.Tensor
+    mu: torch.Tensor
+    x: torch.Tensor
+    x_hat: torch.Tensor
+    times_ms: dict[str, torch.Tensor]
+    counters: dict[str, torch.Tensor] = field(default_factory=dict)
+    estimated: tuple[str, ...] = ()
+
+
+class ClosedLoop:
+    """The RK-NN closed loop for one plant, case and reference, over ``cfg.batch`` environments.
+
+    Args:
+        plant: plant name or instance (the model's plant).
+        case: the case (noise, true-parameter laws, estimated parameters).
+        reference: callable ``t (T,) -> r (T, Q)`` (physical), or a tensor ``(T', Q)``/``(B, T', Q)``
+            already sampled on the grid n = 0, 1, … (must cover steps + K).
+        cfg: every other setting.
+        theta0: initial weights ``(B, Z)`` (warm start); None → ``controller.init_weights``.
+        env_ids: ids of the environments (for the noise streams); default ``arange(B)``.
+    """
+
+    def __init__(
+        self,
+        plant: str | Plant,
+        case: Case,
+        reference,
+        cfg: LoopConfig,
+        theta0: torch.Tensor | None = None,
+        env_ids: torch.Tensor | None = None,
+    ) -> None:
+        self.cfg = cfg
+        cc = cfg.controller
+        if cfg.dtype not in _DTYPES:
+            raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {cfg.dtype!r}")
+        self.dtype = _DTYPES[cfg.dtype]
+        self.device = torch.device(cfg.device)
+        self.plant = make_plant(plant) if isinstance(plant, str) else plant
+        pl = self.plant
+        case.validate(pl)
+        self.case = case
+        self.reference = reference
+        B = self.batch = int(cfg.batch)
+        if B < 1:
+            raise ValueError(f"batch must be ≥ 1, got {B}")
+        dt, dev = self.dtype, self.device
+        self.env_ids = torch.arange(B, device=dev) if env_ids is None else env_ids.to(dev)
+
+        # the model and the truth ------------------------------------------------------------
+        self.model = RKModel(pl)
+        truth_plant = pl
+        if cfg.sim.exact_flows and hasattr(pl, "flow_eps"):
+            truth_plant = type(pl)(flow_eps=0.0)
+        self.sim = PlantSimulator(truth_plant, case.true_params(pl, B, dt, dev), substeps=cfg.sim.substeps)
+
+        # controller -------------------------------------------------------------------------
+        names = cc.features if cc.features is not None else PAPER_FEATURES.get(pl.name)
+        if names is None:
+            raise ValueError(f"controller.features: no default feature list for plant {pl.name!r}")
+        self.features = FeatureSpec(tuple(names), pl.n_y, pl.n_u)
+        if cc.feature_source not in ("filtered", "measured"):
+            raise ValueError(
+                f"controller.feature_source must be 'filtered' or 'measured', got {cc.feature_source!r}"
+            )
+        if cc.correction_order not in ("paper", "post"):
+            raise ValueError(
+                f"controller.correction_order must be 'paper' or 'post', got {cc.correction_order!r}"
+            )
+        if cc.horizon < 1:
+            raise ValueError(f"controller.horizon must be ≥ 1, got {cc.horizon}")
+        self.controller = RKNNController(pl.n_u, self.features.n_features, cc.neurons, cc.T_c)
+        lam = cc.lam if cc.lam is not None else [1e-2] * pl.n_u
+        if len(lam) != pl.n_u or any(v < 0 for v in lam):
+            raise ValueError(f"controller.lam: expected {pl.n_u} values ≥ 0, got {list(lam)}")
+        self.sqrt_lam = torch.tensor(lam, dtype=dt, device=dev).sqrt()
+
+        x0, u0 = pl.steady_state(B, dt, dev)
+        self.x = x0
+        self.u_prev = pl.scale_u(u0)  # u*[n−1], scaled
+        if theta0 is None:
+            g = torch.Generator(device="cpu").manual_seed(int(cfg.seed))
+            offset = torch.zeros(self.features.n_features, dtype=dt)
+            offset[: pl.n_u] = self.u_prev[0].cpu()
+            theta0 = self.controller.init_weights(
+                B, cc.sigma0, cc.center_scale, cc.weight_scale, g, dt, "cpu", center_offset=offset
+            ).to(dev)
+        if tuple(theta0.shape) != (B, self.controller.Z):
+            raise ValueError(f"theta0: expected shape ({B}, {self.controller.Z}), got {tuple(theta0.shape)}")
+        self.theta = theta0.to(dtype=dt, device=dev).clone()
+        self.lm_state = LMState.new(B, cc.lm, dt, dev)
+
+        # estimation -------------------------------------------------------------------------
+        ec = cfg.ekf
+        xs = x0[0].abs() + 1e-2
+        q_std = torch.tensor(ec.q_std, dtype=dt) if ec.q_std is not None else 1e-4 * xs.cpu()
+        p0_std = torch.tensor(ec.p0_std, dtype=dt) if ec.p0_std is not None else 1e-2 * xs.cpu()
+        y_scale = torch.tensor(pl.y_scale, dtype=dt)
+        if ec.r_std is not None:
+            r_std = torch.tensor(ec.r_std, dtype=dt)
+        else:
+            noise = torch.tensor(list(case.noise_std) or [0.0] * pl.n_y, dtype=dt)
+            r_std = torch.maximum(noise, ec.r_floor * y_scale)
+        x_err = torch.tensor(ec.x0_error, dtype=dt, device=dev) if ec.x0_error is not None else 0.0
+        self.ekf = RKEKF(
+            self.model,
+            Q=torch.diag(q_std**2).to(dev),
+            R=torch.diag(r_std**2).to(dev),
+            x0=x0 + x_err,
+            P0=torch.diag(p0_std**2).to(dev),
+            clip_state=True,
+        )
+        self.p_hat = pl.nominal_params(B, dt, dev)
+        est_names = cfg.estimator.params if cfg.estimator.params is not None else list(case.estimate)
+        self.estimator = None
+        if est_names:
+            self.estimator = RKParameterEstimator(
+                self.model,
+                est_names,
+                self.p_hat,
+                gain=cfg.estimator.gain,
+                min_curvature=cfg.estimator.min_curvature,
+            )
+        self.estimated = tuple(est_names)
+        self._est_idx = pl.param_index(list(est_names)) if est_names else []
+        self.noise_std = torch.tensor(list(case.noise_std) or [0.0] * pl.n_y, dtype=dt, device=dev)
+
+        self.n = 0
+        self.e_hist = torch.zeros(B, 3, pl.n_y, dtype=dt, device=dev)
+        self.x_hat_prev = self.ekf.x.clone()
+        self.nonfinite = torch.zeros(B, dtype=torch.long, device=dev)
+        self.skipped_lm = torch.zeros(B, dtype=torch.long, device=dev)
+
+    # -------------------------------------------------------------------------------------------
+    def reference_grid(self, steps: int) -> torch.Tensor:
+        """r[n] for n = 0 … steps + K (physical): ``(B, steps + K + 1, Q)``."""
+        K = self.cfg.controller.horizon
+        T = steps + K + 1
+        ref = self.reference
+        if isinstance(ref, torch.Tensor):
+            r = ref.to(dtype=self.dtype, device=self.device)
+        else:
+            t = torch.arange(T, dtype=self.dtype, device=self.device) * self.plant.T_s
+            r = ref(t)
+        if r.dim() == 2:
+            r = r.unsqueeze(0).expand(self.batch, -1, -1)
+        if r.shape[0] != self.batch or r.shape[1] < T or r.shape[2] != self.plant.n_y:
+            raise ValueError(
+                f"reference: expected shape ({self.batch}, ≥{T}, {self.plant.n_y}), got {tuple(r.shape)}"
+            )
+        return r
+
+    def measure(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """True outputs and measurements at the current step ``(B, Q)`` each."""
+        y = self.sim.measure(self.x, self.plant.unscale_u(self.u_prev))
+        if bool((self.noise_std > 0).any()):
+            z = counter_normal(
+                self.cfg.seed, self.env_ids, self.n, self.plant.n_y, stream=1, dtype=self.dtype
+            )
+            return y, y + self.noise_std * z
+        return y, y
+
+    def step(self, r_grid: torch.Tensor, times: dict[str, float]) -> dict[str, torch.Tensor]:
+        """One sampling step (see the module docstring); ``r_grid`` from :meth:`reference_grid`."""
+        pl, cc = self.plant, self.cfg.controller
+        K = cc.horizon
+        n = self.n
+        clock = time.perf_counter
+
+        t0 = clock()
+        x_true_now = self.x
+        y_true, y_meas = self.measure()
+        u_prev_phys = pl.unscale_u(self.u_prev)
+        r_s = pl.scale_y(r_grid[:, n : n + K + 1])  # r[n..n+K], scaled
+        t1 = clock()
+        # 3: EKF (predict with u*[n−1], correct with y[n])
+        if n > 0:
+            self.ekf.predict(u_prev_phys, self.p_hat)
+        x_hat = self.ekf.update(y_meas, u_prev_phys)
+        t2 = clock()
+        # 10: parameter estimator from (x̃[n−1], u*[n−1], x̃[n])
+        if self.estimator is not None and n > 0:
+            self.p_hat = self.estimator.update(self.x_hat_prev, u_prev_phys, x_hat)
+        t3 = clock()
+        # 2: features and u⁻
+        y_feat = pl.g(x_hat, u_prev_phys) if cc.feature_source == "filtered" else y_meas
+        y_feat_s = pl.scale_y(y_feat)
+        y_feat_s = torch.where(torch.isfinite(y_feat_s), y_feat_s, pl.scale_y(pl.g(x_hat, u_prev_phys)))
+        e_now = r_s[:, 0] - y_feat_s
+        self.e_hist = torch.cat([e_now.unsqueeze(1), self.e_hist[:, :2]], dim=1)
+        if n == 0:  # no history yet: differences start at 0
+            self.e_hist = e_now.unsqueeze(1).expand(-1, 3, -1).clone()
+        c = self.features.build(self.u_prev, y_feat_s, r_s[:, 0], self.e_hist)
+        u_minus = self.controller.control(self.theta, c)
+        t4 = clock()
+        # 5: prediction, objective, J_m, δu
+        problem = PredictionProblem(self.model, x_hat, self.p_hat, r_s[:, 1:], self.u_prev, self.sqrt_lam)
+        e, jm = problem.residual_and_jacobian(u_minus)
+        F = objective(e)
+        active = F > cc.lm.epsilon
+        du = correction(e, jm, cc.correction_reg) if cc.correction else torch.zeros_like(u_minus)
+        t5 = clock()
+        # 6–8: LM and u⁺
+        res = lm_update(self.controller, problem, self.theta, c, self.lm_state, cc.lm, u=u_minus, e=e, jm=jm)
+        t6 = clock()
+        u_plus = res.u
+        if cc.correction and cc.correction_order == "post":
+            e2, jm2 = problem.residual_and_jacobian(u_plus)
+            du = correction(e2, jm2, cc.correction_reg)
+        du = torch.where(active.unsqueeze(-1), du, torch.zeros_like(du))
+        # 9: apply
+        u_star = torch.clamp(u_plus + du, 0.0, 1.0)
+        ok = torch.isfinite(u_star).all(-1) & torch.isfinite(res.theta).all(-1)
+        self.nonfinite += (~ok).long()
+        self.skipped_lm += (~active).long()
+        u_star = torch.where(ok.unsqueeze(-1), u_star, self.u_prev)
+        self.theta = torch.where(ok.unsqueeze(-1), res.theta, self.theta)
+        t7 = clock()
+        t_now = n * pl.T_s
+        self.x = self.sim.step(self.x, pl.unscale_u(u_star), t_now)
+        t8 = clock()
+
+        times["ekf"] = (t2 - t1) * 1e3
+        times["estimator"] = (t3 - t2) * 1e3
+        times["control_law"] = (t4 - t3) * 1e3
+        times["prediction"] = (t5 - t4) * 1e3
+        times["lm"] = (t6 - t5) * 1e3
+        times["misc"] = ((t1 - t0) + (t7 - t6)) * 1e3
+        times["plant"] = (t8 - t7) * 1e3
+
+        span = torch.tensor(pl.u_max, dtype=self.dtype, device=self.device) - torch.tensor(
+            pl.u_min, dtype=self.dtype, device=self.device
+        )
+        rec = {
+            "y": y_true,
+            "y_meas": y_meas,
+            "r": r_grid[:, n],
+            "u": pl.unscale_u(u_star),
+            "u_nn": pl.unscale_u(u_plus),
+            "du": du * span,
+            "theta_hat": self.p_hat[:, self._est_idx],
+            "theta_true": self.sim.params_at(t_now)[:, self._est_idx],
+            "F": F,
+            "mu": self.lm_state.mu.clone(),
+            "x": x_true_now,
+            "x_hat": x_hat,
+        }
+        self.x_hat_prev = x_hat.clone()
+        self.u_prev = u_star
+        self.n += 1
+        return rec
+
+    def run(self, steps: int, progress=None) -> Trajectory:
+        """Run ``steps`` sampling steps and return the recorded :class:`Trajectory`."""
+        r_grid = self.reference_grid(self.n + steps)
+        recs: dict[str, list[torch.Tensor]] = {}
+        times: dict[str, list[float]] = {k: [] for k in (*OPERATIONS, "plant")}
+        t_start = self.n
+        for _ in range(steps):
+            tm: dict[str, float] = {}
+            rec = self.step(r_grid, tm)
+            for k, v in rec.items():
+                recs.setdefault(k, []).append(v)
+            for k, v in tm.items():
+                times[k].append(v)
+            if progress is not None:
+                progress(self.n)
+        stacked = {k: torch.stack(v, dim=1) for k, v in recs.items()}
+        t = torch.arange(t_start, self.n, dtype=self.dtype) * self.plant.T_s
+        return Trajectory(
+            t=t,
+            times_ms={k: torch.tensor(v, dtype=torch.float64) for k, v in times.items()},
+            counters=self.counters(),
+            estimated=self.estimated,
+            **stacked,
+        )
+
+    def counters(self) -> dict[str, torch.Tensor]:
+        """Per-environment fault and event counters ``(B,)``."""
+        out = {
+            "nonfinite_steps": self.nonfinite.clone(),
+            "lm_rejected": self.lm_state.rejected.clone(),
+            "lm_nonfinite": self.lm_state.nonfinite.clone(),
+            "lm_skipped": self.skipped_lm.clone(),
+            "ekf_skipped_updates": self.ekf.skipped_updates.clone(),
+        }
+        if self.estimator is not None:
+            out["estimator_skipped"] = self.estimator.skipped_updates.clone()
+        return out

@@ -1,0 +1,76 @@
+"""Cases: what is true about the plant and its sensors (nominal, noise, uncertain).
+
+A case fixes the measurement-noise standard deviations (physical units, per output) and the
+laws of the true, possibly time-varying, parameters. The paper's section 5:
+
+- three tanks, noise: σ = 0.05 m on y1, y2; uncertain: az13(t) = 0.52 + 0.28 sin(2πt/150), t in s.
+- Van de Vusse, noise: σ = 0.01 mol/l on C_B, 0.001 K on T; uncertain:
+  C_A0(t) = 5 + 0.5 sin(2πt/10), t in h.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+from ..plants.base import Plant
+
+
+@dataclass(frozen=True)
+class SinusoidalLaw:
+    """``θ(t) = offset + amplitude sin(2π t / period)``."""
+
+    offset: float
+    amplitude: float
+    period: float
+
+    def __call__(self, t: float) -> float:
+        return self.offset + self.amplitude * math.sin(2 * math.pi * t / self.period)
+
+
+@dataclass(frozen=True)
+class Case:
+    """Measurement noise and true-parameter laws of one case.
+
+    Attributes:
+        name: ``nominal``, ``noise`` or ``uncertain`` (free text for custom cases).
+        noise_std: per-output σ of additive Gaussian measurement noise (physical units); empty = none.
+        param_laws: true time-varying parameters ``{name: SinusoidalLaw}``.
+        estimate: names of parameters the RK estimator adapts (empty = estimator off).
+    """
+
+    name: str = "nominal"
+    noise_std: Sequence[float] = ()
+    param_laws: Mapping[str, SinusoidalLaw] = field(default_factory=dict)
+    estimate: Sequence[str] = ()
+
+    def validate(self, plant: Plant) -> None:
+        if self.noise_std and len(self.noise_std) != plant.n_y:
+            raise ValueError(
+                f"case.noise_std: expected {plant.n_y} values (one per output), got {len(self.noise_std)}"
+            )
+        if any(s < 0 for s in self.noise_std):
+            raise ValueError(f"case.noise_std: must be ≥ 0, got {list(self.noise_std)}")
+        for n in self.param_laws:
+            plant.param_index(n)
+        plant.check_estimable(list(self.estimate))
+
+    def true_params(
+        self, plant: Plant, batch: int, dtype: torch.dtype, device
+    ) -> torch.Tensor | Callable[[float], torch.Tensor]:
+        """The truth for :class:`~rknn_torch.simulator.PlantSimulator`: a tensor or a law of t."""
+        base = plant.nominal_params(batch, dtype, device)
+        if not self.param_laws:
+            return base
+        idx = {n: plant.param_index(n)[0] for n in self.param_laws}
+
+        def law(t: float) -> torch.Tensor:
+            p = base.clone()
+            for n, lw in self.param_laws.items():
+                p[:, idx[n]] = lw(t)
+            return p
+
+        return law
