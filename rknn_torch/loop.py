@@ -51,8 +51,8 @@ class Trajectory:
 
     t (T,); y (B,T,Q) true outputs; y_meas (B,T,Q); r (B,T,Q); u (B,T,R) applied u*;
     u_nn (B,T,R) network's u⁺; du (B,T,R) δu; theta_hat (B,T,n_θ) and theta_true (B,T,n_θ) for the
-    estimated parameters; F (B,T); mu (B,T); times_ms {op: (T,)}; nonfinite (B,) count of steps
-    with a non-finite control; x_hat (B,T,n_x); x (B,T,n_x).
+    estimated parameters; F (B,T); mu (B,T); theta (B,T,Z) weights after the step;
+    times_ms {op: (T,)}; x_hat (B,T,n_x) estimates; x (B,T,n_x) true states; counters {name: (B,)}.
     """
 
     t: torch.Tensor
@@ -66,6 +66,7 @@ class Trajectory:
     theta_true: torch.Tensor
     F: torch.Tensor
     mu: torch.Tensor
+    theta: torch.Tensor
     x: torch.Tensor
     x_hat: torch.Tensor
     times_ms: dict[str, torch.Tensor]
@@ -144,12 +145,15 @@ class ClosedLoop:
         self.x = x0
         self.u_prev = pl.scale_u(u0)  # u*[n−1], scaled
         if theta0 is None:
-            g = torch.Generator(device="cpu").manual_seed(int(cfg.seed))
-            offset = torch.zeros(self.features.n_features, dtype=dt)
-            offset[: pl.n_u] = self.u_prev[0].cpu()
+            lay = self.controller.layout
+            normals = counter_normal(
+                cfg.seed, self.env_ids, 0, lay.R * lay.S + lay.S * lay.N, stream=2, dtype=dt
+            )
+            offset = torch.zeros(self.features.n_features, dtype=dt, device=dev)
+            offset[: pl.n_u] = self.u_prev[0]
             theta0 = self.controller.init_weights(
-                B, cc.sigma0, cc.center_scale, cc.weight_scale, g, dt, "cpu", center_offset=offset
-            ).to(dev)
+                normals, cc.sigma0, cc.center_scale, cc.weight_scale, center_offset=offset
+            )
         if tuple(theta0.shape) != (B, self.controller.Z):
             raise ValueError(f"theta0: expected shape ({B}, {self.controller.Z}), got {tuple(theta0.shape)}")
         self.theta = theta0.to(dtype=dt, device=dev).clone()
@@ -307,6 +311,7 @@ class ClosedLoop:
             "theta_true": self.sim.params_at(t_now)[:, self._est_idx],
             "F": F,
             "mu": self.lm_state.mu.clone(),
+            "theta": self.theta,
             "x": x_true_now,
             "x_hat": x_hat,
         }

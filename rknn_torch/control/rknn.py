@@ -68,28 +68,28 @@ class RKNNController(nn.Module):
 
     def init_weights(
         self,
-        batch: int,
+        normals: torch.Tensor,
         sigma0: float = 2.0,
         center_scale: float = 0.5,
         weight_scale: float = 0.0,
-        generator: torch.Generator | None = None,
-        dtype: torch.dtype = torch.float64,
-        device: torch.device | str = "cpu",
         center_offset: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Initial ``Θ (batch, Z)``.
+        """Initial ``Θ (B, Z)`` from standard normals ``normals (B, R·S + S·N)``.
 
         Decision (the paper gives no initial weights): output weights W = ``weight_scale``·N(0,1)
         (0 by default, so the network starts by holding u[n−1] and δu does the first moves, as in
         the paper's figures); centres ρ = ``center_offset`` + ``center_scale``·N(0,1); widths σ0.
+        The caller supplies the normals (the loop draws them per environment from
+        :func:`rknn_torch.noise.counter_normal`, so environment i's Θ0 does not depend on B).
         """
         if sigma0 <= 1e-3:
             raise ValueError(f"sigma0 must exceed σ_min = 1e-3, got {sigma0}")
         S, R, N = self.layout.S, self.layout.R, self.layout.N
-        g = generator
-        w = weight_scale * torch.randn(batch, R, S, generator=g, dtype=dtype, device=device)
-        rho = center_scale * torch.randn(batch, S, N, generator=g, dtype=dtype, device=device)
+        check_shape("normals", normals, ("B", R * S + S * N))
+        batch = normals.shape[0]
+        w = weight_scale * normals[:, : R * S].reshape(batch, R, S)
+        rho = center_scale * normals[:, R * S :].reshape(batch, S, N)
         if center_offset is not None:
-            rho = rho + center_offset.to(dtype=dtype, device=device).reshape(1, 1, N)
-        sigma = torch.full((batch, S), float(sigma0), dtype=dtype, device=device)
+            rho = rho + center_offset.to(normals).reshape(1, 1, N)
+        sigma = torch.full((batch, S), float(sigma0), dtype=normals.dtype, device=normals.device)
         return self.layout.join(w, rho, sigma)

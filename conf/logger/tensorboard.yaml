@@ -1,0 +1,4 @@
+tensorboard: true
+figures: true
+log_every: 1
+progress: true

@@ -1,0 +1,337 @@
+"""A run as a plain function: ``run(cfg, out_dir)`` — what ``scripts/run.py`` wraps.
+
+Tests call :func:`run` with a composed config and a temporary directory; nothing here needs
+Hydra's CLI or ``HydraConfig`` (the output directory is passed in).
+
+A run directory holds: ``metrics.json``, ``trajectory.pt`` (what report.py rebuilds figures
+from), ``controller.pt`` (final weights, a checkpoint), ``figures/*.png``, TensorBoard event
+files under ``tb/`` and, when started through Hydra, ``.hydra/``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from .checkpoint import load_controller, save_controller
+from .config import ControllerConfig, EKFConfig, EstimatorConfig, LoopConfig, SimConfig
+from .control.features import PAPER_FEATURES, FeatureSpec
+from .control.lm import LMConfig
+from .loop import OPERATIONS, ClosedLoop, Trajectory
+from .metrics import compute_metrics, flatten_metrics
+from .plants import PLANTS, Plant, make_plant
+from .scenarios.cases import Case, SinusoidalLaw
+from .scenarios.references import make_reference
+
+
+class ConfigError(ValueError):
+    """A configuration value out of range; the message names the key and the constraint."""
+
+
+def _plain(cfg: Any) -> dict:
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+    if is_dataclass(cfg):
+        return asdict(cfg)
+    return dict(cfg)
+
+
+def _require(ok: bool, key: str, constraint: str, value: Any) -> None:
+    if not ok:
+        raise ConfigError(f"{key}: must be {constraint}, got {value!r}")
+
+
+def validate(cfg: dict) -> None:
+    """Check every range constraint before any work starts (raises :class:`ConfigError`)."""
+    pname = cfg["plant"]["name"]
+    _require(pname in PLANTS, "plant.name", f"one of {sorted(PLANTS)}", pname)
+    plant = make_plant(pname)
+    c = cfg["controller"]
+    _require(c["horizon"] >= 1, "controller.horizon", "≥ 1 (K)", c["horizon"])
+    _require(c["neurons"] >= 1, "controller.neurons", "≥ 1 (S)", c["neurons"])
+    _require(c["sigma0"] > 1e-3, "controller.sigma0", "> σ_min = 1e-3 (σ₀ > 0)", c["sigma0"])
+    _require(c["T_c"] > 0, "controller.T_c", "> 0", c["T_c"])
+    _require(c["center_scale"] >= 0, "controller.center_scale", "≥ 0", c["center_scale"])
+    _require(c["correction_reg"] >= 0, "controller.correction_reg", "≥ 0", c["correction_reg"])
+    _require(
+        c["feature_source"] in ("filtered", "measured"),
+        "controller.feature_source",
+        "'filtered' or 'measured'",
+        c["feature_source"],
+    )
+    _require(
+        c["correction_order"] in ("paper", "post"),
+        "controller.correction_order",
+        "'paper' or 'post'",
+        c["correction_order"],
+    )
+    if c["lam"] is not None:
+        _require(
+            len(c["lam"]) == plant.n_u and all(v >= 0 for v in c["lam"]),
+            "controller.lam",
+            f"{plant.n_u} values ≥ 0 (one per input)",
+            c["lam"],
+        )
+    if c["features"] is not None:
+        try:
+            FeatureSpec(tuple(c["features"]), plant.n_y, plant.n_u)
+        except ValueError as err:
+            raise ConfigError(f"controller.features: {err}") from None
+    lm = c["lm"]
+    _require(lm["mu_min"] > 0, "controller.lm.mu_min", "> 0", lm["mu_min"])
+    _require(
+        lm["mu_min"] <= lm["mu_max"],
+        "controller.lm.mu_min",
+        f"≤ controller.lm.mu_max = {lm['mu_max']} (lower bound above upper)",
+        lm["mu_min"],
+    )
+    _require(
+        lm["mu_min"] <= lm["mu0"] <= lm["mu_max"],
+        "controller.lm.mu0",
+        f"within [mu_min, mu_max] = [{lm['mu_min']}, {lm['mu_max']}]",
+        lm["mu0"],
+    )
+    _require(lm["iterations"] >= 1, "controller.lm.iterations", "≥ 1", lm["iterations"])
+    _require(lm["epsilon"] >= 0, "controller.lm.epsilon", "≥ 0", lm["epsilon"])
+    _require(
+        lm["jacobian"] in ("structured", "full"),
+        "controller.lm.jacobian",
+        "'structured' or 'full'",
+        lm["jacobian"],
+    )
+    case = cfg["case"]
+    ns = case["noise_std"]
+    _require(all(s >= 0 for s in ns), "case.noise_std", "≥ 0 (no negative noise)", ns)
+    _require(len(ns) in (0, plant.n_y), "case.noise_std", f"empty or {plant.n_y} values", ns)
+    for name in case["param_laws"]:
+        _require(
+            name in plant.param_names, f"case.param_laws.{name}", f"one of {list(plant.param_names)}", name
+        )
+    est = cfg["estimator"]["params"] if cfg["estimator"]["params"] is not None else case["estimate"]
+    for name in est:
+        _require(
+            name in plant.estimable,
+            "estimator.params" if cfg["estimator"]["params"] is not None else "case.estimate",
+            f"an estimable parameter of {pname} {list(plant.estimable)} (unknown parameter name)",
+            name,
+        )
+    g = cfg["estimator"]["gain"]
+    _require(0 < g <= 1, "estimator.gain", "in (0, 1]", g)
+    ref = cfg["reference"]
+    _require(
+        ref["kind"] in ("staircase", "sinusoid", "constant"),
+        "reference.kind",
+        "staircase|sinusoid|constant",
+        ref["kind"],
+    )
+    steps = cfg["steps"] if cfg["steps"] is not None else ref["steps"]
+    _require(steps >= 1, "steps", "≥ 1", steps)
+    _require(cfg["batch"] >= 1, "batch", "≥ 1", cfg["batch"])
+    _require(cfg["dtype"] in ("float64", "float32"), "dtype", "'float64' or 'float32'", cfg["dtype"])
+    _require(cfg["sim"]["substeps"] >= 1, "sim.substeps", "≥ 1", cfg["sim"]["substeps"])
+    for key in ("q_std", "r_std", "p0_std", "x0_error"):
+        v = cfg["ekf"][key]
+        if v is None:
+            continue
+        n = plant.n_y if key == "r_std" else plant.n_x
+        _require(len(v) == n, f"ekf.{key}", f"{n} values", v)
+        if key != "x0_error":
+            _require(all(s >= 0 for s in v), f"ekf.{key}", "≥ 0", v)
+
+
+def build_reference(ref: dict):
+    kind = ref["kind"]
+    if kind == "staircase":
+        return make_reference(kind, times=ref["times"], levels=ref["levels"])
+    if kind == "sinusoid":
+        return make_reference(kind, offset=ref["offset"], amplitude=ref["amplitude"], period=ref["period"])
+    return make_reference(kind, value=ref["value"])
+
+
+def build_case(case: dict) -> Case:
+    laws = {n: SinusoidalLaw(**law) for n, law in case["param_laws"].items()}
+    return Case(
+        name=case["name"],
+        noise_std=tuple(case["noise_std"]),
+        param_laws=laws,
+        estimate=tuple(case["estimate"]),
+    )
+
+
+def loop_config(cfg: dict) -> LoopConfig:
+    c = dict(cfg["controller"])
+    c["lm"] = LMConfig(**c["lm"])
+    return LoopConfig(
+        controller=ControllerConfig(**c),
+        ekf=EKFConfig(**cfg["ekf"]),
+        estimator=EstimatorConfig(**cfg["estimator"]),
+        sim=SimConfig(**cfg["sim"]),
+        seed=int(cfg["seed"]),
+        batch=int(cfg["batch"]),
+        dtype=cfg["dtype"],
+        device=cfg["device"],
+    )
+
+
+def build_loop(cfg: dict) -> tuple[ClosedLoop, Plant, Any]:
+    """Validate and build the closed loop of a plain (resolved) config dict."""
+    validate(cfg)
+    plant = make_plant(cfg["plant"]["name"])
+    reference = build_reference(cfg["reference"])
+    lc = loop_config(cfg)
+    theta0 = None
+    if cfg["controller"]["init"]:
+        feats = tuple(cfg["controller"]["features"] or PAPER_FEATURES[plant.name])
+        ck = load_controller(cfg["controller"]["init"], plant.name, feats, lc.controller.neurons, lc.batch)
+        theta0 = ck["theta"]
+    loop = ClosedLoop(plant, build_case(cfg["case"]), reference, lc, theta0=theta0)
+    return loop, plant, reference
+
+
+def trajectory_payload(traj: Trajectory, plant: Plant) -> dict:
+    """What a run saves for report.py: the trajectory tensors and the plant's signal metadata."""
+    data = {
+        k: getattr(traj, k)
+        for k in (
+            "t",
+            "y",
+            "y_meas",
+            "r",
+            "u",
+            "u_nn",
+            "du",
+            "theta_hat",
+            "theta_true",
+            "F",
+            "mu",
+            "theta",
+            "x",
+            "x_hat",
+        )
+    }
+    data["times_ms"] = traj.times_ms
+    data["counters"] = traj.counters
+    meta = {
+        "plant": plant.name,
+        "time_unit": plant.time_unit,
+        "T_s": plant.T_s,
+        "outputs": [(s.name, s.unit) for s in plant.outputs],
+        "inputs": [(s.name, s.unit) for s in plant.inputs],
+        "estimated": list(traj.estimated),
+    }
+    return {"traj": data, "meta": meta}
+
+
+def _check_writable(out_dir: Path) -> None:
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / ".write_test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as err:
+        raise PermissionError(f"output directory {out_dir} is not writable: {err}") from None
+
+
+def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dict:
+    """Run one configuration and write its products into ``out_dir``; returns the metrics.
+
+    Validation, the checkpoint load and the output-directory check all happen before the
+    first step, so a bad input costs no simulation time.
+    """
+    plain = _plain(cfg)
+    out_dir = Path(out_dir)
+    _check_writable(out_dir)
+    if plain.get("threads"):
+        torch.set_num_threads(int(plain["threads"]))
+    loop, plant, reference = build_loop(plain)
+    steps = int(plain["steps"] if plain["steps"] is not None else plain["reference"]["steps"])
+    log = plain["logger"]
+
+    bar = None
+    if log["progress"] and not quiet:
+        try:
+            from tqdm import tqdm
+
+            bar = tqdm(total=steps, desc=plain["name"], unit="step", leave=False)
+        except ImportError:  # pragma: no cover - tqdm is a dependency
+            bar = None
+    wall = time.perf_counter()
+    traj = loop.run(steps, progress=(lambda n: bar.update(1)) if bar is not None else None)
+    wall = time.perf_counter() - wall
+    if bar is not None:
+        bar.close()
+
+    t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
+    stretches = reference.stretches(t_grid)
+    amps = {n: law["amplitude"] for n, law in plain["case"]["param_laws"].items()}
+    metrics = compute_metrics(traj, plant, stretches, amps)
+    metrics["wall_s"] = wall
+    metrics["name"] = plain["name"]
+
+    payload = trajectory_payload(traj, plant)
+    torch.save(payload, out_dir / "trajectory.pt")
+    save_controller(
+        out_dir / "controller.pt",
+        loop.theta,
+        plant.name,
+        loop.features.names,
+        plant.n_u,
+        loop.cfg.controller.neurons,
+        loop.cfg.controller.T_c,
+        config=plain,
+    )
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=True))
+    (out_dir / "config.json").write_text(json.dumps(plain, indent=2))
+
+    figs = {}
+    if log["figures"]:
+        from .figures import close_all, make_figures
+
+        figs = make_figures(payload["traj"], payload["meta"], out_dir / "figures")
+    if log["tensorboard"]:
+        from .tensorboard import log_run
+
+        log_run(out_dir / "tb", payload, metrics, plain, figs, every=int(log["log_every"]))
+    if figs:
+        close_all(figs)
+    if not quiet:
+        print(summary(metrics, out_dir))
+    return metrics
+
+
+def summary(metrics: dict, out_dir: Path) -> str:
+    """A short human summary of a run's metrics."""
+    lines = [
+        f"run {metrics.get('name', '')}: {metrics['steps']} steps × {metrics['batch']} env in {metrics['wall_s']:.1f} s"
+    ]
+    for name, m in metrics["outputs"].items():
+        sse = m.get("steady_state_rel_error", {}).get("worst", math.nan)
+        lines.append(
+            f"  {name}: ISE {m['ise']['mean']:.4g}  IAE {m['iae']['mean']:.4g}  "
+            f"rmse_late {m['rmse_late']['mean']:.3g}  steady-state rel. error {100 * sse:.3f} %"
+        )
+    for name, m in metrics["inputs"].items():
+        lines.append(f"  {name}: δu share (2nd half) {100 * m['du_share_late']['mean']:.2f} %")
+    for name, m in metrics.get("params", {}).items():
+        rel = m.get("param_rel_rmse_late", {}).get("mean", math.nan)
+        lines.append(
+            f"  {name}: estimate RMSE (2nd half) {m['rmse_late']['mean']:.4g} ({100 * rel:.2f} % of amplitude)"
+        )
+    lm = metrics["loop_ms"]["total"]
+    lines.append(
+        f"  loop time per step: median {lm['median']:.2f} ms, max {lm['max']:.2f} ms; "
+        f"non-finite steps {metrics['nonfinite_steps']['worst']:.0f}, bound violations {metrics['bound_violations']['worst']:.0f}"
+    )
+    lines.append(f"  files: {os.fspath(out_dir)}")
+    return "\n".join(lines)
+
+
+__all__ = ["OPERATIONS", "ConfigError", "build_loop", "run", "summary", "validate", "flatten_metrics"]

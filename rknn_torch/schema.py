@@ -1,0 +1,98 @@
+"""Structured-config schema of a run, registered in Hydra's ConfigStore.
+
+The dataclasses of :mod:`rknn_torch.config` are reused for the controller, EKF, estimator and
+simulator; this module adds the plant, case, reference and logger groups and the run's root.
+Registered here (inside the package, not in a script) so that ``compose()`` in tests finds it.
+A typo or a wrong type in ``conf/`` or on the command line fails with the full key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+
+from .config import ControllerConfig, EKFConfig, EstimatorConfig, SimConfig
+
+
+@dataclass
+class LawConfig:
+    """θ(t) = offset + amplitude sin(2π t / period), t in the plant's time unit."""
+
+    offset: float = 0.0
+    amplitude: float = 0.0
+    period: float = 1.0
+
+
+@dataclass
+class PlantConfig:
+    """Which plant, and the paper's per-plant scenario data the case/reference groups use."""
+
+    name: str = "three_tank"
+    noise_std: list[float] = field(default_factory=list)  # the paper's noise case, per output
+    uncertain: dict[str, LawConfig] = field(default_factory=dict)  # the paper's uncertain case
+    staircase: dict[str, Any] = field(default_factory=dict)  # {times, levels, steps}
+    sinusoid: dict[str, Any] = field(default_factory=dict)  # {offset, amplitude, period, steps}
+    constant: dict[str, Any] = field(default_factory=dict)  # {value, steps}
+    uncertain_reference: list[float] = field(default_factory=list)  # constant r of uncertain case
+    uncertain_estimate: list[str] = field(default_factory=list)  # parameters to estimate
+    uncertain_steps: int = 600
+
+
+@dataclass
+class CaseConfig:
+    name: str = "nominal"
+    noise_std: list[float] = field(default_factory=list)
+    param_laws: dict[str, LawConfig] = field(default_factory=dict)
+    estimate: list[str] = field(default_factory=list)
+
+
+@dataclass
+class ReferenceConfig:
+    kind: str = "staircase"  # staircase | sinusoid | constant
+    times: list[float] = field(default_factory=list)
+    levels: list[list[float]] = field(default_factory=list)
+    offset: list[float] = field(default_factory=list)
+    amplitude: list[float] = field(default_factory=list)
+    period: list[float] = field(default_factory=list)
+    value: list[float] = field(default_factory=list)
+    steps: int = 800
+
+
+@dataclass
+class LoggerConfig:
+    tensorboard: bool = True
+    figures: bool = True
+    log_every: int = 1  # per-step scalars every n steps
+    progress: bool = True
+
+
+@dataclass
+class RunConfig:
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    case: CaseConfig = field(default_factory=CaseConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    ekf: EKFConfig = field(default_factory=EKFConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    name: str = "run"
+    steps: int | None = None  # None → reference.steps
+    seed: int = 0
+    batch: int = 1
+    dtype: str = "float64"
+    device: str = "cpu"
+    threads: int | None = None  # torch.set_num_threads; None → torch's default
+
+
+def register_configs() -> None:
+    """Register the root schema as ``run_schema`` (first entry of ``conf/config.yaml``'s defaults).
+
+    The group files merge into this typed root, so every key anywhere is checked against it.
+    """
+    ConfigStore.instance().store(name="run_schema", node=RunConfig)
+
+
+register_configs()
