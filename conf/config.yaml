@@ -9,6 +9,7 @@ defaults:
   - estimator: default
   - logger: tensorboard
   - _self_
+  - launcher: null
   - experiment: null
 
 name: ${plant.name}_${case.name}_${reference.kind}

@@ -21,6 +21,7 @@ class ControllerConfig:
     T_c: float = 1.0  # controller RK step (u scaled to [0, 1])
     lam: list[float] | None = None  # λ_r per input (scaled u); None → 0.01 for every input
     features: list[str] | None = None  # Ω[n] names; None → the paper's list for the plant
+    preview: bool = False  # True: r[n+1..n+K] known ahead (eq. 2 literally); False: r[n] held
     feature_source: str = "filtered"  # y in Ω: "filtered" g(x̃[n]) or "measured" y[n]
     sigma0: float = 2.0  # initial RBF width (scaled units)
     center_scale: float = 0.5  # initial centres: offset + center_scale · N(0, 1)
@@ -53,6 +54,14 @@ class EstimatorConfig:
 
 
 @dataclass
+class ModelConfig:
+    """The RK model used for prediction, the EKF and the estimator (paper: one RK4 step per T_s)."""
+
+    substeps: int = 1  # RK steps per sampling period
+    tableau: str = "rk4"
+
+
+@dataclass
 class SimConfig:
     """The simulated true plant."""
 
@@ -66,6 +75,7 @@ class LoopConfig:
     ekf: EKFConfig = field(default_factory=EKFConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
     seed: int = 0
     batch: int = 1
     dtype: str = "float64"

@@ -7,6 +7,10 @@ One sampling step n, at t = n T_s (the numbers are the pseudocode's steps):
     10 estim.  θ̂ from (x̃[n−1], u*[n−1], x̃[n])                        → θ̂[n]      (37–44)
     2  law     C[n] = [u*[n−1]; Ω[n]],  u⁻[n] = f_NN(Θ⁻, C[n])                      (61–63)
     5  predict ŷ[n+1..n+K] from x̃[n], θ̂[n] with u⁻ held; ê, F, J_m           (45–55, 71)
+               against r[n+1..n+K] (``preview=True``, eq. 2 read literally: the future reference
+               is known) or r[n] held over the horizon (``preview=False``, the default: the
+               controller is told only the current set-point; with preview an MPC starts moving
+               K steps before a set-point change, which is an anticipation, not tracking)
     5.2        environments with F ≤ ε keep Θ and get δu = 0
     5.4 δu     δu = −(J_mᵀJ_m)⁻¹J_mᵀê at u⁻                                      (10–13)
     6–7 LM     Θ⁻ → Θ⁺                                                          (69–70)
@@ -114,7 +118,7 @@ class ClosedLoop:
         self.env_ids = torch.arange(B, device=dev) if env_ids is None else env_ids.to(dev)
 
         # the model and the truth ------------------------------------------------------------
-        self.model = RKModel(pl)
+        self.model = RKModel(pl, tableau=cfg.model.tableau, substeps=cfg.model.substeps)
         truth_plant = pl
         if cfg.sim.exact_flows and hasattr(pl, "flow_eps"):
             truth_plant = type(pl)(flow_eps=0.0)
@@ -241,6 +245,8 @@ class ClosedLoop:
         y_true, y_meas = self.measure()
         u_prev_phys = pl.unscale_u(self.u_prev)
         r_s = pl.scale_y(r_grid[:, n : n + K + 1])  # r[n..n+K], scaled
+        if not cc.preview:  # the controller knows only the current set-point
+            r_s = r_s[:, :1].expand(-1, K + 1, -1)
         t1 = clock()
         # 3: EKF (predict with u*[n−1], correct with y[n])
         if n > 0:

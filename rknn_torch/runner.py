@@ -22,7 +22,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .checkpoint import load_controller, save_controller
-from .config import ControllerConfig, EKFConfig, EstimatorConfig, LoopConfig, SimConfig
+from .config import ControllerConfig, EKFConfig, EstimatorConfig, LoopConfig, ModelConfig, SimConfig
 from .control.features import PAPER_FEATURES, FeatureSpec
 from .control.lm import LMConfig
 from .loop import OPERATIONS, ClosedLoop, Trajectory
@@ -137,6 +137,15 @@ def validate(cfg: dict) -> None:
     _require(cfg["batch"] >= 1, "batch", "≥ 1", cfg["batch"])
     _require(cfg["dtype"] in ("float64", "float32"), "dtype", "'float64' or 'float32'", cfg["dtype"])
     _require(cfg["sim"]["substeps"] >= 1, "sim.substeps", "≥ 1", cfg["sim"]["substeps"])
+    _require(cfg["model"]["substeps"] >= 1, "model.substeps", "≥ 1", cfg["model"]["substeps"])
+    from .integrators import TABLEAUX
+
+    _require(
+        cfg["model"]["tableau"] in TABLEAUX,
+        "model.tableau",
+        f"one of {sorted(TABLEAUX)}",
+        cfg["model"]["tableau"],
+    )
     for key in ("q_std", "r_std", "p0_std", "x0_error"):
         v = cfg["ekf"][key]
         if v is None:
@@ -174,6 +183,7 @@ def loop_config(cfg: dict) -> LoopConfig:
         ekf=EKFConfig(**cfg["ekf"]),
         estimator=EstimatorConfig(**cfg["estimator"]),
         sim=SimConfig(**cfg["sim"]),
+        model=ModelConfig(**cfg["model"]),
         seed=int(cfg["seed"]),
         batch=int(cfg["batch"]),
         dtype=cfg["dtype"],

@@ -13,7 +13,7 @@ from typing import Any
 
 from hydra.core.config_store import ConfigStore
 
-from .config import ControllerConfig, EKFConfig, EstimatorConfig, SimConfig
+from .config import ControllerConfig, EKFConfig, EstimatorConfig, ModelConfig, SimConfig
 
 
 @dataclass
@@ -77,6 +77,7 @@ class RunConfig:
     ekf: EKFConfig = field(default_factory=EKFConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     name: str = "run"
     steps: int | None = None  # None → reference.steps

@@ -5,6 +5,7 @@ neurons: 2
 T_c: 1.0
 lam: null  # λ per input on scaled u; null → 0.01 each
 features: null  # null → the paper's list for the plant
+preview: false  # true: r[n+1..n+K] known ahead (eq. 2 literally)
 feature_source: filtered
 sigma0: 2.0
 center_scale: 0.5

@@ -48,6 +48,13 @@ Steady state (default initial state)
 
 Time unit: hours, T_s = 0.01 h.
 
+Stiffness (measured)
+    One RK4 step of T_s = 0.01 h — the paper's model, ``model.substeps=1`` — is stable only for
+    F/V ≲ 220 1/h (the fastest eigenvalue is ≈ −(F/V + k1 + 2 k3 C_A); RK4 needs |hλ| ≤ 2.79).
+    Around the operating points (F/V ≈ 20–30 1/h) that is ample; a model asked to predict at the
+    upper bound 500 1/h diverges, the LM step is then rejected as non-finite (counted), and
+    ``model.substeps=4`` makes the model stable over the whole input range (4× the model cost).
+
 Guard (a decision; the paper is silent)
     The Arrhenius factors ``exp(−E/T)`` overflow for T ≤ 0 (a diverging estimate can get
     there). The rates use ``T_safe = max(T, T_floor)`` with ``T_floor = 200 K``, far below any
