@@ -20,10 +20,12 @@ class ControllerConfig:
     neurons: int = 2  # S, RBF neurons (paper: 2)
     T_c: float = 1.0  # controller RK step (u scaled to [0, 1])
     lam: list[float] | None = None  # λ_r per input (scaled u); None → 0.01 for every input
+    bound_penalty: float = 100.0  # κ: penalty on scaled inputs outside [0, 1] (0 = eq. 2 exactly)
     features: list[str] | None = None  # Ω[n] names; None → the paper's list for the plant
     preview: bool = False  # True: r[n+1..n+K] known ahead (eq. 2 literally); False: r[n] held
+    u_prev_source: str = "network"  # u[n−1] in C[n] and Δu: "network" u⁺[n−1] or "applied" u*[n−1]
     feature_source: str = "filtered"  # y in Ω: "filtered" g(x̃[n]) or "measured" y[n]
-    sigma0: float = 2.0  # initial RBF width (scaled units)
+    sigma0: float = 4.0  # initial RBF width (scaled units); chosen by the sweep in the README
     center_scale: float = 0.5  # initial centres: offset + center_scale · N(0, 1)
     weight_scale: float = 0.0  # initial output weights: weight_scale · N(0, 1)
     correction: bool = True  # add δu (eqs. 10–13)

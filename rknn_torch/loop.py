@@ -17,6 +17,12 @@ One sampling step n, at t = n T_s (the numbers are the pseudocode's steps):
     8  law     u⁺[n] = f_NN(Θ⁺, C[n])
     9  apply   u*[n] = clip(u⁺[n] + δu[n]) to the true plant over T_s
 
+u[n−1] in C[n] and in the Δu penalty is, by default, the network's own last output u⁺[n−1]
+clamped to the input bounds (``u_prev_source="network"``): the paper says C[n] holds entries
+"previously approximated by network", and only then does δu measure what the network has not
+learnt (with the applied u*[n−1] as the base, u_NN ≈ u* by construction and the duty share says
+nothing). The clamp keeps the network's own integrator from winding up. ``"applied"`` uses u*[n−1].
+
 Decisions (the paper's step 10 runs after step 9; running it at the start of the next step
 uses the same data — x̃[n−1], u*[n−1], x̃[n] — and makes θ̂[n] available to step 5 of the same
 step). Faults never propagate: an environment whose u* is non-finite holds u*[n−1] and keeps
@@ -133,6 +139,10 @@ class ClosedLoop:
             raise ValueError(
                 f"controller.feature_source must be 'filtered' or 'measured', got {cc.feature_source!r}"
             )
+        if cc.u_prev_source not in ("network", "applied"):
+            raise ValueError(
+                f"controller.u_prev_source must be 'network' or 'applied', got {cc.u_prev_source!r}"
+            )
         if cc.correction_order not in ("paper", "post"):
             raise ValueError(
                 f"controller.correction_order must be 'paper' or 'post', got {cc.correction_order!r}"
@@ -147,7 +157,8 @@ class ClosedLoop:
 
         x0, u0 = pl.steady_state(B, dt, dev)
         self.x = x0
-        self.u_prev = pl.scale_u(u0)  # u*[n−1], scaled
+        self.u_prev = pl.scale_u(u0)  # u*[n−1] applied, scaled
+        self.u_net = self.u_prev.clone()  # u⁺[n−1], the network's own last output (clamped), scaled
         if theta0 is None:
             lay = self.controller.layout
             normals = counter_normal(
@@ -265,11 +276,14 @@ class ClosedLoop:
         self.e_hist = torch.cat([e_now.unsqueeze(1), self.e_hist[:, :2]], dim=1)
         if n == 0:  # no history yet: differences start at 0
             self.e_hist = e_now.unsqueeze(1).expand(-1, 3, -1).clone()
-        c = self.features.build(self.u_prev, y_feat_s, r_s[:, 0], self.e_hist)
+        u_base = self.u_net if cc.u_prev_source == "network" else self.u_prev
+        c = self.features.build(u_base, y_feat_s, r_s[:, 0], self.e_hist)
         u_minus = self.controller.control(self.theta, c)
         t4 = clock()
         # 5: prediction, objective, J_m, δu
-        problem = PredictionProblem(self.model, x_hat, self.p_hat, r_s[:, 1:], self.u_prev, self.sqrt_lam)
+        problem = PredictionProblem(
+            self.model, x_hat, self.p_hat, r_s[:, 1:], u_base, self.sqrt_lam, cc.bound_penalty**0.5
+        )
         e, jm = problem.residual_and_jacobian(u_minus)
         F = objective(e)
         active = F > cc.lm.epsilon
@@ -323,6 +337,7 @@ class ClosedLoop:
         }
         self.x_hat_prev = x_hat.clone()
         self.u_prev = u_star
+        self.u_net = torch.where(ok.unsqueeze(-1), torch.clamp(u_plus, 0.0, 1.0), self.u_net)
         self.n += 1
         return rec
 

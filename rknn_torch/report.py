@@ -11,11 +11,11 @@ from pathlib import Path
 
 import torch
 
-from .sweep import collect_runs, write_table
+from .sweep import collect_runs, natural_key, write_table
 
 
 def find_runs(paths: list[str | Path]) -> list[Path]:
-    """Run directories under ``paths`` (a path that is itself a run counts), sorted by path."""
+    """Run directories under ``paths`` (a path that is itself a run counts), job numbers in numeric order."""
     found: set[Path] = set()
     for p in map(Path, paths):
         if not p.exists():
@@ -23,7 +23,7 @@ def find_runs(paths: list[str | Path]) -> list[Path]:
         if (p / "metrics.json").is_file():
             found.add(p)
         found.update(m.parent for m in p.rglob("metrics.json"))
-    return sorted(found)
+    return sorted(found, key=natural_key)
 
 
 def report(paths: list[str | Path], out: str | Path, figures: bool = True) -> Path:

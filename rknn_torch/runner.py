@@ -49,8 +49,32 @@ def _require(ok: bool, key: str, constraint: str, value: Any) -> None:
         raise ConfigError(f"{key}: must be {constraint}, got {value!r}")
 
 
+def check_keys(cfg: dict, schema: type | None = None, prefix: str = "") -> None:
+    """Raise :class:`ConfigError` for a key the schema does not know (e.g. added with ``+key=…``).
+
+    Hydra's structured config already rejects typos in overrides without ``+``; a ``+``-added key
+    would otherwise reach the dataclasses as an unexpected keyword or be silently ignored.
+    """
+    import dataclasses
+    import typing
+
+    from .schema import RunConfig
+
+    schema = schema or RunConfig
+    hints = typing.get_type_hints(schema)
+    names = {f.name for f in dataclasses.fields(schema)}
+    for key, value in cfg.items():
+        full = f"{prefix}{key}"
+        if key not in names:
+            raise ConfigError(f"{full}: unknown key (not in the schema; known: {sorted(names)})")
+        sub = hints[key]
+        if dataclasses.is_dataclass(sub) and isinstance(value, dict):
+            check_keys(value, sub, full + ".")
+
+
 def validate(cfg: dict) -> None:
-    """Check every range constraint before any work starts (raises :class:`ConfigError`)."""
+    """Check every key and range constraint before any work starts (raises :class:`ConfigError`)."""
+    check_keys(cfg)
     pname = cfg["plant"]["name"]
     _require(pname in PLANTS, "plant.name", f"one of {sorted(PLANTS)}", pname)
     plant = make_plant(pname)
@@ -60,6 +84,7 @@ def validate(cfg: dict) -> None:
     _require(c["sigma0"] > 1e-3, "controller.sigma0", "> σ_min = 1e-3 (σ₀ > 0)", c["sigma0"])
     _require(c["T_c"] > 0, "controller.T_c", "> 0", c["T_c"])
     _require(c["center_scale"] >= 0, "controller.center_scale", "≥ 0", c["center_scale"])
+    _require(c["bound_penalty"] >= 0, "controller.bound_penalty", "≥ 0", c["bound_penalty"])
     _require(c["correction_reg"] >= 0, "controller.correction_reg", "≥ 0", c["correction_reg"])
     _require(
         c["feature_source"] in ("filtered", "measured"),
@@ -135,6 +160,7 @@ def validate(cfg: dict) -> None:
     steps = cfg["steps"] if cfg["steps"] is not None else ref["steps"]
     _require(steps >= 1, "steps", "≥ 1", steps)
     _require(cfg["batch"] >= 1, "batch", "≥ 1", cfg["batch"])
+    _require(cfg["logger"]["log_every"] >= 1, "logger.log_every", "≥ 1", cfg["logger"]["log_every"])
     _require(cfg["dtype"] in ("float64", "float32"), "dtype", "'float64' or 'float32'", cfg["dtype"])
     _require(cfg["sim"]["substeps"] >= 1, "sim.substeps", "≥ 1", cfg["sim"]["substeps"])
     _require(cfg["model"]["substeps"] >= 1, "model.substeps", "≥ 1", cfg["model"]["substeps"])

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,11 @@ SUMMARY_METRICS = (
     "loop_ms/total/median",
     "loop_ms/total/max",
 )
+
+
+def natural_key(path: Path) -> list:
+    """Sort key that orders job directories numerically: ``…/2`` before ``…/10``."""
+    return [int(t) if t.isdecimal() else t for t in re.split(r"(\d+)", str(path))]
 
 
 def _overrides(run_dir: Path) -> str:
@@ -91,7 +97,7 @@ class SweepSummaryCallback(Callback):
 
     def on_multirun_end(self, config, **kwargs: Any) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
-        dirs = sorted((p for p in sweep_dir.iterdir() if p.is_dir()), key=lambda p: p.name)
+        dirs = sorted((p for p in sweep_dir.iterdir() if p.is_dir()), key=natural_key)
         rows = collect_runs(dirs)
         if rows:
             csv_path, md_path = write_table(rows, sweep_dir / "summary")

@@ -4,10 +4,11 @@ horizon: 5
 neurons: 2
 T_c: 1.0
 lam: null  # λ per input on scaled u; null → 0.01 each
+bound_penalty: 100.0  # κ on scaled inputs outside [0, 1]; 0 → eq. (2) exactly
 features: null  # null → the paper's list for the plant
 preview: false  # true: r[n+1..n+K] known ahead (eq. 2 literally)
 feature_source: filtered
-sigma0: 2.0
+sigma0: 4.0
 center_scale: 0.5
 weight_scale: 0.0
 correction: true
@@ -22,3 +23,6 @@ lm:
   accept_ratio: 1.0e-4
   epsilon: 0.0
   jacobian: structured
+  damping: relative
+  damping_floor: 1.0e-6
+  max_step: 0.0

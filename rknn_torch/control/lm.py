@@ -17,6 +17,14 @@ accepts the step and lowers μ by max(1/3, 1 − (2ρ − 1)³); otherwise the s
 kept, and μ multiplied by ν (ν doubles on each consecutive rejection). μ stays in
 [``mu_min``, ``mu_max``]. A non-finite step or objective is a rejection, counted.
 Where F ≤ ε the environment is skipped (step 5.2 of the pseudocode).
+
+Scale (a decision): with ``damping="relative"`` (default) the damping added to JᵀJ is
+μ·trace(JᵀJ)/Z, i.e. μ is measured against the mean curvature — the plants' Jacobians differ by
+orders of magnitude (‖J_m‖ ≈ 1 for the three tanks, 50–340 for Van de Vusse), and an absolute μ
+that is cautious for one is pure Gauss–Newton for the other (whose early full steps drove both
+RBF widths to σ_min and the network dead). trace(JᵀJ) = trace(M G Gᵀ) is an R × R quantity, so
+the structured solve keeps its size. ``max_step`` > 0 additionally caps ‖ΔΘ‖ (a trust-region
+radius in weight space).
 """
 
 from __future__ import annotations
@@ -41,8 +49,15 @@ class LMConfig:
     accept_ratio: float = 1e-4
     epsilon: float = 0.0
     jacobian: str = "structured"  # or "full"
+    damping: str = "relative"  # μ·trace(JᵀJ)/Z ("relative") or μ ("absolute")
+    max_step: float = 0.0  # cap on ‖ΔΘ‖ (0 = none)
+    damping_floor: float = 1e-6  # relative damping: μ·(trace(JᵀJ)/Z + damping_floor)
 
     def __post_init__(self) -> None:
+        if self.damping not in ("relative", "absolute"):
+            raise ValueError(f"damping must be 'relative' or 'absolute', got {self.damping!r}")
+        if self.max_step < 0:
+            raise ValueError(f"max_step must be ≥ 0, got {self.max_step}")
         if self.jacobian not in ("structured", "full"):
             raise ValueError(f"jacobian must be 'structured' or 'full', got {self.jacobian!r}")
         if self.iterations < 1:
@@ -80,30 +95,57 @@ def lm_direction(
     jm: torch.Tensor,
     mu: torch.Tensor,
     jacobian: str = "structured",
+    damping: str = "absolute",
+    max_step: float = 0.0,
+    damping_floor: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The LM step ``ΔΘ (B, Z)`` and the linearised residual ``ê + JΔΘ (B, QK+R)`` at Θ.
 
-    ``e``/``jm`` are ê and J_m at u = f_NN(Θ, C) (used by the structured path).
+    ``e``/``jm`` are ê and J_m at u = f_NN(Θ, C) (used by the structured path). ``damping`` and
+    ``max_step`` as in :class:`LMConfig` (this low-level function defaults to the plain eq. 69).
     """
+    Z = theta.shape[-1]
     if jacobian == "structured":
         g, _ = batched_jacobian(lambda th: controller.control(th, c), theta)  # (B, R, Z)
         m = jm.transpose(1, 2) @ jm  # (B, R, R)
         R = m.shape[-1]
         eye = torch.eye(R, dtype=m.dtype, device=m.device)
-        a = mu[:, None, None] * eye + m @ (g @ g.transpose(1, 2))
+        mgg = m @ (g @ g.transpose(1, 2))  # M G Gᵀ; its trace is trace(JᵀJ)
+        lam = mu * _scale(torch.diagonal(mgg, dim1=1, dim2=2).sum(-1), Z, damping, damping_floor)
         rhs = (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)  # J_mᵀ ê
-        v = torch.linalg.solve(a, rhs)
+        v = torch.linalg.solve(lam[:, None, None] * eye + mgg, rhs)
         dtheta = -(g.transpose(1, 2) @ v.unsqueeze(-1)).squeeze(-1)
+        dtheta = _cap(dtheta, max_step)
         e_lin = e + (jm @ (g @ dtheta.unsqueeze(-1))).squeeze(-1)
         return dtheta, e_lin
     j, _ = batched_jacobian(lambda th: problem.residual(controller.control(th, c)), theta)
-    Z = j.shape[-1]
     eye = torch.eye(Z, dtype=j.dtype, device=j.device)
-    a = j.transpose(1, 2) @ j + mu[:, None, None] * eye
+    jtj = j.transpose(1, 2) @ j
+    lam = mu * _scale(torch.diagonal(jtj, dim1=1, dim2=2).sum(-1), Z, damping, damping_floor)
     rhs = (j.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)
-    dtheta = -torch.linalg.solve(a, rhs)
+    dtheta = _cap(-torch.linalg.solve(jtj + lam[:, None, None] * eye, rhs), max_step)
     e_lin = e + (j @ dtheta.unsqueeze(-1)).squeeze(-1)
     return dtheta, e_lin
+
+
+def _scale(trace: torch.Tensor, Z: int, damping: str, floor: float) -> torch.Tensor:
+    """Damping scale: 1 (absolute) or trace(JᵀJ)/Z + floor (relative).
+
+    The floor matters where the network has saturated (features far from every centre, so
+    ∂u/∂Θ ≈ 0 and trace(JᵀJ) ≈ 0): a purely relative damping would then allow an arbitrarily
+    long, meaningless step.
+    """
+    if damping == "absolute":
+        return torch.ones_like(trace)
+    return torch.clamp(trace / Z + floor, min=torch.finfo(trace.dtype).tiny)
+
+
+def _cap(dtheta: torch.Tensor, max_step: float) -> torch.Tensor:
+    """Scale ΔΘ down to norm ``max_step`` where it is longer (no-op for max_step = 0)."""
+    if max_step <= 0:
+        return dtheta
+    norm = dtheta.norm(dim=-1, keepdim=True)
+    return dtheta * torch.clamp(max_step / norm.clamp_min(torch.finfo(norm.dtype).tiny), max=1.0)
 
 
 @dataclass
@@ -143,7 +185,19 @@ def lm_update(
         if it > 0:
             e, jm = problem.residual_and_jacobian(u)
             f_old = objective(e)
-        dtheta, e_lin = lm_direction(controller, problem, theta, c, e, jm, state.mu, cfg.jacobian)
+        dtheta, e_lin = lm_direction(
+            controller,
+            problem,
+            theta,
+            c,
+            e,
+            jm,
+            state.mu,
+            cfg.jacobian,
+            cfg.damping,
+            cfg.max_step,
+            cfg.damping_floor,
+        )
         theta_new = theta + dtheta
         u_new = controller.control(theta_new, c)
         f_new = objective(problem.residual(u_new))

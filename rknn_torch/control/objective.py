@@ -10,11 +10,15 @@ the (held) control u[n] alone:
 
 Decisions (DESIGN.md):
 - eq. (71) writes √λ(Δu[n] − Δu[n−1]); eq. (2) and (5) write √λ(u[n] − u[n−1]): we follow (2).
-- u[n−1] is the control *applied* at n−1 (clipped u*), not the network's own output: the
-  penalty is on actuator moves, and a clipped u[n−1] keeps the incremental controller from
-  winding up.
+- u[n−1] is the caller's choice (``u_prev``): the loop passes the network's own last output
+  u⁺[n−1] clamped to the bounds by default, or the applied u*[n−1] (see ``loop.py``).
 - The prediction uses u[n] unclipped: clipping inside the model would zero the gradient
   whenever an input saturates and stall the LM adaptation; the bounds are applied to u*.
+  But an unbounded model lets the optimum lie at physically impossible inputs (a negative pump
+  flow that drains a tank): the LM then drives the network there, its clamped integrator
+  saturates and the RBF widths collapse (measured on the three tanks). So the loop adds R rows
+  √κ·max(0, u − 1, −u) on the scaled inputs (``controller.bound_penalty`` = κ; 0 gives eq. 5
+  exactly): F is then the paper's objective plus a penalty that is zero inside the bounds.
 - Everything is in the controller's scaled coordinates (u ∈ [0,1], y by the plant's scale).
 
 ``J_m = ∂ê/∂u`` (eq. 11) comes from torch.func; its last R rows are diag(√λ) (eq. 11 writes a
@@ -40,8 +44,9 @@ class PredictionProblem:
         x: x̃[n] ``(B, n_x)``, physical.
         p: θ̂ ``(B, n_p)``, physical.
         r: r[n+1..n+K] ``(B, K, Q)``, scaled.
-        u_prev: u*[n−1] ``(B, R)``, scaled.
+        u_prev: u[n−1] ``(B, R)``, scaled (the network's clamped u⁺[n−1] or the applied u*[n−1]).
         sqrt_lam: √λ ``(R,)``.
+        sqrt_bound: √κ of the input-bound penalty (0 = none, the paper's eq. 5 exactly).
     """
 
     model: RKModel
@@ -50,6 +55,7 @@ class PredictionProblem:
     r: torch.Tensor
     u_prev: torch.Tensor
     sqrt_lam: torch.Tensor
+    sqrt_bound: float = 0.0
 
     @property
     def horizon(self) -> int:
@@ -62,15 +68,24 @@ class PredictionProblem:
         return plant.scale_y(y)
 
     def residual(self, u_s: torch.Tensor) -> torch.Tensor:
-        """ê ``(B, QK + R)`` in the paper's order (5): output-major errors, then √λ Δu."""
+        """ê ``(B, QK + R [+ R])`` in the paper's order (5): output-major errors, then √λ Δu, then
+        (when ``sqrt_bound > 0``) √κ times the bound violation of each scaled input."""
         e = self.r - self.predict(u_s)  # (B, K, Q)
         e = e.transpose(1, 2).reshape(e.shape[0], -1)  # q-major: e_1[n+1..n+K], e_2[…]
-        return torch.cat([e, self.sqrt_lam * (u_s - self.u_prev)], dim=1)
+        parts = [e, self.sqrt_lam * (u_s - self.u_prev)]
+        if self.sqrt_bound > 0:
+            parts.append(self.sqrt_bound * bound_violation(u_s))
+        return torch.cat(parts, dim=1)
 
     def residual_and_jacobian(self, u_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(ê (B, QK+R), J_m = ∂ê/∂u (B, QK+R, R))`` — eqs. (5), (11), (50)–(55)."""
+        """``(ê, J_m = ∂ê/∂u (B, rows, R))`` — eqs. (5), (11), (50)–(55)."""
         jm, e = batched_jacobian(self.residual, u_s)
         return e, jm
+
+
+def bound_violation(u_s: torch.Tensor) -> torch.Tensor:
+    """Signed violation of the scaled bounds [0, 1]: ``u − 1`` above, ``u`` below, 0 inside."""
+    return torch.relu(u_s - 1.0) - torch.relu(-u_s)
 
 
 def objective(e: torch.Tensor) -> torch.Tensor:

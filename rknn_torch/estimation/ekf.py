@@ -234,6 +234,8 @@ class RKEKF:
         """
         self._check("u", u, self.plant.n_u)
         p = expand_params(p, self.batch, self.plant.n_p)
+        if p.dtype != self.x.dtype:
+            raise TypeError(f"p: expected dtype {self.x.dtype} (same as the filter), got {p.dtype}")
         A, x_new = state_jacobian(self.model, self.x, u, p)  # eqs. (30)–(36)
         P_new = A @ self.P @ A.transpose(1, 2) + self.Q
         P_new = 0.5 * (P_new + P_new.transpose(1, 2))

@@ -149,4 +149,4 @@ class ThreeTank(Plant):
 
     def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Measured levels ``(h1, h2)``: ``(B, 2)``."""
-        return x[:, 0:2]
+        return x[:, 0:2].clone()  # a copy: writing into y must never touch the state

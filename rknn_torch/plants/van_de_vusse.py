@@ -153,4 +153,4 @@ class VanDeVusse(Plant):
 
     def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Measured ``(C_B, T)``: ``(B, 2)``."""
-        return x[:, 1:3]
+        return x[:, 1:3].clone()  # a copy: writing into y must never touch the state
