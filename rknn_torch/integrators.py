@@ -87,7 +87,7 @@ def rk_step(
     x: torch.Tensor,
     u: torch.Tensor,
     p: torch.Tensor,
-    h: float,
+    h: float | torch.Tensor,
     tableau: ButcherTableau = RK4,
 ) -> torch.Tensor:
     """One explicit RK step of ``dx/dt = f(x, u, p)`` with ``u`` held.
@@ -95,7 +95,7 @@ def rk_step(
     Args:
         f: batched dynamics, ``(B, n_x), (B, n_u), (B, n_p) -> (B, n_x)``.
         x: state ``(B, n_x)``; u: input ``(B, n_u)``; p: parameters ``(B, n_p)``.
-        h: step size (same time unit as ``f``).
+        h: step size (same time unit as ``f``): a float, or a ``(B, 1)`` tensor of per-environment steps.
     Returns:
         ``x⁺ (B, n_x)`` — eqs. (19)–(24) for RK4.
     """

@@ -32,7 +32,7 @@ its previous weights; the event is counted.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import torch
 
@@ -47,6 +47,10 @@ from .noise import counter_normal
 from .plants import Plant, make_plant
 from .scenarios.cases import Case
 from .simulator import PlantSimulator
+
+GRID_KEYS = ("lam", "T_c", "sigma0", "center_scale", "weight_scale", "mu0", "bound_penalty")
+"""Controller hyperparameters that may differ per environment (the vectorised sweep): each a
+``(B,)`` tensor in ``ClosedLoop(per_env=…)``; ``lam`` applies to every input."""
 
 OPERATIONS = ("ekf", "estimator", "prediction", "lm", "control_law", "misc")
 """Table 3's operations, timed every step (ms): EKF state estimation, parameter estimator,
@@ -84,6 +88,20 @@ class Trajectory:
     estimated: tuple[str, ...] = ()
 
 
+def slice_trajectory(traj: Trajectory, i: int) -> Trajectory:
+    """Environment ``i`` of a batched trajectory, as a B = 1 trajectory."""
+    out = {}
+    for f in fields(Trajectory):
+        v = getattr(traj, f.name)
+        if f.name in ("t", "times_ms", "estimated"):
+            out[f.name] = v
+        elif f.name == "counters":
+            out[f.name] = {k: c[i : i + 1] for k, c in v.items()}
+        else:
+            out[f.name] = v[i : i + 1]
+    return Trajectory(**out)
+
+
 class ClosedLoop:
     """The RK-NN closed loop for one plant, case and reference, over ``cfg.batch`` environments.
 
@@ -95,6 +113,8 @@ class ClosedLoop:
         cfg: every other setting.
         theta0: initial weights ``(B, Z)`` (warm start); None → ``controller.init_weights``.
         env_ids: ids of the environments (for the noise streams); default ``arange(B)``.
+        per_env: per-environment values ``(B,)`` of the hyperparameters in :data:`GRID_KEYS`,
+            overriding ``cfg.controller`` (and ``cfg.controller.lm.mu0``) environment by environment.
     """
 
     def __init__(
@@ -105,6 +125,7 @@ class ClosedLoop:
         cfg: LoopConfig,
         theta0: torch.Tensor | None = None,
         env_ids: torch.Tensor | None = None,
+        per_env: dict[str, torch.Tensor] | None = None,
     ) -> None:
         self.cfg = cfg
         cc = cfg.controller
@@ -122,6 +143,16 @@ class ClosedLoop:
             raise ValueError(f"batch must be ≥ 1, got {B}")
         dt, dev = self.dtype, self.device
         self.env_ids = torch.arange(B, device=dev) if env_ids is None else env_ids.to(dev)
+        per_env = dict(per_env or {})
+        for k, v in per_env.items():
+            if k not in GRID_KEYS:
+                raise ValueError(f"per_env: {k!r} cannot vary per environment; allowed: {list(GRID_KEYS)}")
+            if tuple(v.shape) != (B,):
+                raise ValueError(f"per_env[{k!r}]: expected shape ({B},), got {tuple(v.shape)}")
+        hp = {k: per_env[k].to(dtype=dt, device=dev) for k in per_env}
+
+        def value(key: str, default: float) -> float | torch.Tensor:
+            return hp[key] if key in hp else default
 
         # the model and the truth ------------------------------------------------------------
         self.model = RKModel(pl, tableau=cfg.model.tableau, substeps=cfg.model.substeps)
@@ -149,11 +180,17 @@ class ClosedLoop:
             )
         if cc.horizon < 1:
             raise ValueError(f"controller.horizon must be ≥ 1, got {cc.horizon}")
-        self.controller = RKNNController(pl.n_u, self.features.n_features, cc.neurons, cc.T_c)
+        t_c = hp["T_c"].reshape(B, 1) if "T_c" in hp else cc.T_c
+        self.controller = RKNNController(pl.n_u, self.features.n_features, cc.neurons, t_c)
         lam = cc.lam if cc.lam is not None else [1e-2] * pl.n_u
         if len(lam) != pl.n_u or any(v < 0 for v in lam):
             raise ValueError(f"controller.lam: expected {pl.n_u} values ≥ 0, got {list(lam)}")
-        self.sqrt_lam = torch.tensor(lam, dtype=dt, device=dev).sqrt()
+        if "lam" in hp:
+            self.sqrt_lam = hp["lam"].reshape(B, 1).expand(B, pl.n_u).sqrt()
+        else:
+            self.sqrt_lam = torch.tensor(lam, dtype=dt, device=dev).sqrt()
+        kappa = value("bound_penalty", cc.bound_penalty)
+        self.sqrt_bound = kappa.reshape(B, 1).sqrt() if isinstance(kappa, torch.Tensor) else kappa**0.5
 
         x0, u0 = pl.steady_state(B, dt, dev)
         self.x = x0
@@ -167,12 +204,18 @@ class ClosedLoop:
             offset = torch.zeros(self.features.n_features, dtype=dt, device=dev)
             offset[: pl.n_u] = self.u_prev[0]
             theta0 = self.controller.init_weights(
-                normals, cc.sigma0, cc.center_scale, cc.weight_scale, center_offset=offset
+                normals,
+                value("sigma0", cc.sigma0),
+                value("center_scale", cc.center_scale),
+                value("weight_scale", cc.weight_scale),
+                center_offset=offset,
             )
         if tuple(theta0.shape) != (B, self.controller.Z):
             raise ValueError(f"theta0: expected shape ({B}, {self.controller.Z}), got {tuple(theta0.shape)}")
         self.theta = theta0.to(dtype=dt, device=dev).clone()
         self.lm_state = LMState.new(B, cc.lm, dt, dev)
+        if "mu0" in hp:
+            self.lm_state.mu = hp["mu0"].clone()
 
         # estimation -------------------------------------------------------------------------
         ec = cfg.ekf
@@ -282,7 +325,7 @@ class ClosedLoop:
         t4 = clock()
         # 5: prediction, objective, J_m, δu
         problem = PredictionProblem(
-            self.model, x_hat, self.p_hat, r_s[:, 1:], u_base, self.sqrt_lam, cc.bound_penalty**0.5
+            self.model, x_hat, self.p_hat, r_s[:, 1:], u_base, self.sqrt_lam, self.sqrt_bound
         )
         e, jm = problem.residual_and_jacobian(u_minus)
         F = objective(e)

@@ -25,7 +25,7 @@ from .checkpoint import load_controller, save_controller
 from .config import ControllerConfig, EKFConfig, EstimatorConfig, LoopConfig, ModelConfig, SimConfig
 from .control.features import PAPER_FEATURES, FeatureSpec
 from .control.lm import LMConfig
-from .loop import OPERATIONS, ClosedLoop, Trajectory
+from .loop import GRID_KEYS, OPERATIONS, ClosedLoop, Trajectory, slice_trajectory
 from .metrics import compute_metrics, flatten_metrics
 from .plants import PLANTS, Plant, make_plant
 from .scenarios.cases import Case, SinusoidalLaw
@@ -160,6 +160,25 @@ def validate(cfg: dict) -> None:
     steps = cfg["steps"] if cfg["steps"] is not None else ref["steps"]
     _require(steps >= 1, "steps", "≥ 1", steps)
     _require(cfg["batch"] >= 1, "batch", "≥ 1", cfg["batch"])
+    grid = active_grid(cfg)
+    for k, vals in grid.items():
+        _require(
+            k in GRID_KEYS, f"grid.{k}", f"one of {list(GRID_KEYS)} (a per-environment hyperparameter)", k
+        )
+        _require(len(vals) >= 1, f"grid.{k}", "a non-empty list", vals)
+        if k in ("sigma0",):
+            _require(all(v > 1e-3 for v in vals), f"grid.{k}", "> σ_min = 1e-3", vals)
+        elif k in ("T_c", "mu0"):
+            _require(all(v > 0 for v in vals), f"grid.{k}", "> 0", vals)
+        else:
+            _require(all(v >= 0 for v in vals), f"grid.{k}", "≥ 0", vals)
+    if grid:
+        _require(
+            cfg["batch"] == 1,
+            "batch",
+            "1 when a grid is given (one environment per grid point)",
+            cfg["batch"],
+        )
     _require(cfg["logger"]["log_every"] >= 1, "logger.log_every", "≥ 1", cfg["logger"]["log_every"])
     _require(cfg["dtype"] in ("float64", "float32"), "dtype", "'float64' or 'float32'", cfg["dtype"])
     _require(cfg["sim"]["substeps"] >= 1, "sim.substeps", "≥ 1", cfg["sim"]["substeps"])
@@ -217,18 +236,44 @@ def loop_config(cfg: dict) -> LoopConfig:
     )
 
 
+def active_grid(cfg: dict) -> dict[str, list[float]]:
+    """The swept hyperparameters of ``cfg["grid"]`` (those with a non-empty list)."""
+    return {k: list(v) for k, v in (cfg.get("grid") or {}).items() if v}
+
+
+def grid_points(grid: dict[str, list[float]]) -> list[dict[str, float]]:
+    """The cartesian product of a grid, in row-major order of its keys."""
+    import itertools
+
+    keys = list(grid)
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(grid[k] for k in keys))]
+
+
 def build_loop(cfg: dict) -> tuple[ClosedLoop, Plant, Any]:
-    """Validate and build the closed loop of a plain (resolved) config dict."""
+    """Validate and build the closed loop of a plain (resolved) config dict.
+
+    With ``cfg["grid"]`` the loop runs one environment per grid point, every one with
+    environment id 0 (so each sees exactly the noise a separate run with the same seed sees).
+    """
     validate(cfg)
     plant = make_plant(cfg["plant"]["name"])
     reference = build_reference(cfg["reference"])
     lc = loop_config(cfg)
+    grid = active_grid(cfg)
+    per_env, env_ids = None, None
+    if grid:
+        points = grid_points(grid)
+        lc.batch = len(points)
+        per_env = {k: torch.tensor([p[k] for p in points], dtype=torch.float64) for k in grid}
+        env_ids = torch.zeros(lc.batch, dtype=torch.long)
     theta0 = None
     if cfg["controller"]["init"]:
         feats = tuple(cfg["controller"]["features"] or PAPER_FEATURES[plant.name])
         ck = load_controller(cfg["controller"]["init"], plant.name, feats, lc.controller.neurons, lc.batch)
         theta0 = ck["theta"]
-    loop = ClosedLoop(plant, build_case(cfg["case"]), reference, lc, theta0=theta0)
+    loop = ClosedLoop(
+        plant, build_case(cfg["case"]), reference, lc, theta0=theta0, env_ids=env_ids, per_env=per_env
+    )
     return loop, plant, reference
 
 
@@ -311,6 +356,17 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
     metrics = compute_metrics(traj, plant, stretches, amps)
     metrics["wall_s"] = wall
     metrics["name"] = plain["name"]
+
+    if active_grid(plain):
+        rows = []
+        for i, point in enumerate(grid_points(active_grid(plain))):
+            mi = compute_metrics(slice_trajectory(traj, i), plant, stretches, amps)
+            flat = {k: v for k, v in flatten_metrics(mi).items() if k.endswith("/mean")}
+            rows.append({**{f"grid.{k}": v for k, v in point.items()}, **flat})
+        metrics["grid"] = rows
+        from .sweep import write_table
+
+        write_table(rows, out_dir / "grid")
 
     payload = trajectory_payload(traj, plant)
     torch.save(payload, out_dir / "trajectory.pt")

@@ -69,6 +69,21 @@ class LoggerConfig:
 
 
 @dataclass
+class GridConfig:
+    """The vectorised sweep: values per hyperparameter (empty = not swept). Their cartesian product
+    is laid over the batch, one environment per grid point, all with the same noise stream, in one
+    process (``rknn_torch.loop.GRID_KEYS``; ``lam`` applies to every input)."""
+
+    lam: list[float] = field(default_factory=list)
+    T_c: list[float] = field(default_factory=list)
+    sigma0: list[float] = field(default_factory=list)
+    center_scale: list[float] = field(default_factory=list)
+    weight_scale: list[float] = field(default_factory=list)
+    mu0: list[float] = field(default_factory=list)
+    bound_penalty: list[float] = field(default_factory=list)
+
+
+@dataclass
 class RunConfig:
     plant: PlantConfig = field(default_factory=PlantConfig)
     case: CaseConfig = field(default_factory=CaseConfig)
@@ -86,6 +101,7 @@ class RunConfig:
     dtype: str = "float64"
     device: str = "cpu"
     threads: int | None = None  # torch.set_num_threads; None → torch's default
+    grid: GridConfig = field(default_factory=GridConfig)
 
 
 def register_configs() -> None:

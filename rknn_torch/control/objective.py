@@ -45,8 +45,9 @@ class PredictionProblem:
         p: θ̂ ``(B, n_p)``, physical.
         r: r[n+1..n+K] ``(B, K, Q)``, scaled.
         u_prev: u[n−1] ``(B, R)``, scaled (the network's clamped u⁺[n−1] or the applied u*[n−1]).
-        sqrt_lam: √λ ``(R,)``.
-        sqrt_bound: √κ of the input-bound penalty (0 = none, the paper's eq. 5 exactly).
+        sqrt_lam: √λ ``(R,)`` or per environment ``(B, R)``.
+        sqrt_bound: √κ of the input-bound penalty (0 = none, the paper's eq. 5 exactly); a float or
+            a per-environment ``(B, 1)`` tensor.
     """
 
     model: RKModel
@@ -55,7 +56,7 @@ class PredictionProblem:
     r: torch.Tensor
     u_prev: torch.Tensor
     sqrt_lam: torch.Tensor
-    sqrt_bound: float = 0.0
+    sqrt_bound: float | torch.Tensor = 0.0
 
     @property
     def horizon(self) -> int:
@@ -73,7 +74,7 @@ class PredictionProblem:
         e = self.r - self.predict(u_s)  # (B, K, Q)
         e = e.transpose(1, 2).reshape(e.shape[0], -1)  # q-major: e_1[n+1..n+K], e_2[…]
         parts = [e, self.sqrt_lam * (u_s - self.u_prev)]
-        if self.sqrt_bound > 0:
+        if isinstance(self.sqrt_bound, torch.Tensor) or self.sqrt_bound > 0:
             parts.append(self.sqrt_bound * bound_violation(u_s))
         return torch.cat(parts, dim=1)
 

@@ -27,7 +27,8 @@ class RKNNController(nn.Module):
         n_u: R, the number of control inputs.
         n_features: N, the length of ``C[n]`` (u[n−1] first, then Ω[n]).
         neurons: S, RBF neurons.
-        T_c: the controller's RK step size (dimensionless: u is scaled).
+        T_c: the controller's RK step size (dimensionless: u is scaled); a float, or a
+            per-environment ``(B, 1)`` tensor (the vectorised sweep).
         tableau: RK scheme of the controller (RK4 in the paper).
     """
 
@@ -36,16 +37,16 @@ class RKNNController(nn.Module):
         n_u: int,
         n_features: int,
         neurons: int = 2,
-        T_c: float = 1.0,
+        T_c: float | torch.Tensor = 1.0,
         tableau: ButcherTableau | str = RK4,
     ) -> None:
         super().__init__()
         if n_features <= n_u:
             raise ValueError(f"n_features ({n_features}) must exceed n_u ({n_u}): C[n] = [u[n−1]; Ω[n]]")
-        if T_c <= 0:
+        if bool((torch.as_tensor(T_c) <= 0).any()):
             raise ValueError(f"T_c must be > 0, got {T_c}")
         self.layout = RBFLayout(S=neurons, R=n_u, N=n_features)
-        self.T_c = float(T_c)
+        self.T_c = T_c if isinstance(T_c, torch.Tensor) else float(T_c)
         self.tableau = get_tableau(tableau) if isinstance(tableau, str) else tableau
 
     @property
@@ -69,9 +70,9 @@ class RKNNController(nn.Module):
     def init_weights(
         self,
         normals: torch.Tensor,
-        sigma0: float = 2.0,
-        center_scale: float = 0.5,
-        weight_scale: float = 0.0,
+        sigma0: float | torch.Tensor = 4.0,
+        center_scale: float | torch.Tensor = 0.5,
+        weight_scale: float | torch.Tensor = 0.0,
         center_offset: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Initial ``Θ (B, Z)`` from standard normals ``normals (B, R·S + S·N)``.
@@ -81,15 +82,20 @@ class RKNNController(nn.Module):
         the paper's figures); centres ρ = ``center_offset`` + ``center_scale``·N(0,1); widths σ0.
         The caller supplies the normals (the loop draws them per environment from
         :func:`rknn_torch.noise.counter_normal`, so environment i's Θ0 does not depend on B).
+        ``sigma0``, ``center_scale`` and ``weight_scale`` may be scalars or per-environment ``(B,)``.
         """
-        if sigma0 <= 1e-3:
-            raise ValueError(f"sigma0 must exceed σ_min = 1e-3, got {sigma0}")
         S, R, N = self.layout.S, self.layout.R, self.layout.N
         check_shape("normals", normals, ("B", R * S + S * N))
         batch = normals.shape[0]
-        w = weight_scale * normals[:, : R * S].reshape(batch, R, S)
-        rho = center_scale * normals[:, R * S :].reshape(batch, S, N)
+
+        def per_env(v: float | torch.Tensor) -> torch.Tensor:
+            return torch.as_tensor(v, dtype=normals.dtype, device=normals.device).reshape(-1, 1, 1)
+
+        if bool((per_env(sigma0) <= 1e-3).any()):
+            raise ValueError(f"sigma0 must exceed σ_min = 1e-3, got {sigma0}")
+        w = per_env(weight_scale) * normals[:, : R * S].reshape(batch, R, S)
+        rho = per_env(center_scale) * normals[:, R * S :].reshape(batch, S, N)
         if center_offset is not None:
             rho = rho + center_offset.to(normals).reshape(1, 1, N)
-        sigma = torch.full((batch, S), float(sigma0), dtype=normals.dtype, device=normals.device)
+        sigma = per_env(sigma0).reshape(-1, 1).expand(batch, S)
         return self.layout.join(w, rho, sigma)
