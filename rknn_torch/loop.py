@@ -384,8 +384,23 @@ class ClosedLoop:
         self.n += 1
         return rec
 
-    def run(self, steps: int, progress=None) -> Trajectory:
-        """Run ``steps`` sampling steps and return the recorded :class:`Trajectory`."""
+    def run(
+        self,
+        steps: int,
+        progress=None,
+        prior: Trajectory | None = None,
+        checkpoint_every: int = 0,
+        on_checkpoint=None,
+    ) -> Trajectory:
+        """Run ``steps`` sampling steps and return the recorded :class:`Trajectory`.
+
+        Args:
+            progress: called with the step counter after every step.
+            prior: the trajectory recorded before this call (a resumed run); the result covers
+                ``prior`` and the new steps.
+            checkpoint_every: call ``on_checkpoint(loop, trajectory_so_far)`` every that many steps
+                (counted by the global step counter ``n``); 0 = never.
+        """
         r_grid = self.reference_grid(self.n + steps)
         recs: dict[str, list[torch.Tensor]] = {}
         times: dict[str, list[float]] = {k: [] for k in (*OPERATIONS, "plant")}
@@ -399,15 +414,84 @@ class ClosedLoop:
                 times[k].append(v)
             if progress is not None:
                 progress(self.n)
+            if checkpoint_every and on_checkpoint is not None and self.n % checkpoint_every == 0:
+                on_checkpoint(self, self._trajectory(prior, recs, times, t_start))
+        return self._trajectory(prior, recs, times, t_start)
+
+    def _trajectory(self, prior, recs, times, t_start) -> Trajectory:
         stacked = {k: torch.stack(v, dim=1) for k, v in recs.items()}
         t = torch.arange(t_start, self.n, dtype=self.dtype) * self.plant.T_s
-        return Trajectory(
-            t=t,
-            times_ms={k: torch.tensor(v, dtype=torch.float64) for k, v in times.items()},
-            counters=self.counters(),
-            estimated=self.estimated,
-            **stacked,
-        )
+        tms = {k: torch.tensor(v, dtype=torch.float64) for k, v in times.items()}
+        if prior is not None:
+            t = torch.cat([prior.t, t])
+            tms = {k: torch.cat([prior.times_ms[k], v]) for k, v in tms.items()}
+            stacked = {k: torch.cat([getattr(prior, k), v], dim=1) for k, v in stacked.items()}
+        return Trajectory(t=t, times_ms=tms, counters=self.counters(), estimated=self.estimated, **stacked)
+
+    # ---- checkpoint / resume ---------------------------------------------------------------------
+    _STATE = {
+        "loop": ("x", "u_prev", "u_net", "theta", "p_hat", "e_hist", "x_hat_prev", "nonfinite", "skipped_lm"),
+        "ekf": (
+            "x",
+            "P",
+            "x_prior",
+            "P_prior",
+            "x_post",
+            "P_post",
+            "skipped_updates",
+            "failed_updates",
+            "failed_predicts",
+            "_u_last",
+        ),
+        "estimator": ("p", "skipped_updates"),
+        "lm_state": ("mu", "nu", "rejected", "nonfinite"),
+    }
+
+    def _owners(self) -> dict[str, object]:
+        return {"loop": self, "ekf": self.ekf, "estimator": self.estimator, "lm_state": self.lm_state}
+
+    def state_dict(self) -> dict:
+        """Everything the next step depends on: plant, EKF, estimator, controller, μ, step counter.
+
+        The noise needs no RNG state (it is a function of seed, environment and step) and the true
+        parameter law is a function of time, so this and the configuration reproduce the run.
+        """
+        out: dict = {"n": self.n}
+        for name, obj in self._owners().items():
+            if obj is None:
+                continue
+            out[name] = {a: getattr(obj, a) for a in self._STATE[name]}
+        return {
+            k: (
+                {a: (v.clone() if isinstance(v, torch.Tensor) else v) for a, v in d.items()}
+                if isinstance(d, dict)
+                else d
+            )
+            for k, d in out.items()
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict`; raises ``ValueError`` naming a missing part or a shape mismatch."""
+        for name, obj in self._owners().items():
+            if obj is None:
+                continue
+            if name not in state:
+                raise ValueError(f"loop state: no {name!r} section")
+            for a in self._STATE[name]:
+                cur, new = getattr(obj, a), state[name][a]
+                if isinstance(cur, torch.Tensor) and (
+                    not isinstance(new, torch.Tensor) or new.shape != cur.shape
+                ):
+                    got = tuple(new.shape) if isinstance(new, torch.Tensor) else type(new).__name__
+                    raise ValueError(f"loop state: {name}.{a} expected shape {tuple(cur.shape)}, got {got}")
+                setattr(
+                    obj,
+                    a,
+                    new.to(cur.device)
+                    if isinstance(new, torch.Tensor) and isinstance(cur, torch.Tensor)
+                    else new,
+                )
+        self.n = int(state["n"])
 
     def counters(self) -> dict[str, torch.Tensor]:
         """Per-environment fault and event counters ``(B,)``."""

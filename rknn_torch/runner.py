@@ -10,6 +10,7 @@ files under ``tb/`` and, when started through Hydra, ``.hydra/``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -160,6 +161,7 @@ def validate(cfg: dict) -> None:
     steps = cfg["steps"] if cfg["steps"] is not None else ref["steps"]
     _require(steps >= 1, "steps", "≥ 1", steps)
     _require(cfg["batch"] >= 1, "batch", "≥ 1", cfg["batch"])
+    _require(cfg.get("checkpoint_every", 0) >= 0, "checkpoint_every", "≥ 0", cfg.get("checkpoint_every"))
     grid = active_grid(cfg)
     for k, vals in grid.items():
         _require(
@@ -321,34 +323,91 @@ def _check_writable(out_dir: Path) -> None:
         raise PermissionError(f"output directory {out_dir} is not writable: {err}") from None
 
 
+CHECKPOINT_VERSION = 1
+
+
+def save_checkpoint(path: Path, plain: dict, loop: ClosedLoop, traj: Trajectory, wall: float) -> None:
+    """Write the whole loop state and the trajectory so far, atomically (a kill leaves the old one)."""
+    data = {
+        "format_version": CHECKPOINT_VERSION,
+        "config": plain,
+        "state": loop.state_dict(),
+        "traj": {f.name: getattr(traj, f.name) for f in dataclasses.fields(Trajectory)},
+        "wall_s": wall,
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(data, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(run_dir: str | Path) -> dict:
+    """Read ``<run_dir>/checkpoint.pt``; clear errors for a missing or foreign file."""
+    path = Path(run_dir) / "checkpoint.pt"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"resume: no checkpoint at {path} (was the run started with checkpoint_every > 0?)"
+        )
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ck, dict) or ck.get("format_version") != CHECKPOINT_VERSION:
+        raise ValueError(f"resume: {path} is not a version-{CHECKPOINT_VERSION} rknn-torch loop checkpoint")
+    return ck
+
+
 def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dict:
     """Run one configuration and write its products into ``out_dir``; returns the metrics.
 
     Validation, the checkpoint load and the output-directory check all happen before the
-    first step, so a bad input costs no simulation time.
+    first step, so a bad input costs no simulation time. With ``checkpoint_every > 0`` the whole
+    loop state is saved to ``checkpoint.pt`` every that many steps; ``resume=<run dir>`` continues
+    such a run in its own directory, with its saved configuration, and gives exactly the
+    trajectory and metrics of the uninterrupted run.
     """
     plain = _plain(cfg)
+    prior, wall0, ck = None, 0.0, None
+    if plain.get("resume"):
+        ck = load_checkpoint(plain["resume"])
+        out_dir = Path(plain["resume"])
+        plain = ck["config"]
+        wall0 = float(ck["wall_s"])
     out_dir = Path(out_dir)
     _check_writable(out_dir)
     if plain.get("threads"):
         torch.set_num_threads(int(plain["threads"]))
     loop, plant, reference = build_loop(plain)
     steps = int(plain["steps"] if plain["steps"] is not None else plain["reference"]["steps"])
+    if ck is not None:
+        loop.load_state_dict(ck["state"])
+        prior = Trajectory(**ck["traj"])
+        if not quiet:
+            print(f"resuming {plain['name']} at step {loop.n} of {steps} in {out_dir}")
     log = plain["logger"]
+    every = int(plain.get("checkpoint_every") or 0)
 
     bar = None
     if log["progress"] and not quiet:
         try:
             from tqdm import tqdm
 
-            bar = tqdm(total=steps, desc=plain["name"], unit="step", leave=False)
+            bar = tqdm(total=steps, initial=loop.n, desc=plain["name"], unit="step", leave=False)
         except ImportError:  # pragma: no cover - tqdm is a dependency
             bar = None
     wall = time.perf_counter()
-    traj = loop.run(steps, progress=(lambda n: bar.update(1)) if bar is not None else None)
-    wall = time.perf_counter() - wall
+
+    def on_checkpoint(lp: ClosedLoop, tr: Trajectory) -> None:
+        save_checkpoint(out_dir / "checkpoint.pt", plain, lp, tr, wall0 + time.perf_counter() - wall)
+
+    traj = loop.run(
+        max(0, steps - loop.n),
+        progress=(lambda n: bar.update(1)) if bar is not None else None,
+        prior=prior,
+        checkpoint_every=every,
+        on_checkpoint=on_checkpoint,
+    )
+    wall = wall0 + time.perf_counter() - wall
     if bar is not None:
         bar.close()
+    if every:
+        save_checkpoint(out_dir / "checkpoint.pt", plain, loop, traj, wall)
 
     t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
     stretches = reference.stretches(t_grid)

@@ -102,6 +102,8 @@ class RunConfig:
     device: str = "cpu"
     threads: int | None = None  # torch.set_num_threads; None → torch's default
     grid: GridConfig = field(default_factory=GridConfig)
+    checkpoint_every: int = 500  # save the whole loop state every n steps (0 = never)
+    resume: str | None = None  # a run directory with checkpoint.pt: continue that run there
 
 
 def register_configs() -> None:

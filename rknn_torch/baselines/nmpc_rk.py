@@ -1,0 +1,98 @@
+"""RK-model NMPC: Iplikci's mechanism (the paper's reference [39]) without the network.
+
+Same RK model, RK-EKF, RK estimator, horizon K, λ and bound penalty κ as the RK-NN loop (all
+from ``cfg.controller``), and the same objective (eq. 2, :class:`PredictionProblem`: K-step
+prediction with u held, √λ(u − u[n−1]) rows, √κ bound rows). The control is found by the
+second-order (Gauss–Newton) step on u alone, eqs. (7)–(13), iterated ``iterations`` times per
+sampling step from u*[n−1]:
+
+    u⁽⁰⁾ = u*[n−1],   u⁽ⁱ⁺¹⁾ = clip(u⁽ⁱ⁾ + δu(u⁽ⁱ⁾)),   δu = −(J_mᵀJ_m + ηI)⁻¹ J_mᵀ ê   (10–13)
+    u*[n] = u⁽ᴵ⁾
+
+u[n−1] in the Δu rows is the **applied** u*[n−1] (the NMPC has no network output of its own).
+
+Safeguard (a decision): a candidate whose objective is non-finite is rejected (that environment
+keeps u⁽ⁱ⁾ for the rest of the step) — the Van de Vusse RK4 model with one step per T_s diverges
+for F/V ≳ 220 1/h (see ``plants/van_de_vusse.py``), and the clip allows 500. With
+``monotone=True`` a candidate that does not lower F is rejected too and the next try halves the
+step (backtracking); off by default (Iplikci's plain iteration), measured to make no difference
+on the nominal staircases.
+
+Recorded: ``u_nn`` = the final u⁽ᴵ⁾ (before the loop's own clamp, already in [0, 1]),
+``du`` = u⁽ᴵ⁾ − u*[n−1], the total correction of the step, ``F`` = the objective at u⁽ᴵ⁾.
+Timing: the whole iteration (prediction, J_m, solve) under ``prediction``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from ..config import LoopConfig
+from ..control.objective import PredictionProblem, correction, objective
+from ..plants import Plant
+from ..scenarios.cases import Case
+from .base import BaselineLoop, ControlOutput, StepData
+
+
+@dataclass
+class NMPCConfig:
+    """Settings of the RK-model NMPC (the objective's K, λ, κ come from ``cfg.controller``)."""
+
+    iterations: int = 3  # Gauss–Newton steps on u per sampling step
+    monotone: bool = False  # reject candidates that do not lower F (backtracking by halving)
+    reg: float | None = None  # relative regularisation η of J_mᵀJ_m; None → controller.correction_reg
+
+    def validate(self) -> None:
+        if self.iterations < 1:
+            raise ValueError(f"nmpc_rk.iterations: must be ≥ 1, got {self.iterations}")
+        if self.reg is not None and self.reg < 0:
+            raise ValueError(f"nmpc_rk.reg: must be ≥ 0, got {self.reg}")
+
+
+class NMPCLoop(BaselineLoop):
+    """The RK-model NMPC closed loop (see the module docstring)."""
+
+    name = "nmpc_rk"
+
+    def __init__(
+        self,
+        plant: str | Plant,
+        case: Case,
+        reference,
+        cfg: LoopConfig,
+        settings: NMPCConfig | None = None,
+        env_ids: torch.Tensor | None = None,
+    ) -> None:
+        super().__init__(plant, case, reference, cfg, env_ids=env_ids)
+        self.settings = settings or NMPCConfig()
+        self.settings.validate()
+        reg = self.settings.reg
+        self.reg = float(cfg.controller.correction_reg if reg is None else reg)
+
+    def control(self, d: StepData) -> ControlOutput:
+        t0 = time.perf_counter()
+        s = self.settings
+        u0 = self.u_prev
+        problem = PredictionProblem(
+            self.model, d.x_hat, self.p_hat, d.r_s[:, 1:], u0, self.sqrt_lam, self.sqrt_bound
+        )
+        u = u0.clone()
+        alpha = torch.ones(u.shape[0], 1, dtype=u.dtype, device=u.device)
+        F = torch.empty(0)
+        for _ in range(s.iterations):
+            e, jm = problem.residual_and_jacobian(u)
+            F_u = objective(e)
+            du = correction(e, jm, self.reg)
+            cand = torch.clamp(u + alpha * du, 0.0, 1.0)
+            F_c = objective(problem.residual(cand))
+            accept = torch.isfinite(F_c) & torch.isfinite(cand).all(-1)
+            if s.monotone:
+                accept &= F_c <= F_u
+            u = torch.where(accept.unsqueeze(-1), cand, u)
+            F = torch.where(accept, F_c, F_u)
+            alpha = torch.where(accept.unsqueeze(-1), torch.ones_like(alpha), 0.5 * alpha)
+        ms = (time.perf_counter() - t0) * 1e3
+        return ControlOutput(u=u, u_nn=u, du=u - u0, F=F, times={"prediction": ms})

@@ -1,0 +1,148 @@
+"""Decentralised discrete PID, one loop per output, in incremental (velocity) form.
+
+Pairing (output q ↔ input j, :data:`PAIRING`) and signs, measured from the models' steady-state
+gain matrices at the documented operating points (scaled units: u ∈ [0, 1] by its bounds, y by
+the plant's ``y_scale``; ``G[q, j] = ∂y_q/∂u_j`` at steady state, finite differences of fsolve):
+
+    three tanks  G = [[5.72, 2.79], [2.79, 4.42]]     y1↔u1, y2↔u2, both gains > 0, RGA λ11 = 1.45
+    Van de Vusse G = [[43.6, −2.97], [150.3, 16.2]]   C_B↔F/V, T↔Q, both gains > 0, RGA λ11 = 0.61
+
+(increasing F/V at the operating point raises C_B at steady state — after an inverse response
+over the first sampling period, the reactor is non-minimum phase; raising Q, i.e. removing less
+heat, raises T). Every loop therefore has sign +1: Δu_j grows with e_q = r_q − y_q.
+
+The law, per loop, in scaled coordinates and per-sample gains (k_i = K_i·T_s, k_d = K_d/T_s)::
+
+    Δu[n] = k_p (e[n] − e[n−1]) + k_i e[n] − k_d (y[n] − 2y[n−1] + y[n−2])
+    v[n]  = b[n−1] + Δu[n],   u*[n] = clip(v[n], 0, 1)
+    b[n]  = u*[n]   (anti-windup: the applied, clipped value is the base of the next increment)
+
+Derivative on the output (no derivative kick at a set-point step). With ``anti_windup=False``
+the base is the unclipped v[n] (b[n] = v[n]): the textbook integrator windup, kept to show that
+the test of the anti-windup can tell the two apart.
+
+Which y: ``source="filtered"`` (default) uses the RK-EKF's filtered output g(x̃[n]) — the same
+signal the RK-NN features use by default, so both controllers see the same information; in the
+noise cases the raw measurement would feed σ = 0.05 m of noise straight into k_p and k_d.
+``source="measured"`` uses y[n] and runs no EKF at all.
+
+Tuning (``python -m rknn_torch.baselines.tuning``; :func:`rknn_torch.baselines.tuning.tune_pid`):
+a grid over (k_p, k_i, k_d) shared by both loops of a plant, each loop's gains scaled by
+1/G[q,q] (so k·G[q,q] is the loop gain in scaled units), run as one batch (one environment per
+grid point, same noise stream) on the plant's **nominal staircase** (conf/plant/*.yaml), filtered
+source, minimising the ISE summed over both outputs in scaled units. The result is
+:data:`TUNED_GAINS`; the grid and the best points are in the table of ``tuning.py``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from ..config import LoopConfig
+from ..plants import Plant
+from ..scenarios.cases import Case
+from .base import BaselineLoop, ControlOutput, StepData
+
+PAIRING: dict[str, tuple[int, ...]] = {"three_tank": (0, 1), "van_de_vusse": (0, 1)}
+"""``PAIRING[plant][q]`` = the input index that controls output q (see the module docstring)."""
+
+SIGNS: dict[str, tuple[float, ...]] = {"three_tank": (1.0, 1.0), "van_de_vusse": (1.0, 1.0)}
+"""Sign of each loop's steady-state gain (measured, module docstring)."""
+
+TUNED_GAINS: dict[str, dict[str, tuple[float, ...]]] = {
+    # per-sample gains in scaled units, one value per output q (see tuning.py for the grid search)
+    "three_tank": {"kp": (1.0, 1.0), "ki": (0.02, 0.02), "kd": (0.0, 0.0)},
+    "van_de_vusse": {"kp": (0.01, 0.01), "ki": (0.005, 0.005), "kd": (0.0, 0.0)},
+}
+
+
+@dataclass
+class PIDConfig:
+    """Gains per output q (scaled units, per-sample); None → :data:`TUNED_GAINS` of the plant.
+
+    A gain may also be a ``(B, Q)`` tensor (one row per environment, the batched grid search).
+    """
+
+    kp: tuple[float, ...] | torch.Tensor | None = None
+    ki: tuple[float, ...] | torch.Tensor | None = None
+    kd: tuple[float, ...] | torch.Tensor | None = None
+    source: str = "filtered"  # "filtered": g(x̃[n]) of the RK-EKF; "measured": y[n], no EKF
+    anti_windup: bool = True  # base the next increment on the clipped u* (False: textbook windup)
+
+    def validate(self) -> None:
+        if self.source not in ("filtered", "measured"):
+            raise ValueError(f"pid.source: must be 'filtered' or 'measured', got {self.source!r}")
+
+
+class PIDLoop(BaselineLoop):
+    """The decentralised PID closed loop (see the module docstring).
+
+    Recorded: ``u_nn`` = v[n], the PID's unclipped output; ``du`` = Δu[n], the increment of the
+    step; ``F`` = NaN (no objective). Timing under ``control_law``.
+    """
+
+    name = "pid"
+
+    def __init__(
+        self,
+        plant: str | Plant,
+        case: Case,
+        reference,
+        cfg: LoopConfig,
+        settings: PIDConfig | None = None,
+        env_ids: torch.Tensor | None = None,
+    ) -> None:
+        s = settings or PIDConfig()
+        s.validate()
+        self.uses_ekf = s.source == "filtered"
+        super().__init__(plant, case, reference, cfg, env_ids=env_ids)
+        self.settings = s
+        pl, B, dt, dev = self.plant, self.batch, self.dtype, self.device
+        if pl.name not in PAIRING:
+            raise ValueError(f"pid: no pairing for plant {pl.name!r}; known: {sorted(PAIRING)}")
+        tuned = TUNED_GAINS[pl.name]
+
+        def gain(key: str) -> torch.Tensor:
+            v = getattr(s, key)
+            v = tuned[key] if v is None else v
+            g = torch.as_tensor(v, dtype=dt, device=dev)
+            if g.dim() == 1:
+                g = g.expand(B, -1)
+            if tuple(g.shape) != (B, pl.n_y):
+                raise ValueError(f"pid.{key}: expected {pl.n_y} values or shape ({B}, {pl.n_y}), got {tuple(g.shape)}")
+            return g
+
+        self.kp, self.ki, self.kd = gain("kp"), gain("ki"), gain("kd")
+        self.pair = list(PAIRING[pl.name])
+        self.sign = torch.tensor(SIGNS[pl.name], dtype=dt, device=dev)
+        self.e_prev = None
+        self.y_hist = None  # (y[n−1], y[n−2]) scaled
+        self.base = self.u_prev.clone()  # b[n−1], scaled
+
+    def control(self, d: StepData) -> ControlOutput:
+        t0 = time.perf_counter()
+        pl = self.plant
+        u_prev_phys = pl.unscale_u(self.u_prev)
+        y = pl.g(d.x_hat, u_prev_phys) if self.settings.source == "filtered" else d.y_meas
+        y_s = pl.scale_y(y)
+        e = d.r_s[:, 0] - y_s
+        if self.e_prev is None:  # first step: no history, the differences start at 0
+            self.e_prev = e
+            self.y_hist = (y_s, y_s)
+        y1, y2 = self.y_hist
+        dv_q = self.kp * (e - self.e_prev) + self.ki * e - self.kd * (y_s - 2 * y1 + y2)
+        dv_q = self.sign * dv_q
+        dv = torch.zeros_like(self.u_prev)
+        dv[:, self.pair] = dv_q
+        v = self.base + dv
+        u = torch.clamp(v, 0.0, 1.0)
+        self.base = u if self.settings.anti_windup else v
+        self.base = torch.where(torch.isfinite(self.base), self.base, self.u_prev)
+        self.e_prev = e
+        self.y_hist = (y_s, y1)
+        F = torch.full((u.shape[0],), float("nan"), dtype=u.dtype, device=u.device)
+        ms = (time.perf_counter() - t0) * 1e3
+        return ControlOutput(u=u, u_nn=v, du=dv, F=F, times={"control_law": ms})
