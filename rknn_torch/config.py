@@ -44,6 +44,8 @@ class EKFConfig:
     r_floor: float = 1e-3  # measurement σ floor, as a fraction of the plant's y_scale
     p0_std: list[float] | None = None  # initial σ per state
     x0_error: list[float] | None = None  # initial estimate − true state
+    gate: float | None = 30.0  # innovation gate on the NIS (outlier rejection); None = off
+    gate_patience: int = 5  # accept anyway after this many consecutive gated samples
 
 
 @dataclass
@@ -78,6 +80,7 @@ class LoopConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    faults: list = field(default_factory=list)  # rknn_torch.faults.Fault (or dicts of its fields)
     seed: int = 0
     batch: int = 1
     dtype: str = "float64"

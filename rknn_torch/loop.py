@@ -42,6 +42,7 @@ from .control.lm import LMState, lm_update
 from .control.objective import PredictionProblem, correction, objective
 from .control.rknn import RKNNController
 from .estimation import RKEKF, RKParameterEstimator
+from .faults import Fault, FaultSchedule
 from .model import RKModel
 from .noise import counter_normal
 from .plants import Plant, make_plant
@@ -236,6 +237,8 @@ class ClosedLoop:
             x0=x0 + x_err,
             P0=torch.diag(p0_std**2).to(dev),
             clip_state=True,
+            gate=ec.gate,
+            gate_patience=ec.gate_patience,
         )
         self.p_hat = pl.nominal_params(B, dt, dev)
         est_names = cfg.estimator.params if cfg.estimator.params is not None else list(case.estimate)
@@ -252,6 +255,9 @@ class ClosedLoop:
         self._est_idx = pl.param_index(list(est_names)) if est_names else []
         self.noise_std = torch.tensor(list(case.noise_std) or [0.0] * pl.n_y, dtype=dt, device=dev)
 
+        self.faults = FaultSchedule([f if isinstance(f, Fault) else Fault(**f) for f in cfg.faults])
+        self.last_reading: torch.Tensor | None = None
+        self.meas_faults = torch.zeros(B, dtype=torch.long, device=dev)  # unusable readings (NaN/Inf)
         self.n = 0
         self.e_hist = torch.zeros(B, 3, pl.n_y, dtype=dt, device=dev)
         self.x_hat_prev = self.ekf.x.clone()
@@ -280,12 +286,16 @@ class ClosedLoop:
     def measure(self) -> tuple[torch.Tensor, torch.Tensor]:
         """True outputs and measurements at the current step ``(B, Q)`` each."""
         y = self.sim.measure(self.x, self.plant.unscale_u(self.u_prev))
+        meas = y
         if bool((self.noise_std > 0).any()):
             z = counter_normal(
                 self.cfg.seed, self.env_ids, self.n, self.plant.n_y, stream=1, dtype=self.dtype
             )
-            return y, y + self.noise_std * z
-        return y, y
+            meas = y + self.noise_std * z
+        if self.faults:
+            meas = self.faults.measurement(meas, self.n, self.env_ids, self.last_reading)
+        self.last_reading = meas
+        return y, meas
 
     def step(self, r_grid: torch.Tensor, times: dict[str, float]) -> dict[str, torch.Tensor]:
         """One sampling step (see the module docstring); ``r_grid`` from :meth:`reference_grid`."""
@@ -306,6 +316,9 @@ class ClosedLoop:
         if n > 0:
             self.ekf.predict(u_prev_phys, self.p_hat)
         x_hat = self.ekf.update(y_meas, u_prev_phys)
+        self.meas_faults += (~torch.isfinite(y_meas).all(-1)).long()
+        # no LM update on a residual built from an unusable reading (missing, non-finite or gated)
+        meas_used = self.ekf.updated
         t2 = clock()
         # 10: parameter estimator from (x̃[n−1], u*[n−1], x̃[n])
         if self.estimator is not None and n > 0:
@@ -329,7 +342,7 @@ class ClosedLoop:
         )
         e, jm = problem.residual_and_jacobian(u_minus)
         F = objective(e)
-        active = F > cc.lm.epsilon
+        active = (F > cc.lm.epsilon) & meas_used
         du = correction(e, jm, cc.correction_reg) if cc.correction else torch.zeros_like(u_minus)
         t5 = clock()
         # 6–8: LM and u⁺
@@ -343,9 +356,14 @@ class ClosedLoop:
         # 9: apply
         u_star = torch.clamp(u_plus + du, 0.0, 1.0)
         ok = torch.isfinite(u_star).all(-1) & torch.isfinite(res.theta).all(-1)
-        self.nonfinite += (~ok).long()
+        # a step is non-finite when anything non-finite had to be caught: u*, Θ or the objective
+        self.nonfinite += (~ok | ~torch.isfinite(F)).long()
         self.skipped_lm += (~active).long()
         u_star = torch.where(ok.unsqueeze(-1), u_star, self.u_prev)
+        if self.faults:  # actuator faults: what the plant really gets (and what u*[n−1] records)
+            lo, hi = pl.u_bounds(u_star)
+            u_phys = self.faults.actuator(pl.unscale_u(u_star), n, self.env_ids, lo, hi)
+            u_star = pl.scale_u(u_phys)
         self.theta = torch.where(ok.unsqueeze(-1), res.theta, self.theta)
         t7 = clock()
         t_now = n * pl.T_s
@@ -430,7 +448,19 @@ class ClosedLoop:
 
     # ---- checkpoint / resume ---------------------------------------------------------------------
     _STATE = {
-        "loop": ("x", "u_prev", "u_net", "theta", "p_hat", "e_hist", "x_hat_prev", "nonfinite", "skipped_lm"),
+        "loop": (
+            "x",
+            "u_prev",
+            "u_net",
+            "theta",
+            "p_hat",
+            "e_hist",
+            "x_hat_prev",
+            "nonfinite",
+            "skipped_lm",
+            "last_reading",
+            "meas_faults",
+        ),
         "ekf": (
             "x",
             "P",
@@ -441,6 +471,8 @@ class ClosedLoop:
             "skipped_updates",
             "failed_updates",
             "failed_predicts",
+            "gated_updates",
+            "gated_run",
             "_u_last",
         ),
         "estimator": ("p", "skipped_updates"),
@@ -501,6 +533,8 @@ class ClosedLoop:
             "lm_nonfinite": self.lm_state.nonfinite.clone(),
             "lm_skipped": self.skipped_lm.clone(),
             "ekf_skipped_updates": self.ekf.skipped_updates.clone(),
+            "ekf_gated_updates": self.ekf.gated_updates.clone(),
+            "measurement_faults": self.meas_faults.clone(),
         }
         if self.estimator is not None:
             out["estimator_skipped"] = self.estimator.skipped_updates.clone()

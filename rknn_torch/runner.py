@@ -161,6 +161,13 @@ def validate(cfg: dict) -> None:
     steps = cfg["steps"] if cfg["steps"] is not None else ref["steps"]
     _require(steps >= 1, "steps", "≥ 1", steps)
     _require(cfg["batch"] >= 1, "batch", "≥ 1", cfg["batch"])
+    from .faults import Fault
+
+    for i, f in enumerate(cfg.get("faults") or []):
+        try:
+            Fault(**f)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"faults[{i}]: {err}") from None
     _require(cfg.get("checkpoint_every", 0) >= 0, "checkpoint_every", "≥ 0", cfg.get("checkpoint_every"))
     grid = active_grid(cfg)
     for k, vals in grid.items():
@@ -231,6 +238,7 @@ def loop_config(cfg: dict) -> LoopConfig:
         estimator=EstimatorConfig(**cfg["estimator"]),
         sim=SimConfig(**cfg["sim"]),
         model=ModelConfig(**cfg["model"]),
+        faults=[dict(f) for f in cfg.get("faults") or []],
         seed=int(cfg["seed"]),
         batch=int(cfg["batch"]),
         dtype=cfg["dtype"],

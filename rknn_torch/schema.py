@@ -69,6 +69,18 @@ class LoggerConfig:
 
 
 @dataclass
+class FaultConfig:
+    """One scheduled fault (see :mod:`rknn_torch.faults`)."""
+
+    kind: str = "nan"  # nan | inf | frozen | spike | stuck | saturated
+    start: int = 0  # first step
+    length: int = 1  # steps
+    channel: int | None = None  # output (sensor faults) or input (actuator faults) index; None = all
+    value: float = 0.0  # spike size / stuck value (physical units) / saturated: ≥ 0 upper, < 0 lower
+    envs: list[int] | None = None  # environment ids; None = all
+
+
+@dataclass
 class GridConfig:
     """The vectorised sweep: values per hyperparameter (empty = not swept). Their cartesian product
     is laid over the batch, one environment per grid point, all with the same noise stream, in one
@@ -102,6 +114,7 @@ class RunConfig:
     device: str = "cpu"
     threads: int | None = None  # torch.set_num_threads; None → torch's default
     grid: GridConfig = field(default_factory=GridConfig)
+    faults: list[FaultConfig] = field(default_factory=list)  # injected sensor/actuator faults
     checkpoint_every: int = 500  # save the whole loop state every n steps (0 = never)
     resume: str | None = None  # a run directory with checkpoint.pt: continue that run there
 

@@ -145,6 +145,11 @@ class RKEKF:
         x0: initial state estimate ``(B, n_x)``; sets B, dtype and device.
         P0: initial covariance, ``(n_x, n_x)`` shared or ``(B, n_x, n_x)``; symmetric PSD.
         clip_state: project the posterior mean onto the plant's physical state bounds.
+        gate: innovation gate on the NIS; a measurement with NIS > gate is treated as an outlier
+            (predict-only, counted in ``gated_updates``). None = no gate.
+        gate_patience: after this many consecutive gated samples the next one is accepted
+            whatever its NIS, so a genuine jump (or a sensor back from a fault) re-synchronises
+            the filter instead of being rejected for ever.
 
     Attributes (filterpy names, batch first):
         x, P: current belief ``(B, n_x)``, ``(B, n_x, n_x)`` (the prior after :meth:`predict`,
@@ -153,7 +158,7 @@ class RKEKF:
         A: last transition Jacobian ``(B, n_x, n_x)``; H: last measurement Jacobian ``(B, n_y, n_x)``.
         innovation ``(B, n_y)``, S ``(B, n_y, n_y)``, K ``(B, n_x, n_y)`` (zero where skipped),
         nis ``(B,)`` (NaN where skipped), updated ``(B,)`` bool.
-        skipped_updates, failed_updates, failed_predicts: ``(B,)`` long counters.
+        skipped_updates, failed_updates, failed_predicts, gated_updates: ``(B,)`` long counters.
     """
 
     def __init__(
@@ -165,6 +170,8 @@ class RKEKF:
         P0: torch.Tensor,
         *,
         clip_state: bool = False,
+        gate: float | None = None,
+        gate_patience: int = 5,
     ) -> None:
         self.model = model
         self.plant = model.plant
@@ -176,6 +183,12 @@ class RKEKF:
         self.batch = x0.shape[0]
         self.n_x, self.n_y = n_x, n_y
         self.clip_state = bool(clip_state)
+        if gate is not None and not gate > 0:
+            raise ValueError(f"gate: must be > 0 (a NIS threshold) or None, got {gate}")
+        if gate_patience < 1:
+            raise ValueError(f"gate_patience: must be ≥ 1, got {gate_patience}")
+        self.gate = gate
+        self.gate_patience = int(gate_patience)
         self.x = x0.detach().clone()
         self.P = validate_covariance("P0", P0, n_x, self.batch, self.x, definite=False).clone()
         self.Q = Q
@@ -194,6 +207,8 @@ class RKEKF:
         self.skipped_updates = torch.zeros(B, dtype=torch.long, device=like.device)
         self.failed_updates = torch.zeros(B, dtype=torch.long, device=like.device)
         self.failed_predicts = torch.zeros(B, dtype=torch.long, device=like.device)
+        self.gated_updates = torch.zeros(B, dtype=torch.long, device=like.device)
+        self.gated_run = torch.zeros(B, dtype=torch.long, device=like.device)  # consecutive gated
         self._u_last: torch.Tensor | None = None
         self._eye = torch.eye(n_x, dtype=like.dtype, device=like.device)
 
@@ -289,6 +304,11 @@ class RKEKF:
         nis = (w * w).sum(dim=1)
         numeric_ok = chol_ok & torch.isfinite(x_new).all(dim=1) & torch.isfinite(P_new).all(dim=(1, 2))
         ok = measured & numeric_ok
+        if self.gate is not None:
+            gated = ok & (nis > self.gate) & (self.gated_run < self.gate_patience)
+            ok = ok & ~gated
+            self.gated_updates += gated.long()
+            self.gated_run = torch.where(gated, self.gated_run + 1, torch.zeros_like(self.gated_run))
         if self.clip_state:
             x_new = self.plant.clip_x(x_new)
         self.x = torch.where(ok[:, None], x_new, x_pr)

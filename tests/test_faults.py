@@ -1,0 +1,144 @@
+"""Faults during a run: the loop goes on, counts each event, and recovers after the fault ends.
+
+Three tanks, constant reference r = (0.2, 0.15) m from the steady state x0 = (0.2, 0.15, ·)
+after a 60-step settling period (the reference itself is the steady state, so any tracking error
+is the fault's doing). Bounds in each test were set from measured values (given in comments)
+with a margin, and each test checks that the fault did have an effect, so it can fail.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import rknn_torch.control.objective as objective_mod
+from rknn_torch.config import LoopConfig
+from rknn_torch.faults import Fault, FaultSchedule
+from rknn_torch.loop import ClosedLoop
+from rknn_torch.scenarios import Case, Constant, Staircase
+
+R = (0.2, 0.15)
+
+
+def run_with(faults, steps=160, case=None, reference=None, batch=1):
+    case = case or Case()
+    cfg = LoopConfig(faults=list(faults), batch=batch)
+    loop = ClosedLoop("three_tank", case, reference or Constant(R), cfg)
+    tr = loop.run(steps)
+    assert torch.isfinite(tr.u).all() and torch.isfinite(tr.theta).all(), "nothing non-finite reaches u or Θ"
+    lo = torch.tensor(loop.plant.u_min, dtype=tr.u.dtype)
+    hi = torch.tensor(loop.plant.u_max, dtype=tr.u.dtype)
+    assert bool(((tr.u >= lo - 1e-12) & (tr.u <= hi + 1e-12)).all()), "applied u within bounds"
+    return loop, tr
+
+
+def err(tr):
+    return (tr.r - tr.y).abs().amax(-1)[0]  # worst output, env 0: (T,)
+
+
+def test_a_dropout_stretch_is_predict_only_counted_and_recovered():
+    loop, tr = run_with([Fault("nan", start=60, length=15)])
+    c = loop.counters()
+    assert c["measurement_faults"].item() == 15, "each missing sample is counted"
+    assert c["ekf_skipped_updates"].item() >= 15 and c["lm_skipped"].item() >= 15, (
+        "predict-only, no LM update"
+    )
+    assert torch.isfinite(tr.x_hat).all(), "the estimate never becomes NaN"
+    # measured: max error during the dropout 2e-7 m (the model predicts well); after it 3e-8 m
+    assert float(err(tr)[90:].max()) < 1e-5, "tracking back under 1e-5 m within 15 samples of the end"
+
+
+def test_an_inf_reading_on_one_channel_is_treated_as_missing():
+    loop, tr = run_with([Fault("inf", start=70, length=3, channel=1)], steps=100)
+    assert loop.counters()["measurement_faults"].item() == 3
+    assert float(err(tr)[80:].max()) < 1e-5
+
+
+def test_an_outlier_spike_is_gated_by_the_innovation_test():
+    noise = Case(name="noise", noise_std=(0.005, 0.005))
+    loop, tr = run_with([Fault("spike", start=80, length=1, channel=0, value=0.5)], case=noise)
+    ref_loop, ref = run_with([], case=noise)
+    assert loop.counters()["ekf_gated_updates"].item() >= 1, "a 0.5 m spike on 5 mm noise must be gated"
+    # the gated spike leaves no trace: the trajectory equals the fault-free one up to the spike's
+    # own step, and stays within 1 mm of it afterwards (measured 0: the gated update is skipped)
+    assert float((tr.y - ref.y).abs().max()) < 1e-3
+    assert ref_loop.counters()["ekf_gated_updates"].item() == 0, "no false alarm without the spike"
+
+
+def test_without_the_gate_the_same_spike_disturbs_the_loop():
+    """The gate matters: with it off, the spike moves the estimate and the plant (so the test above can fail)."""
+    noise = Case(name="noise", noise_std=(0.005, 0.005))
+    cfg = LoopConfig(faults=[Fault("spike", start=80, length=1, channel=0, value=0.5)])
+    cfg.ekf.gate = None
+    tr = ClosedLoop("three_tank", noise, Constant(R), cfg).run(160)
+    _, ref = run_with([], case=noise)
+    assert float((tr.y - ref.y).abs().max()) > 1e-3
+
+
+def test_a_frozen_sensor_during_a_set_point_change_recovers_after_it_thaws():
+    ref = Staircase(times=[0, 80], levels=[[0.2, 0.25], [0.15]])
+    loop, tr = run_with([Fault("frozen", start=78, length=30)], steps=220, reference=ref)
+    _, clean = run_with([], steps=220, reference=ref)
+    assert float((tr.y - clean.y).abs().max()) > 1e-4, "a frozen sensor must matter"
+    # measured: error below 1 mm 37 samples after the sensor thaws (step 108)
+    assert float(err(tr)[160:].max()) < 1e-3, "back within 1 mm of the set-point 52 samples after thawing"
+
+
+@pytest.mark.parametrize("kind,value", [("stuck", 0.0), ("saturated", 1.0)])
+def test_an_actuator_fault_does_not_wind_the_controller_up(kind, value):
+    loop, tr = run_with([Fault(kind, start=60, length=40, channel=0, value=value)], steps=260)
+    applied = tr.u[0, 60:100, 0]
+    expected = 0.0 if kind == "stuck" else loop.plant.u_max[0]
+    assert torch.allclose(applied, torch.full_like(applied, expected)), "the fault holds the input"
+    assert float(err(tr)[60:100].max()) > 5e-3, "the fault moves the level"
+    # the network's own integrator state is clamped to the bounds (no wind-up) ...
+    assert float(loop.u_net.min()) >= 0.0 and float(loop.u_net.max()) <= 1.0
+    # ... and tracking recovers: measured 3e-6 m (stuck) and 6e-6 m (saturated) at 100 samples after
+    assert float(err(tr)[200:].max()) < 1e-4, "back within 0.1 mm 100 samples after the fault"
+
+
+def test_a_non_finite_residual_rejects_the_lm_step_and_keeps_the_weights(monkeypatch):
+    """Numerical fault: the residual of environment 1 turns NaN at step 40 (both in the first
+    evaluation and the LM trial) — Θ of that environment must be kept, u must stay finite."""
+    original = objective_mod.PredictionProblem.residual
+    state = {"n": 0}
+
+    def poisoned(self, u_s):
+        e = original(self, u_s)
+        if state["n"] == 40:
+            e = e.clone()
+            e[1] = float("nan")
+        return e
+
+    monkeypatch.setattr(objective_mod.PredictionProblem, "residual", poisoned)
+    cfg = LoopConfig(batch=2)
+    loop = ClosedLoop("three_tank", Case(), Constant((0.25, 0.2)), cfg)
+    tr40 = loop.run(40)
+    theta_before = loop.theta.clone()
+    state["n"] = 40
+    tr = loop.run(1)
+    state["n"] = 41
+    assert torch.equal(loop.theta[1], theta_before[1]), "the poisoned environment keeps its weights"
+    assert not torch.equal(loop.theta[0], theta_before[0]), "the healthy one still adapts"
+    assert torch.isfinite(tr.u).all() and torch.isfinite(loop.theta).all()
+    assert int(loop.counters()["nonfinite_steps"][1]) >= 1, "the event is counted"
+    tr_after = loop.run(60)
+    assert torch.isfinite(tr_after.u).all()
+    assert float((tr_after.r - tr_after.y).abs()[1, -10:].max()) < 1e-3, "the environment goes on tracking"
+    del tr40
+
+
+def test_bad_fault_specifications_are_refused():
+    with pytest.raises(ValueError, match="unknown"):
+        Fault("melt", start=1)
+    with pytest.raises(ValueError, match="length"):
+        Fault("nan", start=1, length=0)
+    with pytest.raises(ValueError, match="channel 5"):
+        FaultSchedule([Fault("nan", start=0, channel=5)]).measurement(
+            torch.zeros(1, 2), 0, torch.zeros(1, dtype=torch.long), None
+        )
+
+
+def test_faults_can_target_chosen_environments():
+    loop, tr = run_with([Fault("nan", start=60, length=5, envs=(1,))], steps=80, batch=3)
+    assert loop.counters()["measurement_faults"].tolist() == [0, 5, 0]
