@@ -254,6 +254,7 @@ class ClosedLoop:
         self.estimated = tuple(est_names)
         self._est_idx = pl.param_index(list(est_names)) if est_names else []
         self.noise_std = torch.tensor(list(case.noise_std) or [0.0] * pl.n_y, dtype=dt, device=dev)
+        self.has_noise = any(s > 0 for s in case.noise_std)  # decided once: no host sync per step
 
         self.faults = FaultSchedule([f if isinstance(f, Fault) else Fault(**f) for f in cfg.faults])
         self.last_reading: torch.Tensor | None = None
@@ -287,7 +288,7 @@ class ClosedLoop:
         """True outputs and measurements at the current step ``(B, Q)`` each."""
         y = self.sim.measure(self.x, self.plant.unscale_u(self.u_prev))
         meas = y
-        if bool((self.noise_std > 0).any()):
+        if self.has_noise:
             z = counter_normal(
                 self.cfg.seed, self.env_ids, self.n, self.plant.n_y, stream=1, dtype=self.dtype
             )

@@ -57,3 +57,27 @@ def build_controller_loop(name: str, cfg: dict, settings: Any = None) -> tuple[C
 
         loop = DoMPCLoop(plant, case, reference, lc, settings=settings)
     return loop, plant, reference
+
+
+def compose_config(overrides: list[str] | tuple[str, ...] = (), conf_dir: str | None = None) -> dict:
+    """The plain, resolved run config of ``conf/config.yaml`` with Hydra ``overrides``.
+
+    ``conf_dir`` defaults to the repository's ``conf/`` (next to the package). The same
+    ``compose`` pattern as the tests (no Hydra CLI, no output directory).
+    """
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    import rknn_torch.schema  # noqa: F401  (registers the structured-config schema)
+
+    conf = Path(conf_dir) if conf_dir is not None else Path(__file__).resolve().parents[2] / "conf"
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=list(overrides))
+    return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+
+
+def run_steps(cfg: dict) -> int:
+    """The number of steps of a plain config (``steps`` or the reference's length)."""
+    return int(cfg["steps"] if cfg["steps"] is not None else cfg["reference"]["steps"])

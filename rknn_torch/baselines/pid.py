@@ -112,7 +112,9 @@ class PIDLoop(BaselineLoop):
             if g.dim() == 1:
                 g = g.expand(B, -1)
             if tuple(g.shape) != (B, pl.n_y):
-                raise ValueError(f"pid.{key}: expected {pl.n_y} values or shape ({B}, {pl.n_y}), got {tuple(g.shape)}")
+                raise ValueError(
+                    f"pid.{key}: expected {pl.n_y} values or shape ({B}, {pl.n_y}), got {tuple(g.shape)}"
+                )
             return g
 
         self.kp, self.ki, self.kd = gain("kp"), gain("ki"), gain("kd")
