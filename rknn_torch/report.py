@@ -59,7 +59,7 @@ def _aims_of(cfg: dict, m: dict) -> list[tuple[str, float, float]]:
     if case == "uncertain":
         ref = cfg["reference"]["value"]
         for (y, v), r in zip(m["outputs"].items(), ref, strict=True):
-            rows.append((f"rmse_late/|r| {y}", v["rmse_late"]["worst"] / abs(r), 0.02))
+            rows.append((f"rmse_late ÷ r {y}", v["rmse_late"]["worst"] / abs(r), 0.02))
         for p, v in m.get("params", {}).items():
             if "param_rel_rmse_late" in v:
                 rows.append((f"param_rel_rmse_late {p}", v["param_rel_rmse_late"]["worst"], 0.10))

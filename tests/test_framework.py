@@ -335,7 +335,7 @@ def test_report_rebuilds_figures_and_tables_from_two_finished_runs(experiment_ru
     text = aims.read_text()
     assert "| tts_nominal_staircase | steady_state_rel_error y1 |" in text
     assert "| vdv_uncertain | param_rel_rmse_late C_A0 |" in text
-    assert "| vdv_uncertain | rmse_late/|r| T |" in text
+    assert "| vdv_uncertain | rmse_late ÷ r T |" in text
     assert text.count("| nonfinite_steps |") == 2
 
 
