@@ -139,6 +139,8 @@ class BaselineLoop(ClosedLoop):
             x_hat = self.ekf.update(y_meas, u_prev_phys)
         else:
             x_hat = x_true_now.clone()
+        if hasattr(self, "meas_faults"):
+            self.meas_faults += (~torch.isfinite(y_meas).all(-1)).long()
         t2 = clock()
         if self.uses_ekf and self.estimator is not None and n > 0:
             self.p_hat = self.estimator.update(self.x_hat_prev, u_prev_phys, x_hat)
@@ -152,6 +154,10 @@ class BaselineLoop(ClosedLoop):
         ok = torch.isfinite(u_star).all(-1)
         self.nonfinite += (~ok).long()
         u_star = torch.where(ok.unsqueeze(-1), u_star, self.u_prev)
+        faults = getattr(self, "faults", None)
+        if faults:  # actuator faults: what the plant really gets (and what u*[n−1] records)
+            lo, hi = pl.u_bounds(u_star)
+            u_star = pl.scale_u(faults.actuator(pl.unscale_u(u_star), n, self.env_ids, lo, hi))
         t5 = clock()
         self.x = self.sim.step(self.x, pl.unscale_u(u_star), t_now)
         t6 = clock()

@@ -15,8 +15,7 @@ Safeguard (a decision): a candidate whose objective is non-finite is rejected (t
 keeps u⁽ⁱ⁾ for the rest of the step) — the Van de Vusse RK4 model with one step per T_s diverges
 for F/V ≳ 220 1/h (see ``plants/van_de_vusse.py``), and the clip allows 500. With
 ``monotone=True`` a candidate that does not lower F is rejected too and the next try halves the
-step (backtracking); off by default (Iplikci's plain iteration), measured to make no difference
-on the nominal staircases.
+step (backtracking); off by default (Iplikci's plain iteration).
 
 Recorded: ``u_nn`` = the final u⁽ᴵ⁾ (before the loop's own clamp, already in [0, 1]),
 ``du`` = u⁽ᴵ⁾ − u*[n−1], the total correction of the step, ``F`` = the objective at u⁽ᴵ⁾.

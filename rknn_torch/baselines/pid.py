@@ -26,12 +26,14 @@ signal the RK-NN features use by default, so both controllers see the same infor
 noise cases the raw measurement would feed σ = 0.05 m of noise straight into k_p and k_d.
 ``source="measured"`` uses y[n] and runs no EKF at all.
 
-Tuning (``python -m rknn_torch.baselines.tuning``; :func:`rknn_torch.baselines.tuning.tune_pid`):
-a grid over (k_p, k_i, k_d) shared by both loops of a plant, each loop's gains scaled by
-1/G[q,q] (so k·G[q,q] is the loop gain in scaled units), run as one batch (one environment per
-grid point, same noise stream) on the plant's **nominal staircase** (conf/plant/*.yaml), filtered
-source, minimising the ISE summed over both outputs in scaled units. The result is
-:data:`TUNED_GAINS`; the grid and the best points are in the table of ``tuning.py``.
+Tuning (``python -m rknn_torch.baselines.tuning``, protocol in :mod:`rknn_torch.baselines.tuning`):
+a batched grid search (one environment per grid point) on the nominal staircase (three tanks:
+plus the constant reference (0.25, 0.2) m, the only nominal scenario that steps r2), filtered
+source, cost = the ISE in scaled units summed over both outputs; gains normalised by the loop's
+steady-state gain, k = (a, b, c)/G[q,q]; the least aggressive point within 2 % of the best cost
+seen (the three tanks' ISE has no interior minimum: the pump limits the rise, and the plain
+argmin is a relay at the grid's edge). The result is :data:`TUNED_GAINS`, with the grid and the
+costs beside it.
 """
 
 from __future__ import annotations
@@ -53,9 +55,20 @@ SIGNS: dict[str, tuple[float, ...]] = {"three_tank": (1.0, 1.0), "van_de_vusse":
 """Sign of each loop's steady-state gain (measured, module docstring)."""
 
 TUNED_GAINS: dict[str, dict[str, tuple[float, ...]]] = {
-    # per-sample gains in scaled units, one value per output q (see tuning.py for the grid search)
-    "three_tank": {"kp": (1.0, 1.0), "ki": (0.02, 0.02), "kd": (0.0, 0.0)},
-    "van_de_vusse": {"kp": (0.01, 0.01), "ki": (0.005, 0.005), "kd": (0.0, 0.0)},
+    # Per-sample gains in scaled units, one value per output q, from `python -m
+    # rknn_torch.baselines.tuning` (grid a ∈ {0.2 … 50} × b ∈ {0.005 … 5}, 80 points, then c ∈
+    # {0, 0.25, 1, 4}, then per-loop refinement; k = (a, b, c)/G[q,q]). Cost = scaled ISE summed.
+    #
+    # | plant | coarse best (a, b): cost | chosen (a, b, c) per loop          | cost   | best seen |
+    # |-------|--------------------------|------------------------------------|--------|-----------|
+    # | tanks | (20, 5): 17.25           | y1 (5, 7, 0), y2 (2.5, 5, 0)       | 17.54  | 17.21     |
+    # | VdV   | (0.5, 0.2): 0.1349       | C_B (0.35, 0.196, 0.25), T (4, 3.2, 0.25) | 0.03294 | 0.03255 |
+    #
+    # (tanks: staircase + constant-reference ISE; VdV: staircase ISE; 2 cores, 459 s and 2117 s.)
+    # The VdV T loop was still climbing at the 4th (last) round, +2× gain per round for −10 %
+    # cost: T answers Q within a sampling period, so its loop tolerates nearly any gain.
+    "three_tank": {"kp": (0.87413, 0.56561), "ki": (1.22378, 1.13122), "kd": (0.0, 0.0)},
+    "van_de_vusse": {"kp": (0.0080275, 0.24691), "ki": (0.0044954, 0.19753), "kd": (0.0057339, 0.015432)},
 }
 
 

@@ -1,0 +1,189 @@
+"""Run every controller on the paper's scenarios and compare them (issue 9).
+
+python scripts/compare.py                                   # all eight experiments, all controllers
+python scripts/compare.py --experiments tts_nominal_staircase vdv_noise_staircase --steps 300
+python scripts/compare.py --controllers rknn nmpc_rk pid --out outputs/compare/quick
+
+Controllers: ``rknn`` (the RK-NN closed loop, rknn_torch.loop.ClosedLoop), ``nmpc_rk`` (the RK-model
+NMPC: same model/EKF/estimator, Gauss–Newton on u), ``pid`` (tuned decentralised PID) and ``dompc``
+(perfect-model NMPC, do-mpc + IPOPT; only when the ``compare`` extra is installed). Every
+configuration comes from Hydra's compose of ``conf/`` (``experiment=<name>``, ``logger=none`` and
+the ``--override``s) and every metric from rknn_torch.metrics.compute_metrics, so the numbers are
+the ones ``scripts/run.py`` would report. Writes into ``--out``: ``comparison.md`` (the table),
+``comparison.json`` (all metrics), ``<experiment>.png`` (all controllers' outputs and inputs
+overlaid) and ``<experiment>__<controller>.pt`` (trajectory and metrics; ``--reuse`` skips the
+runs already there, so a comparison can be completed controller by controller).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import fields
+from datetime import datetime
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(ROOT))
+
+from rknn_torch.baselines import available_controllers, baseline_metrics, build_controller_loop  # noqa: E402
+from rknn_torch.baselines.factory import CONTROLLERS, compose_config, run_steps  # noqa: E402
+from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
+from rknn_torch.loop import Trajectory  # noqa: E402
+from rknn_torch.metrics import compute_metrics  # noqa: E402
+from rknn_torch.plants import make_plant  # noqa: E402
+
+EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml"))
+COLORS = {"rknn": "C0", "nmpc_rk": "C1", "pid": "C2", "dompc": "C3"}
+LABELS = {"rknn": "RK-NN", "nmpc_rk": "RK NMPC", "pid": "PID", "dompc": "do-mpc (perfect model)"}
+
+
+def run_one(controller: str, cfg: dict, steps: int, nmpc_iterations: int):
+    """``(trajectory, plant, metrics)`` of one controller on one composed config."""
+    settings = NMPCConfig(iterations=nmpc_iterations) if controller == "nmpc_rk" else None
+    loop, plant, reference = build_controller_loop(controller, cfg, settings)
+    wall = time.perf_counter()
+    traj = loop.run(steps)
+    wall = time.perf_counter() - wall
+    t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
+    stretches = reference.stretches(t_grid)
+    amps = {n: law["amplitude"] for n, law in cfg["case"]["param_laws"].items()}
+    m = compute_metrics(traj, plant, stretches, amps)
+    if controller != "rknn":
+        baseline_metrics(m)
+    m["wall_s"] = wall
+    m["controller"] = controller
+    return traj, plant, m
+
+
+def fmt(v: float, pct: bool = False) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    return f"{100 * v:.3f} %" if pct else f"{v:.3g}"
+
+
+def table(results: dict[str, dict[str, dict]]) -> str:
+    """The Markdown comparison table: one row per (experiment, controller, output)."""
+    head = (
+        "| experiment | controller | output | ISE | IAE | steady-state rel. err. (worst stretch) | "
+        "rmse_late | loop ms max | loop ms median | wall s |\n"
+        "|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    rows = []
+    for exp, per in results.items():
+        for ctrl, m in per.items():
+            lm = m["loop_ms"]["total"]
+            for name, o in m["outputs"].items():
+                sse = o.get("steady_state_rel_error", {}).get("worst")
+                rows.append(
+                    f"| {exp} | {ctrl} | {name} | {fmt(o['ise']['mean'])} | {fmt(o['iae']['mean'])} | "
+                    f"{fmt(sse, pct=True) if sse is not None else '–'} | {fmt(o['rmse_late']['mean'])} | "
+                    f"{lm['max']:.2f} | {lm['median']:.2f} | {m['wall_s']:.1f} |"
+                )
+    return head + "\n".join(rows) + "\n"
+
+
+def figure(exp: str, trajs: dict, plant, path: Path) -> None:
+    """Outputs (with the reference) and inputs of every controller, environment 0, overlaid."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    nq, nu = plant.n_y, plant.n_u
+    fig, axes = plt.subplots(nq + nu, 1, figsize=(9, 2.3 * (nq + nu)), sharex=True)
+    first = next(iter(trajs.values()))
+    t = first.t.numpy()
+    for q, sig in enumerate(plant.outputs):
+        ax = axes[q]
+        ax.plot(t, first.r[0, :, q].numpy(), "k--", lw=1.0, label="reference")
+        for ctrl, tr in trajs.items():
+            ax.plot(
+                tr.t.numpy(),
+                tr.y[0, :, q].numpy(),
+                color=COLORS.get(ctrl),
+                lw=1.0,
+                label=LABELS.get(ctrl, ctrl),
+            )
+        ax.set_ylabel(f"{sig.name} [{sig.unit}]")
+    for j, sig in enumerate(plant.inputs):
+        ax = axes[nq + j]
+        for ctrl, tr in trajs.items():
+            ax.plot(tr.t.numpy(), tr.u[0, :, j].numpy(), color=COLORS.get(ctrl), lw=0.8)
+        ax.set_ylabel(f"{sig.name} [{sig.unit}]")
+    axes[-1].set_xlabel(f"t [{plant.time_unit}]")
+    axes[0].legend(loc="best", fontsize=8)
+    axes[0].set_title(exp)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(
+        description="Compare RK-NN, RK NMPC, PID and do-mpc on the paper's scenarios."
+    )
+    ap.add_argument("--experiments", nargs="+", default=EXPERIMENTS, choices=EXPERIMENTS, metavar="EXP")
+    ap.add_argument("--controllers", nargs="+", default=None, choices=CONTROLLERS, metavar="CTRL")
+    ap.add_argument("--steps", type=int, default=None, help="override the reference's length")
+    ap.add_argument("--out", type=Path, default=None, help="output folder (default outputs/compare/<date>)")
+    ap.add_argument("--override", nargs="*", default=[], help="extra Hydra overrides for every run")
+    ap.add_argument("--nmpc-iterations", type=int, default=NMPCConfig.iterations)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument(
+        "--reuse",
+        action="store_true",
+        help="reuse the (experiment, controller) runs already saved in --out (<exp>__<ctrl>.pt)",
+    )
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    avail = available_controllers()
+    ctrls = args.controllers or list(avail)
+    missing = [c for c in ctrls if c not in avail]
+    if missing:
+        ap.error(f"controller(s) {missing} need the optional extra: pip install do-mpc casadi")
+    out = args.out or ROOT / "outputs" / "compare" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict[str, dict]] = {}
+    for exp in args.experiments:
+        overrides = [f"experiment={exp}", "logger=none", *args.override]
+        if args.steps is not None:
+            overrides.append(f"steps={args.steps}")
+        cfg = compose_config(overrides)
+        steps = run_steps(cfg)
+        trajs, plant = {}, None
+        results[exp] = {}
+        for ctrl in ctrls:
+            saved = out / f"{exp}__{ctrl}.pt"
+            if args.reuse and saved.exists():  # a finished (experiment, controller) of this --out
+                d = torch.load(saved, weights_only=False)
+                traj, m = Trajectory(**d["traj"]), d["metrics"]
+                plant = make_plant(cfg["plant"]["name"])
+            else:
+                traj, plant, m = run_one(ctrl, cfg, steps, args.nmpc_iterations)
+                torch.save(
+                    {"traj": {f.name: getattr(traj, f.name) for f in fields(traj)}, "metrics": m}, saved
+                )
+            trajs[ctrl] = traj
+            results[exp][ctrl] = m
+            ise = ", ".join(f"{k} {v['ise']['mean']:.3g}" for k, v in m["outputs"].items())
+            print(f"{exp:24s} {ctrl:8s} {steps} steps in {m['wall_s']:.1f} s; ISE {ise}", flush=True)
+        figure(exp, trajs, plant, out / f"{exp}.png")
+    md = table(results)
+    cmd = "python scripts/compare.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    (out / "comparison.md").write_text(f"# Controller comparison\n\n`{cmd.strip()}`\n\n{md}")
+    (out / "comparison.json").write_text(json.dumps(results, indent=2, allow_nan=True))
+    print(md)
+    print(f"files: {out}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
