@@ -396,7 +396,10 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
         try:
             from tqdm import tqdm
 
-            bar = tqdm(total=steps, initial=loop.n, desc=plain["name"], unit="step", leave=False)
+            # disable=None: no bar when stdout is not a terminal (CI logs, job launchers)
+            bar = tqdm(
+                total=steps, initial=loop.n, desc=plain["name"], unit="step", leave=False, disable=None
+            )
         except ImportError:  # pragma: no cover - tqdm is a dependency
             bar = None
     wall = time.perf_counter()
