@@ -24,6 +24,9 @@ Timing (``times_ms``): the same keys as the RK-NN loop (:data:`rknn_torch.loop.O
 ``plant``); a baseline puts its control computation under ``prediction`` (NMPC, do-mpc) or
 ``control_law`` (PID) and 0 under the keys it has no counterpart for, so ``loop_ms.total`` is
 the controller's whole time per step, comparable with the RK-NN loop's.
+
+Not supported for baselines: ``ClosedLoop.state_dict``/resume (a baseline's own state — the PID's
+error history, do-mpc's warm start — is not in it) and ``per_env`` hyperparameter grids.
 """
 
 from __future__ import annotations

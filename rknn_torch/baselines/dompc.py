@@ -41,6 +41,13 @@ with warnings.catch_warnings():
     import casadi as ca
     import do_mpc
 
+# do-mpc 5.1 calls numpy functions on CasADi values; CasADi ≥ 3.8 warns about it (FutureWarning,
+# its issue #2959) and offers the legacy behaviour, the one do-mpc was written for, silently.
+try:
+    ca.GlobalOptions.setNumpyMode(-1)
+except AttributeError:  # CasADi < 3.8: legacy behaviour is the only one
+    pass
+
 from ..config import LoopConfig
 from ..plants import Plant
 from ..scenarios.cases import Case
