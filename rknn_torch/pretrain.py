@@ -64,8 +64,12 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
    own weights — those of a default run (seed 0, environment 0, :func:`run_cold_start`) — are
    kept when no candidate beats them, so a default run warm-started from such a checkpoint is
    its cold start, bit for bit, rather than something worse; the summary says which candidate
-   was kept. Measured (scripts/warmstart_compare.py): on the three tanks the fit's
-   velocity-form response fights δu whenever a pump saturates, and no candidate qualifies.
+   was kept. Measured with the defaults (S = 2 neurons): no candidate qualifies on either
+   plant — on the three tanks the fit's velocity-form response fights δu whenever a pump
+   saturates, on Van de Vusse every candidate raises the early ISE of C_B or T by 0.3–63 %; the
+   fit kept as is (``validate_batch=0``) degrades the three-tank runs' final metrics
+   (scripts/warmstart_compare.py). With ``controller.neurons=6`` the Van de Vusse fit (W·0.75)
+   qualifies.
 
 ``pretrain.rounds`` > 1 repeats 1–2 with the fitted Θ as every environment's start (data from
 the warm-started loop, DAgger-style).

@@ -40,6 +40,7 @@ from rknn_torch.metrics import compute_metrics
 from rknn_torch.runner import build_case, build_loop, loop_config
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
+ZERO = 1e-12  # |value| below this (any unit here) counts as zero to round-off
 EXPERIMENTS = (
     "tts_nominal_staircase",
     "tts_nominal_sinusoid",
@@ -123,8 +124,8 @@ def fmt(v: float) -> str:
 def change(c: float, w: float) -> str:
     if c is None or w is None or math.isnan(c) or math.isnan(w):
         return "–"
-    if c == 0.0:
-        return "±0" if w == 0.0 else "new > 0"
+    if abs(c) <= ZERO:  # the cold value is zero to round-off: a ratio would mean nothing
+        return "±0" if abs(w) <= ZERO else "from ≈ 0"
     return f"{100.0 * (w - c) / abs(c):+.0f} %"
 
 
