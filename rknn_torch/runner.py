@@ -15,6 +15,7 @@ import json
 import math
 import os
 import time
+import typing
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -56,8 +57,6 @@ def check_keys(cfg: dict, schema: type | None = None, prefix: str = "") -> None:
     Hydra's structured config already rejects typos in overrides without ``+``; a ``+``-added key
     would otherwise reach the dataclasses as an unexpected keyword or be silently ignored.
     """
-    import dataclasses
-    import typing
 
     from .schema import RunConfig
 
