@@ -63,6 +63,9 @@ class ModelConfig:
 
     substeps: int = 1  # RK steps per sampling period
     tableau: str = "rk4"
+    # Jacobians A, ∂x̂/∂θ, J_m and G = ∂u/∂Θ: "analytic" (the paper's RK sensitivity recursions,
+    # hand-derived partials) or "autograd" (torch.func; the reference, and ~5× slower)
+    derivatives: str = "analytic"
 
 
 @dataclass

@@ -108,3 +108,67 @@ def rk_step(
         ks.append(f(xi, u, p))
     incr = sum((bi * ki for bi, ki in zip(tableau.b, ks, strict=True) if bi != 0.0))
     return x + h * incr
+
+
+JacDynamics = Callable[
+    [torch.Tensor, torch.Tensor, torch.Tensor, str], tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]
+]
+
+
+def rk_step_sensitivity(
+    f_jac: JacDynamics,
+    x: torch.Tensor,
+    u: torch.Tensor,
+    p: torch.Tensor,
+    h: float,
+    wrt: str,
+    s: torch.Tensor | None = None,
+    index: list[int] | None = None,
+    tableau: ButcherTableau = RK4,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One RK step and its forward sensitivity, propagated through the stages by the chain rule.
+
+    With ``S = ∂x/∂w`` at the start of the step (w = the initial state, the held input or some
+    parameters), every stage carries its own sensitivity:
+
+        x_i = x + h Σ_j a_ij k_j,          S_i = S + h Σ_j a_ij dk_j
+        k_i = f(x_i, u, p),                dk_i = f_x(x_i) S_i + f_w(x_i)   (f_w = 0 for w = x)
+        x⁺ = x + h Σ_i b_i k_i,            S⁺ = S + h Σ_i b_i dk_i
+
+    For RK4 these are the paper's recursions: eqs. (32)–(36) for A = ∂x⁺/∂x (w = x, S = I),
+    (40)–(44) for ∂x⁺/∂θ (w = θ, S = 0) and, chained over the horizon with u held, (50)–(55) for
+    ∂x̂[n+k]/∂u[n] (w = u, S = the previous step's). No autograd: ``f_jac`` supplies the partials
+    (a plant's :meth:`~rknn_torch.plants.base.Plant.f_jac`).
+
+    Args:
+        f_jac: ``(x, u, p, wrt) -> (f, ∂f/∂x, ∂f/∂wrt | None)``.
+        x: ``(B, n_x)``; u: ``(B, n_u)``; p: ``(B, n_p)``; h: the step size (a float).
+        wrt: ``"x"``, ``"u"`` or ``"p"``.
+        s: ``∂x/∂w (B, n_x, m)`` at the start; ``None`` = the identity (w = x) or zero (w = u, p).
+        index: for ``wrt="p"``, the columns of p (default: all).
+    Returns:
+        ``(x⁺ (B, n_x), S⁺ (B, n_x, m))``.
+    """
+    if wrt == "x" and s is None:
+        s = torch.eye(x.shape[1], dtype=x.dtype, device=x.device).expand(x.shape[0], -1, -1)
+    ks: list[torch.Tensor] = []
+    dks: list[torch.Tensor] = []
+    for i in range(tableau.stages):
+        xi, si = x, s
+        for aij, kj, dkj in zip(tableau.a[i], ks, dks, strict=True):
+            if aij != 0.0:
+                xi = xi + (h * aij) * kj
+                si = (h * aij) * dkj if si is None else si + (h * aij) * dkj
+        f, fx, fw = f_jac(xi, u, p, wrt)
+        if fw is not None and index is not None:
+            fw = fw[:, :, index]
+        if si is None:  # S_i = 0 (w = u or p, first stage of a step that starts at S = 0)
+            dk = fw
+        else:
+            dk = fx @ si if fw is None else torch.baddbmm(fw, fx, si)
+        ks.append(f)
+        dks.append(dk)
+    incr = sum((bi * ki for bi, ki in zip(tableau.b, ks, strict=True) if bi != 0.0))
+    dincr = sum((bi * dki for bi, dki in zip(tableau.b, dks, strict=True) if bi != 0.0))
+    s_next = h * dincr if s is None else s + h * dincr
+    return x + h * incr, s_next

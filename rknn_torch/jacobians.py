@@ -1,64 +1,69 @@
-"""Jacobians of the RK model by ``torch.func`` (paper eqs. 30–36, 38–44, 50–55).
+"""Jacobians of the RK model (paper eqs. 30–36, 38–44, 50–55), analytic or by ``torch.func``.
 
-Every function here differentiates a *batch-wise independent* map: environment b's output
-depends only on environment b's inputs. Then the Jacobian of the batch-summed output with
-respect to the whole batched input is exactly the stack of per-environment Jacobians,
+Every function takes ``method``:
 
-    ∂(Σ_b F(a)_b)_i / ∂a_{b',j} = ∂F(a)_{b',i} / ∂a_{b',j},
+- ``"analytic"`` (default): the paper's own recursions — the chain rule carried through the RK
+  stages alongside the states (:func:`~rknn_torch.integrators.rk_step_sensitivity`), with the
+  plant's partials from :meth:`~rknn_torch.plants.base.Plant.f_jac` (hand-derived for the
+  built-in plants, ``torch.func`` for a plant that brings none). No autograd graph, a handful of
+  small batched matrix products per stage.
+- ``"autograd"``: ``jacrev`` of the batch-summed model output (:func:`batched_jacobian`) — the
+  generic reference the tests compare the analytic path against.
 
-so one reverse-mode ``jacrev`` over ``dim(output)`` cotangents serves all B environments at
-once — no ``vmap`` of single-environment code, whose per-call overhead dominates at small sizes
-(ECOSYSTEM.md: ~10 % faster than ``vmap(jacrev)``). The functions return the primal output
-alongside (``has_aux``) so callers never evaluate the model twice.
-
-The paper's own recursions — eqs. (32)–(36) for A, (40)–(44) for ∂x̂/∂θ and (50)–(55) for
-∂ŷ/∂u — are the chain rule through the RK stages; ``tests/test_jacobians.py`` writes them out
-independently and compares.
+``tests/test_jacobians.py`` also writes the paper's recursions out independently, in numpy with
+hand derivatives, and compares both methods with them and with finite differences.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
-from torch.func import jacrev
 
+from .autodiff import batched_jacobian
 from .model import RKModel
 
+METHODS = ("analytic", "autograd")
 
-def batched_jacobian(
-    fn: Callable[[torch.Tensor], torch.Tensor], arg: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-environment Jacobian of a batch-wise independent ``fn``.
+__all__ = [
+    "METHODS",
+    "batched_jacobian",
+    "check_method",
+    "output_jacobian",
+    "param_jacobian",
+    "prediction_sensitivity",
+    "state_jacobian",
+]
 
-    Args:
-        fn: maps ``arg (B, *in)`` to ``out (B, *out)``, environment by environment.
-        arg: the point ``(B, *in)``.
-    Returns:
-        ``(jac (B, *out, *in), out (B, *out))``.
-    """
 
-    def summed(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out = fn(a)
-        return out.sum(0), out
-
-    jac, out = jacrev(summed, has_aux=True)(arg)  # jac: (*out, B, *in)
-    n_out = out.dim() - 1
-    return jac.movedim(n_out, 0), out
+def check_method(method: str) -> None:
+    """Raise ``ValueError`` naming the choices unless ``method`` is one of :data:`METHODS`."""
+    if method not in METHODS:
+        raise ValueError(f"derivatives must be one of {METHODS}, got {method!r}")
 
 
 def state_jacobian(
-    model: RKModel, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor
+    model: RKModel, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor, method: str = "analytic"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """EKF transition Jacobian ``A = ∂f̂/∂x`` at ``(x, u, θ)`` — eqs. (30)–(36).
 
     Returns ``(A (B, n_x, n_x), x_next (B, n_x))``.
     """
+    check_method(method)
+    if method == "analytic":
+        x_next, a = model.step_sensitivity(x, u, p, "x")
+        return a, x_next
     return batched_jacobian(lambda xx: model.step(xx, u, p), x)
 
 
-def output_jacobian(model: RKModel, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def output_jacobian(
+    model: RKModel, x: torch.Tensor, u: torch.Tensor, method: str = "analytic"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Measurement Jacobian ``H = ∂g/∂x`` — eq. (30). Returns ``(H (B, n_y, n_x), y (B, n_y))``."""
+    check_method(method)
+    if method == "analytic":
+        y, H, _ = model.plant.g_jac(x, u)
+        return H, y
     return batched_jacobian(lambda xx: model.plant.g(xx, u), x)
 
 
@@ -68,6 +73,7 @@ def param_jacobian(
     u: torch.Tensor,
     p: torch.Tensor,
     index: Sequence[int],
+    method: str = "analytic",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Sensitivity of the next state to selected parameters, ``∂x̂[n+1]/∂θ_idx`` — eqs. (38), (40)–(44).
 
@@ -76,6 +82,10 @@ def param_jacobian(
     Returns:
         ``(dx_dtheta (B, n_x, n_θ), x_next (B, n_x))``.
     """
+    check_method(method)
+    if method == "analytic":
+        x_next, sens = model.step_sensitivity(x, u, p, "p", index=list(index))
+        return sens, x_next
     idx = torch.as_tensor(list(index), dtype=torch.long, device=p.device)
 
     def step_of_theta(theta: torch.Tensor) -> torch.Tensor:
@@ -85,10 +95,19 @@ def param_jacobian(
 
 
 def prediction_sensitivity(
-    model: RKModel, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor, horizon: int
+    model: RKModel,
+    x: torch.Tensor,
+    u: torch.Tensor,
+    p: torch.Tensor,
+    horizon: int,
+    method: str = "analytic",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """K-step output sensitivities ``∂ŷ[n+k]/∂u[n]`` with ``u`` held — eqs. (50)–(55).
 
     Returns ``(dy_du (B, K, n_y, n_u), y_pred (B, K, n_y))``.
     """
+    check_method(method)
+    if method == "analytic":
+        _, y, dy = model.rollout_sensitivity(x, u, p, horizon)
+        return dy, y
     return batched_jacobian(lambda uu: model.rollout(x, uu, p, horizon)[1], u)

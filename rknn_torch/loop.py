@@ -239,6 +239,7 @@ class ClosedLoop:
             clip_state=True,
             gate=ec.gate,
             gate_patience=ec.gate_patience,
+            derivatives=cfg.model.derivatives,
         )
         self.p_hat = pl.nominal_params(B, dt, dev)
         est_names = cfg.estimator.params if cfg.estimator.params is not None else list(case.estimate)
@@ -250,6 +251,7 @@ class ClosedLoop:
                 self.p_hat,
                 gain=cfg.estimator.gain,
                 min_curvature=cfg.estimator.min_curvature,
+                derivatives=cfg.model.derivatives,
             )
         self.estimated = tuple(est_names)
         self._est_idx = pl.param_index(list(est_names)) if est_names else []
@@ -339,7 +341,14 @@ class ClosedLoop:
         t4 = clock()
         # 5: prediction, objective, J_m, δu
         problem = PredictionProblem(
-            self.model, x_hat, self.p_hat, r_s[:, 1:], u_base, self.sqrt_lam, self.sqrt_bound
+            self.model,
+            x_hat,
+            self.p_hat,
+            r_s[:, 1:],
+            u_base,
+            self.sqrt_lam,
+            self.sqrt_bound,
+            self.cfg.model.derivatives,
         )
         e, jm = problem.residual_and_jacobian(u_minus)
         F = objective(e)

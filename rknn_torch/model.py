@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from ._checks import check_shape
-from .integrators import RK4, ButcherTableau, get_tableau, rk_step
+from .integrators import RK4, ButcherTableau, get_tableau, rk_step, rk_step_sensitivity
 from .plants.base import Plant
 
 
@@ -84,6 +84,52 @@ class RKModel(nn.Module):
             xs.append(x)
             ys.append(self.plant.g(x, u))
         return torch.stack(xs, dim=1), torch.stack(ys, dim=1)
+
+    def step_sensitivity(
+        self,
+        x: torch.Tensor,
+        u: torch.Tensor,
+        p: torch.Tensor,
+        wrt: str,
+        s: torch.Tensor | None = None,
+        index: list[int] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One sampling period with its forward sensitivity (substeps chained).
+
+        ``wrt="x"``: A = ∂x̂[n+1]/∂x̂[n] (eqs. 30–36); ``"p"``: ∂x̂[n+1]/∂θ for the columns
+        ``index`` (eqs. 38–44); ``"u"``: ∂x̂[n+1]/∂u[n] given ``s = ∂x̂[n]/∂u`` (eqs. 50–55).
+        See :func:`~rknn_torch.integrators.rk_step_sensitivity`. Returns ``(x̂[n+1], S⁺)``.
+        """
+        h = self.T_s / self.substeps
+        for _ in range(self.substeps):
+            x, s = rk_step_sensitivity(self.plant.f_jac, x, u, p, h, wrt, s, index, self.tableau)
+        return x, s
+
+    def rollout_sensitivity(
+        self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor, horizon: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`rollout` with the output sensitivities to the held input — eqs. (45)–(55).
+
+        Returns ``x_pred (B, K, n_x)``, ``y_pred (B, K, n_y)`` and
+        ``dy_du (B, K, n_y, n_u)`` = ∂ŷ[n+k]/∂u[n] = H ∂x̂[n+k]/∂u[n] (+ ∂g/∂u).
+        """
+        if horizon < 1:
+            raise ValueError(f"horizon K must be ≥ 1, got {horizon}")
+        plant = self.plant
+        sel = plant.output_states
+        xs, ys, dys = [], [], []
+        s = None
+        for _ in range(horizon):
+            x, s = self.step_sensitivity(x, u, p, "u", s)
+            xs.append(x)
+            if sel is not None:  # y = x[:, sel]: H S is a row selection
+                ys.append(plant.g(x, u))
+                dys.append(s[:, list(sel)])
+            else:
+                y, H, gu = plant.g_jac(x, u)
+                ys.append(y)
+                dys.append(H @ s if gu is None else torch.baddbmm(gu, H, s))
+        return torch.stack(xs, dim=1), torch.stack(ys, dim=1), torch.stack(dys, dim=1)
 
     def checked_rollout(
         self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor, horizon: int

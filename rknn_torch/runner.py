@@ -27,6 +27,7 @@ from .checkpoint import load_controller, save_controller
 from .config import ControllerConfig, EKFConfig, EstimatorConfig, LoopConfig, ModelConfig, SimConfig
 from .control.features import PAPER_FEATURES, FeatureSpec
 from .control.lm import LMConfig
+from .jacobians import METHODS
 from .loop import GRID_KEYS, OPERATIONS, ClosedLoop, Trajectory, slice_trajectory
 from .metrics import compute_metrics, flatten_metrics
 from .plants import PLANTS, Plant, make_plant
@@ -131,6 +132,12 @@ def validate(cfg: dict) -> None:
         "controller.lm.jacobian",
         "'structured' or 'full'",
         lm["jacobian"],
+    )
+    _require(
+        cfg["model"]["derivatives"] in METHODS,
+        "model.derivatives",
+        " or ".join(repr(m) for m in METHODS),
+        cfg["model"]["derivatives"],
     )
     case = cfg["case"]
     ns = case["noise_std"]

@@ -1,6 +1,6 @@
 """Soak test: a long run of the three-tank noise case, checked in chunks.
 
-    python scripts/soak.py [--steps 100000] [--batch 256] [--chunk 1000] [--out outputs/soak]
+    python scripts/soak.py [--steps 100000] [--batch 256] [--chunk 1000] [--out outputs/soak] [--threads N]
 
 Runs the loop in chunks (a reference that switches between two set-points every 400 steps) and
 after each chunk checks: no non-finite value in u, Θ or the EKF covariance; |Θ| and trace(P)
@@ -72,7 +72,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--chunk", type=int, default=1000)
     ap.add_argument("--out", default="outputs/soak")
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     res = soak(args.steps, args.batch, args.chunk, Path(args.out))
     print(f"soak {'passed' if res['ok'] else 'FAILED'}: {args.steps} steps × {args.batch} environments")
     sys.exit(0 if res["ok"] else 1)

@@ -101,16 +101,24 @@ def test_a_non_finite_residual_rejects_the_lm_step_and_keeps_the_weights(monkeyp
     """Numerical fault: the residual of environment 1 turns NaN at step 40 (both in the first
     evaluation and the LM trial) — Θ of that environment must be kept, u must stay finite."""
     original = objective_mod.PredictionProblem.residual
+    original_rj = objective_mod.PredictionProblem.residual_and_jacobian
     state = {"n": 0}
 
-    def poisoned(self, u_s):
-        e = original(self, u_s)
+    def poison(e):
         if state["n"] == 40:
             e = e.clone()
             e[1] = float("nan")
         return e
 
+    def poisoned(self, u_s):
+        return poison(original(self, u_s))
+
+    def poisoned_rj(self, u_s):
+        e, jm = original_rj(self, u_s)
+        return poison(e), jm
+
     monkeypatch.setattr(objective_mod.PredictionProblem, "residual", poisoned)
+    monkeypatch.setattr(objective_mod.PredictionProblem, "residual_and_jacobian", poisoned_rj)
     cfg = LoopConfig(batch=2)
     loop = ClosedLoop("three_tank", Case(), Constant((0.25, 0.2)), cfg)
     tr40 = loop.run(40)

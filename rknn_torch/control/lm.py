@@ -106,7 +106,10 @@ def lm_direction(
     """
     Z = theta.shape[-1]
     if jacobian == "structured":
-        g, _ = batched_jacobian(lambda th: controller.control(th, c), theta)  # (B, R, Z)
+        if problem.derivatives == "analytic":
+            _, g = controller.control_jacobian(theta, c)  # (B, R, Z)
+        else:
+            g, _ = batched_jacobian(lambda th: controller.control(th, c), theta)
         m = jm.transpose(1, 2) @ jm  # (B, R, R)
         R = m.shape[-1]
         eye = torch.eye(R, dtype=m.dtype, device=m.device)

@@ -21,8 +21,11 @@ Decisions (DESIGN.md):
   exactly): F is then the paper's objective plus a penalty that is zero inside the bounds.
 - Everything is in the controller's scaled coordinates (u ∈ [0,1], y by the plant's scale).
 
-``J_m = ∂ê/∂u`` (eq. 11) comes from torch.func; its last R rows are diag(√λ) (eq. 11 writes a
-full row of √λ_r — the derivative of √λ_r (u_r − u_r[n−1]) is diagonal).
+``J_m = ∂ê/∂u`` (eq. 11): its prediction rows are −∂ŷ[n+k]/∂u[n], from the paper's recursions
+(50)–(55) carried through the RK stages (``derivatives="analytic"``, the default) or from
+``torch.func`` (``"autograd"``, the reference); its √λ rows are diag(√λ) (eq. 11 writes a full
+row of √λ_r — the derivative of √λ_r (u_r − u_r[n−1]) is diagonal), the bound rows
+√κ·diag(1[u > 1] + 1[u < 0]).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..jacobians import batched_jacobian
+from ..jacobians import batched_jacobian, check_method
 from ..model import RKModel
 
 
@@ -48,6 +51,8 @@ class PredictionProblem:
         sqrt_lam: √λ ``(R,)`` or per environment ``(B, R)``.
         sqrt_bound: √κ of the input-bound penalty (0 = none, the paper's eq. 5 exactly); a float or
             a per-environment ``(B, 1)`` tensor.
+        derivatives: ``"analytic"`` (the RK sensitivity recursions) or ``"autograd"`` (torch.func),
+            for J_m here and for G = ∂u/∂Θ in the structured LM step.
     """
 
     model: RKModel
@@ -57,6 +62,14 @@ class PredictionProblem:
     u_prev: torch.Tensor
     sqrt_lam: torch.Tensor
     sqrt_bound: float | torch.Tensor = 0.0
+    derivatives: str = "analytic"
+
+    def __post_init__(self) -> None:
+        check_method(self.derivatives)
+
+    @property
+    def has_bound_rows(self) -> bool:
+        return isinstance(self.sqrt_bound, torch.Tensor) or self.sqrt_bound > 0
 
     @property
     def horizon(self) -> int:
@@ -74,14 +87,32 @@ class PredictionProblem:
         e = self.r - self.predict(u_s)  # (B, K, Q)
         e = e.transpose(1, 2).reshape(e.shape[0], -1)  # q-major: e_1[n+1..n+K], e_2[…]
         parts = [e, self.sqrt_lam * (u_s - self.u_prev)]
-        if isinstance(self.sqrt_bound, torch.Tensor) or self.sqrt_bound > 0:
+        if self.has_bound_rows:
             parts.append(self.sqrt_bound * bound_violation(u_s))
         return torch.cat(parts, dim=1)
 
     def residual_and_jacobian(self, u_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(ê, J_m = ∂ê/∂u (B, rows, R))`` — eqs. (5), (11), (50)–(55)."""
-        jm, e = batched_jacobian(self.residual, u_s)
-        return e, jm
+        if self.derivatives == "autograd":
+            jm, e = batched_jacobian(self.residual, u_s)
+            return e, jm
+        plant = self.model.plant
+        B, R = u_s.shape
+        _, y, dy = self.model.rollout_sensitivity(self.x, plant.unscale_u(u_s), self.p, self.horizon)
+        lo, hi = plant.u_bounds(u_s)
+        y_scale = plant.as_tensor(plant.y_scale, u_s)
+        e = self.r - plant.scale_y(y)  # (B, K, Q)
+        e = e.transpose(1, 2).reshape(B, -1)  # q-major, as in residual()
+        # ∂ŷ_s/∂u_s = diag(1/y_scale) ∂y/∂u diag(u_max − u_min); the residual is r − ŷ
+        jp = dy * ((hi - lo) / y_scale.unsqueeze(-1))  # (B, K, Q, R)
+        jp = -jp.transpose(1, 2).reshape(B, -1, R)
+        e_parts = [e, self.sqrt_lam * (u_s - self.u_prev)]
+        j_parts = [jp, torch.diag_embed(self.sqrt_lam.expand(B, R))]
+        if self.has_bound_rows:
+            e_parts.append(self.sqrt_bound * bound_violation(u_s))
+            outside = ((u_s > 1.0) | (u_s < 0.0)).to(u_s.dtype)
+            j_parts.append(torch.diag_embed(self.sqrt_bound * outside))
+        return torch.cat(e_parts, dim=1), torch.cat(j_parts, dim=1)
 
 
 def bound_violation(u_s: torch.Tensor) -> torch.Tensor:

@@ -76,3 +76,43 @@ def rbf_forward(layout: RBFLayout, c: torch.Tensor, theta: torch.Tensor) -> torc
     d2 = ((c.unsqueeze(1) - rho) ** 2).sum(-1)  # (B, S)
     psi = torch.exp(-d2 / (sigma * sigma))
     return torch.einsum("brs,bs->br", w, psi)
+
+
+def rbf_forward_jac(
+    layout: RBFLayout, c: torch.Tensor, theta: torch.Tensor, n_in: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Eq. (64)–(65) with its partial derivatives (the ingredients of eqs. 72–76).
+
+    With ψ_s = exp(−d_s/σ_s²), d_s = ‖C − ρ_s‖², a_rs = w_rs ψ_s and σ = σ_min + softplus(s):
+
+        ∂K_r/∂w_r's = δ_rr' ψ_s
+        ∂K_r/∂ρ_sj  = 2 a_rs (C_j − ρ_sj)/σ_s²
+        ∂K_r/∂s_s   = 2 a_rs d_s/σ_s³ · sigmoid(s_s)
+        ∂K_r/∂C_j   = −Σ_s ∂K_r/∂ρ_sj
+
+    Unlike eqs. (72)–(75), this keeps the cross terms ∂K_r/∂(·) of the other outputs' weights
+    (zero for w, non-zero for ρ and σ, which all outputs share).
+
+    Args:
+        c: features ``(B, N)``; theta: ``(B, Z)``; n_in: how many leading features to
+            differentiate by (the controller needs only the u part, n_in = R).
+    Returns:
+        ``K (B, R)``, ``∂K/∂Θ (B, R, Z)`` in Θ's layout (68), ``∂K/∂C[:, :n_in] (B, R, n_in)``.
+    """
+    S, R, N = layout.S, layout.R, layout.N
+    w, rho, sigma = layout.split(theta)
+    diff = c.unsqueeze(1) - rho  # (B, S, N)
+    d2 = (diff * diff).sum(-1)  # (B, S)
+    inv = 1.0 / (sigma * sigma)
+    psi = torch.exp(-d2 * inv)  # (B, S)
+    a = w * psi.unsqueeze(1)  # (B, R, S)
+    k = a.sum(-1)
+    B = c.shape[0]
+    d_w = torch.zeros(B, R, R, S, dtype=c.dtype, device=c.device)
+    d_w.diagonal(dim1=1, dim2=2).copy_(psi.unsqueeze(-1).expand(B, S, R))
+    g = (2.0 * inv).unsqueeze(-1) * diff  # (B, S, N): ∂(−d_s/σ_s²)/∂ρ_sj
+    d_rho = a.unsqueeze(-1) * g.unsqueeze(1)  # (B, R, S, N)
+    d_s = a * (2.0 * d2 * inv / sigma * torch.sigmoid(theta[:, R * S + S * N :])).unsqueeze(1)  # (B, R, S)
+    d_theta = torch.cat([d_w.reshape(B, R, R * S), d_rho.reshape(B, R, S * N), d_s], dim=2)
+    d_c = -(a @ g[:, :, :n_in])  # (B, R, n_in)
+    return k, d_theta, d_c

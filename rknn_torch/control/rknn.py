@@ -17,7 +17,7 @@ from torch import nn
 
 from .._checks import check_shape
 from ..integrators import RK4, ButcherTableau, get_tableau, rk_step
-from .rbf import RBFLayout, rbf_forward
+from .rbf import RBFLayout, rbf_forward, rbf_forward_jac
 
 
 class RKNNController(nn.Module):
@@ -60,6 +60,38 @@ class RKNNController(nn.Module):
         """Eq. (62)–(63) without checks (the hot path): ``u[n] (B, R)``."""
         R = self.layout.R
         return rk_step(self._slope, c[:, :R], c[:, R:], theta, self.T_c, self.tableau)
+
+    def control_jacobian(self, theta: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``u[n] (B, R)`` and ``G = ∂u[n]/∂Θ (B, R, Z)`` — eqs. (62)–(63) differentiated (72–76).
+
+        The chain rule through the controller's RK stages (u[n−1] and Ω[n] do not depend on Θ):
+
+            u_i = u[n−1] + T_c Σ_j a_ij K_j,        U_i = T_c Σ_j a_ij dK_j
+            dK_i = ∂N/∂u(u_i) U_i + ∂N/∂Θ(u_i),     G = T_c Σ_i b_i dK_i
+
+        with the RBF partials of :func:`~rknn_torch.control.rbf.rbf_forward_jac`. This is the
+        structured LM path's G (DESIGN.md); ``tests/test_rbf_controller.py`` compares it with
+        ``torch.func`` and with finite differences.
+        """
+        R = self.layout.R
+        tab = self.tableau
+        u0, omega = c[:, :R], c[:, R:]
+        tc = self.T_c.unsqueeze(-1) if isinstance(self.T_c, torch.Tensor) else self.T_c  # (B, 1, 1)
+        tc_u = self.T_c  # (B, 1) or float, for the (B, R) stage values
+        ks: list[torch.Tensor] = []
+        dks: list[torch.Tensor] = []
+        for i in range(tab.stages):
+            ui, dui = u0, None
+            for aij, kj, dkj in zip(tab.a[i], ks, dks, strict=True):
+                if aij != 0.0:
+                    ui = ui + (tc_u * aij) * kj
+                    dui = (tc * aij) * dkj if dui is None else dui + (tc * aij) * dkj
+            k, d_theta, d_u = rbf_forward_jac(self.layout, torch.cat([ui, omega], dim=1), theta, R)
+            ks.append(k)
+            dks.append(d_theta if dui is None else torch.baddbmm(d_theta, d_u, dui))
+        incr = sum((bi * ki for bi, ki in zip(tab.b, ks, strict=True) if bi != 0.0))
+        dincr = sum((bi * dki for bi, dki in zip(tab.b, dks, strict=True) if bi != 0.0))
+        return u0 + tc_u * incr, tc * dincr
 
     def forward(self, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """``u[n] (B, R)`` from weights ``Θ (B, Z)`` and features ``C[n] (B, N)``."""

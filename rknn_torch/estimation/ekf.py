@@ -65,7 +65,7 @@ from __future__ import annotations
 import torch
 
 from .._checks import check_float, check_shape
-from ..jacobians import output_jacobian, state_jacobian
+from ..jacobians import check_method, output_jacobian, state_jacobian
 from ..model import RKModel, expand_params
 
 __all__ = ["RKEKF", "validate_covariance"]
@@ -172,7 +172,10 @@ class RKEKF:
         clip_state: bool = False,
         gate: float | None = None,
         gate_patience: int = 5,
+        derivatives: str = "analytic",
     ) -> None:
+        check_method(derivatives)
+        self.derivatives = derivatives
         self.model = model
         self.plant = model.plant
         n_x, n_y = self.plant.n_x, self.plant.n_y
@@ -251,7 +254,7 @@ class RKEKF:
         p = expand_params(p, self.batch, self.plant.n_p)
         if p.dtype != self.x.dtype:
             raise TypeError(f"p: expected dtype {self.x.dtype} (same as the filter), got {p.dtype}")
-        A, x_new = state_jacobian(self.model, self.x, u, p)  # eqs. (30)–(36)
+        A, x_new = state_jacobian(self.model, self.x, u, p, self.derivatives)  # eqs. (30)–(36)
         P_new = A @ self.P @ A.transpose(1, 2) + self.Q
         P_new = 0.5 * (P_new + P_new.transpose(1, 2))
         ok = torch.isfinite(x_new).all(dim=1) & torch.isfinite(P_new).all(dim=(1, 2))
@@ -282,7 +285,7 @@ class RKEKF:
             u = self._u_last
         self._check("u", u, self.plant.n_u)
         x_pr, P_pr = self.x, self.P
-        H, y_hat = output_jacobian(self.model, x_pr, u)  # eq. (30), at the prior
+        H, y_hat = output_jacobian(self.model, x_pr, u, self.derivatives)  # eq. (30), at the prior
         measured = torch.isfinite(y).all(dim=1)
         innovation = y - y_hat
         nu = torch.where(measured[:, None], innovation, torch.zeros_like(innovation))

@@ -56,7 +56,7 @@ from collections.abc import Sequence
 import torch
 
 from .._checks import check_float, check_shape
-from ..jacobians import param_jacobian
+from ..jacobians import check_method, param_jacobian
 from ..model import RKModel
 
 __all__ = ["RKParameterEstimator"]
@@ -92,7 +92,10 @@ class RKParameterEstimator:
         min_curvature: float = 1e-10,
         state_scale: torch.Tensor | Sequence[float] | None = None,
         clip: bool = True,
+        derivatives: str = "analytic",
     ) -> None:
+        check_method(derivatives)
+        self.derivatives = derivatives
         self.model = model
         plant = self.plant = model.plant
         names = (names,) if isinstance(names, str) else tuple(names)
@@ -203,7 +206,9 @@ class RKParameterEstimator:
         x_next = torch.where(okc, x_next, torch.zeros_like(x_next))
         u_prev = torch.where(okc, u_prev, torch.zeros_like(u_prev))
 
-        sens, x_hat = param_jacobian(self.model, x_prev, u_prev, self.p, self.index)  # eqs. (40)–(44)
+        sens, x_hat = param_jacobian(
+            self.model, x_prev, u_prev, self.p, self.index, self.derivatives
+        )  # eqs. (40)–(44)
         e = x_next - x_hat  # eq. (39)
         d = self.state_scale
         r = e / d

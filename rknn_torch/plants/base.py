@@ -20,6 +20,10 @@ import torch
 from torch import nn
 
 from .._checks import check_float, check_shape
+from ..autodiff import batched_jacobian
+
+WRT = ("x", "u", "p")
+"""The arguments of ``f`` a sensitivity may be taken with respect to (see :meth:`Plant.f_jac`)."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,15 @@ class Plant(nn.Module):
         y_offset, y_scale: controller coordinates ``y_s = (y - y_offset) / y_scale``.
         x0:              a steady state (also the default initial state).
         u0:              the input that holds ``x0`` steady.
+        output_states:   indices of the measured states when ``g`` is the selection
+                         ``y = x[:, output_states]`` (then ``H = ∂g/∂x`` is a constant and
+                         :meth:`g_jac` needs no autograd); ``None`` for any other ``g``.
+
+    Derivatives: :meth:`f_jac` and :meth:`g_jac` default to ``torch.func`` (correct for any
+    ``f``/``g``); a plant may override them with hand-written partials, which the RK
+    sensitivities (:func:`rknn_torch.integrators.rk_step_sensitivity`) then use at a fraction of
+    the cost. An override must agree with the default — ``tests/test_plants.py`` checks both
+    plants against it and against finite differences.
     """
 
     name: ClassVar[str]
@@ -68,6 +81,7 @@ class Plant(nn.Module):
     y_scale: ClassVar[tuple[float, ...]]
     x0: ClassVar[tuple[float, ...]]
     u0: ClassVar[tuple[float, ...]]
+    output_states: ClassVar[tuple[int, ...] | None] = None
 
     # ---- sizes -----------------------------------------------------------------------------
     @property
@@ -98,6 +112,48 @@ class Plant(nn.Module):
     def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Measured outputs ``y (B, n_y)`` from ``x (B, n_x)`` and ``u (B, n_u)`` (eq. 17)."""
         raise NotImplementedError
+
+    def f_jac(
+        self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor, wrt: str = "x"
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """``f`` with its partial derivatives — the ingredients of eqs. (32)–(36), (40)–(44), (50)–(55).
+
+        Args:
+            x, u, p: as for :meth:`f`.
+            wrt: the second derivative returned besides ``∂f/∂x``: ``"u"`` → ``∂f/∂u``,
+                ``"p"`` → ``∂f/∂p`` (all parameters), ``"x"`` → none.
+        Returns:
+            ``(f (B, n_x), ∂f/∂x (B, n_x, n_x), ∂f/∂u (B, n_x, n_u) | ∂f/∂p (B, n_x, n_p) | None)``.
+
+        This default differentiates :meth:`f` by ``torch.func``; the built-in plants override it
+        with their hand-derived partials.
+        """
+        if wrt not in WRT:
+            raise ValueError(f"wrt must be one of {WRT}, got {wrt!r}")
+        nx, nu = x.shape[1], u.shape[1]
+
+        def fn(z: torch.Tensor) -> torch.Tensor:
+            return self.f(z[:, :nx], z[:, nx : nx + nu], z[:, nx + nu :])
+
+        jac, f = batched_jacobian(fn, torch.cat([x, u, p], dim=1))
+        other = {"x": None, "u": jac[:, :, nx : nx + nu], "p": jac[:, :, nx + nu :]}[wrt]
+        return f, jac[:, :, :nx], other
+
+    def g_jac(
+        self, x: torch.Tensor, u: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """``(y (B, n_y), H = ∂g/∂x (B, n_y, n_x), ∂g/∂u (B, n_y, n_u) | None)`` — eq. (30).
+
+        ``∂g/∂u`` is ``None`` where ``g`` does not depend on ``u``. With ``output_states`` set, H is
+        the constant selection matrix (no autograd); otherwise ``torch.func`` differentiates ``g``.
+        """
+        if self.output_states is not None:
+            idx = list(self.output_states)
+            H = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)[idx]
+            return self.g(x, u), H.expand(x.shape[0], -1, -1), None
+        nx = x.shape[1]
+        jac, y = batched_jacobian(lambda z: self.g(z[:, :nx], z[:, nx:]), torch.cat([x, u], dim=1))
+        return y, jac[:, :, :nx], jac[:, :, nx:]
 
     def forward(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """Checked ``f``: validates shapes and dtypes, then returns ``dx/dt (B, n_x)``."""
@@ -147,12 +203,23 @@ class Plant(nn.Module):
                 )
 
     # ---- bounds and scales -----------------------------------------------------------------
-    def _vec(self, vals, like: torch.Tensor) -> torch.Tensor:
-        return torch.tensor(vals, dtype=like.dtype, device=like.device)
+    def as_tensor(self, vals: tuple[float, ...], like: torch.Tensor) -> torch.Tensor:
+        """A constant vector (bounds, scales) as a tensor of ``like``'s dtype and device.
+
+        Cached per (values, dtype, device): the loop asks for the same few constants every step,
+        and building a tensor from a tuple costs more than the arithmetic at B = 1. The result
+        is shared — treat it as read-only.
+        """
+        key = (vals, like.dtype, like.device)
+        cache = self.__dict__.setdefault("_const_cache", {})
+        t = cache.get(key)
+        if t is None:
+            t = cache[key] = torch.tensor(vals, dtype=like.dtype, device=like.device)
+        return t
 
     def u_bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(u_min, u_max)`` as ``(n_u,)`` tensors of ``like``'s dtype and device."""
-        return self._vec(self.u_min, like), self._vec(self.u_max, like)
+        return self.as_tensor(self.u_min, like), self.as_tensor(self.u_max, like)
 
     def clip_u(self, u: torch.Tensor) -> torch.Tensor:
         """Clip a physical input ``(…, n_u)`` to the input bounds (eq. 15–16)."""
@@ -161,9 +228,9 @@ class Plant(nn.Module):
 
     def clip_x(self, x: torch.Tensor) -> torch.Tensor:
         """Keep a physical state inside the plant's physical bounds (e.g. levels ≥ 0)."""
-        lo = [(-torch.inf if v is None else v) for v in self.x_min]
-        hi = [(torch.inf if v is None else v) for v in self.x_max]
-        return torch.maximum(torch.minimum(x, self._vec(hi, x)), self._vec(lo, x))
+        lo = tuple((-torch.inf if v is None else v) for v in self.x_min)
+        hi = tuple((torch.inf if v is None else v) for v in self.x_max)
+        return torch.maximum(torch.minimum(x, self.as_tensor(hi, x)), self.as_tensor(lo, x))
 
     def scale_u(self, u: torch.Tensor) -> torch.Tensor:
         """Physical input → controller coordinates in [0, 1] by the bounds."""
@@ -177,11 +244,11 @@ class Plant(nn.Module):
 
     def scale_y(self, y: torch.Tensor) -> torch.Tensor:
         """Physical output → controller coordinates ``(y - y_offset) / y_scale``."""
-        return (y - self._vec(self.y_offset, y)) / self._vec(self.y_scale, y)
+        return (y - self.as_tensor(self.y_offset, y)) / self.as_tensor(self.y_scale, y)
 
     def unscale_y(self, y_s: torch.Tensor) -> torch.Tensor:
         """Controller coordinates → physical output."""
-        return self._vec(self.y_offset, y_s) + y_s * self._vec(self.y_scale, y_s)
+        return self.as_tensor(self.y_offset, y_s) + y_s * self.as_tensor(self.y_scale, y_s)
 
     def steady_state(
         self, batch: int = 1, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu"

@@ -85,6 +85,27 @@ def signed_sqrt(d: torch.Tensor, eps: float) -> torch.Tensor:
     return torch.sign(d) * torch.sqrt(torch.abs(d))
 
 
+def signed_sqrt_and_slope(d: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`signed_sqrt` and its derivative.
+
+    Smoothed: ``s = d ρ^(-1/4)``, ``s' = ρ^(-5/4) (d²/2 + ε²)`` with ``ρ = d² + ε²``.
+    Exact (ε = 0): ``s' = 1 / (2 sqrt|d|)``, infinite at d = 0 — the reason for the smoothing.
+    """
+    if eps > 0.0:
+        d2 = d * d
+        rho = d2 + eps * eps
+        q = rho.pow(-0.25)
+        return d * q, q * (0.5 * d2 + eps * eps) / rho
+    root = torch.sqrt(torch.abs(d))
+    return torch.sign(d) * root, 0.5 / root
+
+
+# The five orifice flows q_k = az_k c s(D_k·h) in the order (13, 32, 10, 20, 30) of ``p``, their
+# head differences D (h ↦ (h1 − h3, h3 − h2, h1, h2, h3)) and where they go, N (dh/dt = (B u + N q)/A).
+_D = ((1.0, 0.0, 1.0, 0.0, 0.0), (0.0, -1.0, 0.0, 1.0, 0.0), (-1.0, 1.0, 0.0, 0.0, 1.0))  # (3, 5): d = h D
+_N = ((-1.0, 0.0, -1.0, 0.0, 0.0), (0.0, 1.0, 0.0, -1.0, 0.0), (1.0, -1.0, 0.0, 0.0, -1.0))  # (3, 5)
+
+
 @register_plant
 class ThreeTank(Plant):
     name = "three_tank"
@@ -120,6 +141,7 @@ class ThreeTank(Plant):
     y_scale = (0.1, 0.1)
     x0 = (0.2, 0.15, 0.14299910804198854)
     u0 = (5.324744548906206e-05, 3.420923132183096e-05)
+    output_states = (0, 1)
 
     def __init__(self, flow_eps: float = 1e-4) -> None:
         super().__init__()
@@ -146,6 +168,52 @@ class ThreeTank(Plant):
         dh2 = (u2 + q32 - q20) / area
         dh3 = (q13 - q32 - q30) / area
         return torch.cat([dh1, dh2, dh3], dim=1)
+
+    def f_jac(
+        self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor, wrt: str = "x"
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Eq. (77)–(78) with hand-derived partials (see :meth:`Plant.f_jac`).
+
+        In matrix form the five flows are ``q = az ⊙ c s(h D)`` (D: head differences, 3 × 5) and
+        ``dh/dt = (B u + N q) / A`` (N: where each flow goes, 3 × 5; B: pumps into tanks 1, 2):
+
+            ∂f/∂h  = N diag(az c s'(h D)) Dᵀ / A
+            ∂f/∂u  = B / A
+            ∂f/∂az_k = N_k c s_k / A,  ∂f/∂A = −f/A,  ∂f/∂Sn = φ/Sn,  ∂f/∂g = φ/(2g)
+
+        with φ = N q / A the flow part of f (c = Sn sqrt(2g) is linear in Sn and ∝ sqrt(g)).
+        """
+        D, N = self._incidence(x)
+        az, area, sn, grav = p[:, 0:5], p[:, 5:6], p[:, 6:7], p[:, 7:8]
+        c = sn * torch.sqrt(2.0 * grav)
+        s, ds = signed_sqrt_and_slope(x @ D, self.flow_eps)  # (B, 5) each
+        coef = az * (c / area)  # (B, 5)
+        phi = (coef * s) @ N.T  # (B, 3): N q / A
+        inv_a = 1.0 / area
+        f = phi + torch.cat([u * inv_a, torch.zeros_like(inv_a)], dim=1)
+        fx = ((coef * ds).unsqueeze(1) * N) @ D.T  # (B, 3, 3)
+        if wrt == "x":
+            return f, fx, None
+        if wrt == "u":
+            fu = torch.zeros(x.shape[0], 3, 2, dtype=x.dtype, device=x.device)
+            fu[:, 0, 0] = inv_a[:, 0]
+            fu[:, 1, 1] = inv_a[:, 0]
+            return f, fx, fu
+        if wrt == "p":
+            f_az = (c * inv_a * s).unsqueeze(1) * N  # (B, 3, 5)
+            rest = torch.stack([-f * inv_a, phi / sn, phi / (2.0 * grav)], dim=2)  # A, Sn, g
+            return f, fx, torch.cat([f_az, rest], dim=2)
+        raise ValueError(f"wrt must be 'x', 'u' or 'p', got {wrt!r}")
+
+    def _incidence(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        key = (like.dtype, like.device)
+        cache = self.__dict__.setdefault("_incidence_cache", {})
+        if key not in cache:
+            cache[key] = (
+                torch.tensor(_D, dtype=like.dtype, device=like.device),
+                torch.tensor(_N, dtype=like.dtype, device=like.device),
+            )
+        return cache[key]
 
     def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Measured levels ``(h1, h2)``: ``(B, 2)``."""

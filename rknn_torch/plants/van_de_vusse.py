@@ -134,6 +134,8 @@ class VanDeVusse(Plant):
     x0 = (1.3775924344848713, 0.95, 407.25)
     u0 = (22.72793544935542, -507.8067540928104)
 
+    output_states = (1, 2)
+
     T_floor = 200.0  # K, see the module docstring
 
     def f(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
@@ -150,6 +152,82 @@ class VanDeVusse(Plant):
         rcp = rho * cp
         dtemp = (r1 * (-dh1) + r2 * (-dh2) + r3 * (-dh3)) / rcp + dil * (t0 - temp) + heat / rcp
         return torch.cat([dca, dcb, dtemp], dim=1)
+
+    def f_jac(
+        self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor, wrt: str = "x"
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Eq. (81) with hand-derived partials (see :meth:`Plant.f_jac`).
+
+        With ``k_i = k_i0 exp(−E_i/T)`` (so ``∂k_i/∂T = k_i E_i/T²``), r1 = k1 C_A, r2 = k2 C_B,
+        r3 = k3 C_A², ρc = ρ C_p and the heat term X = −ΔH1 r1 − ΔH2 r2 − ΔH3 r3 + Q:
+
+            ∂f/∂x = [[−F/V − k1 − 2k3C_A,  0,         −k1'C_A − k3'C_A²],
+                     [k1,                 −F/V − k2,  k1'C_A − k2'C_B],
+                     [(−ΔH1 k1 − 2ΔH3 k3 C_A)/ρc, −ΔH2 k2/ρc, (−ΔH1 k1'C_A − ΔH2 k2'C_B − ΔH3 k3'C_A²)/ρc − F/V]]
+            ∂f/∂(F/V, Q) = [[C_A0 − C_A, 0], [−C_B, 0], [T0 − T, 1/ρc]]
+
+        and ∂f/∂p column by column below. The T guard (``T_floor``) is a clamp: where it is active
+        the rates do not depend on T (∂k_i/∂T = 0), as autograd of :meth:`f` gives.
+        """
+        ca, cb, temp = x[:, 0:1], x[:, 1:2], x[:, 2:3]
+        k10, k20, k30, e1, e2, e3, dh1, dh2, dh3, ca0, t0, rho, cp = (p[:, i : i + 1] for i in range(13))
+        dil, heat = u[:, 0:1], u[:, 1:2]
+        t_safe = torch.clamp(temp, min=self.T_floor)
+        live = (temp >= self.T_floor).to(x.dtype)  # d t_safe / dT (1 where the clamp is inactive)
+        x1, x2, x3 = torch.exp(-e1 / t_safe), torch.exp(-e2 / t_safe), torch.exp(-e3 / t_safe)
+        k1, k2, k3 = k10 * x1, k20 * x2, k30 * x3
+        inv_t2 = live / (t_safe * t_safe)
+        k1t, k2t, k3t = k1 * e1 * inv_t2, k2 * e2 * inv_t2, k3 * e3 * inv_t2  # ∂k_i/∂T
+        ca2 = ca * ca
+        r1, r2, r3 = k1 * ca, k2 * cb, k3 * ca2
+        rcp = rho * cp
+        heat_x = -(dh1 * r1 + dh2 * r2 + dh3 * r3) + heat  # X
+        f = torch.cat(
+            [dil * (ca0 - ca) - r1 - r3, -dil * cb + r1 - r2, heat_x / rcp + dil * (t0 - temp)], dim=1
+        )
+        zero = torch.zeros_like(ca)
+        fx = torch.cat(
+            [
+                -dil - k1 - 2.0 * k3 * ca,
+                zero,
+                -k1t * ca - k3t * ca2,
+                k1,
+                -dil - k2,
+                k1t * ca - k2t * cb,
+                -(dh1 * k1 + 2.0 * dh3 * k3 * ca) / rcp,
+                -dh2 * k2 / rcp,
+                -(dh1 * k1t * ca + dh2 * k2t * cb + dh3 * k3t * ca2) / rcp - dil,
+            ],
+            dim=1,
+        ).view(-1, 3, 3)
+        if wrt == "x":
+            return f, fx, None
+        if wrt == "u":
+            fu = torch.cat([ca0 - ca, zero, -cb, zero, t0 - temp, 1.0 / rcp], dim=1).view(-1, 3, 2)
+            return f, fx, fu
+        if wrt == "p":
+            # one (B, 3) column per parameter, in the order of ``p``
+            def col(a, b, c):
+                return torch.cat([a, b, c], dim=1)
+
+            inv_t = 1.0 / t_safe
+            cols = [
+                col(-ca * x1, ca * x1, -dh1 * ca * x1 / rcp),  # k10
+                col(zero, -cb * x2, -dh2 * cb * x2 / rcp),  # k20
+                col(-ca2 * x3, zero, -dh3 * ca2 * x3 / rcp),  # k30
+                col(r1 * inv_t, -r1 * inv_t, dh1 * r1 * inv_t / rcp),  # E1 (∂r1/∂E1 = −r1/T)
+                col(zero, r2 * inv_t, dh2 * r2 * inv_t / rcp),  # E2
+                col(r3 * inv_t, zero, dh3 * r3 * inv_t / rcp),  # E3
+                col(zero, zero, -r1 / rcp),  # dH1
+                col(zero, zero, -r2 / rcp),  # dH2
+                col(zero, zero, -r3 / rcp),  # dH3
+                col(dil, zero, zero),  # C_A0
+                col(zero, zero, dil),  # T0
+                col(zero, zero, -heat_x / (rcp * rho)),  # rho
+                col(zero, zero, -heat_x / (rcp * cp)),  # Cp
+            ]
+            return f, fx, torch.stack(cols, dim=2)
+        raise ValueError(f"wrt must be 'x', 'u' or 'p', got {wrt!r}")
 
     def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Measured ``(C_B, T)``: ``(B, 2)``."""
