@@ -31,6 +31,7 @@ its previous weights; the event is counted.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, fields
 
@@ -89,6 +90,59 @@ class Trajectory:
     estimated: tuple[str, ...] = ()
 
 
+@dataclass
+class StepData:
+    """What :meth:`ClosedLoop.observe` hands a control law at step n (physical units unless noted).
+
+    Attributes:
+        n: the step; t: n·T_s; x_true: the true state x[n] ``(B, n_x)`` (only a perfect-model
+        reference may use it); y_true: g(x[n]) ``(B, Q)``; y_meas: the reading y[n] ``(B, Q)``;
+        x_hat: x̃[n] ``(B, n_x)`` (the true state when the loop runs no EKF); u_prev: u*[n−1]
+        ``(B, R)``; meas_used: ``(B,)`` bool, whether the EKF used y[n] (False: missing,
+        non-finite or gated); r_s: r[n..n+K] scaled ``(B, K+1, Q)`` (held at r[n] unless
+        ``controller.preview``); r_grid: the whole physical reference grid ``(B, T, Q)``;
+        times: ms of ``ekf``, ``estimator`` and ``misc`` spent in :meth:`ClosedLoop.observe`.
+    """
+
+    n: int
+    t: float
+    x_true: torch.Tensor
+    y_true: torch.Tensor
+    y_meas: torch.Tensor
+    x_hat: torch.Tensor
+    u_prev: torch.Tensor
+    meas_used: torch.Tensor
+    r_s: torch.Tensor
+    r_grid: torch.Tensor
+    times: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class ControlOutput:
+    """What a control law (:meth:`ClosedLoop.control`) returns for one step (scaled, u ∈ [0, 1]).
+
+    Attributes:
+        u: the control to apply, before the clip to [0, 1] ``(B, R)`` (RK-NN: u⁺ + δu).
+        u_nn: the controller's own output ``(B, R)`` (RK-NN: u⁺; recorded as ``u_nn``; its clamp
+            is the next step's u[n−1] with ``u_prev_source="network"``).
+        du: the correction ``(B, R)`` (recorded as ``du``, physical).
+        F: the objective (eq. 2) ``(B,)``, or None when the law has none (recorded as NaN).
+        theta: the new weights ``(B, Z)``, or None when the law has none.
+        mu: the LM damping ``(B,)`` to record, or None.
+        caught: ``(B,)`` bool, non-finite values the law caught itself (counted), or None.
+        times: ms of ``control_law``, ``prediction``, ``lm`` spent inside the law.
+    """
+
+    u: torch.Tensor
+    u_nn: torch.Tensor
+    du: torch.Tensor
+    F: torch.Tensor | None = None
+    theta: torch.Tensor | None = None
+    mu: torch.Tensor | None = None
+    caught: torch.Tensor | None = None
+    times: dict[str, float] = field(default_factory=dict)
+
+
 def slice_trajectory(traj: Trajectory, i: int) -> Trajectory:
     """Environment ``i`` of a batched trajectory, as a B = 1 trajectory."""
     out = {}
@@ -106,6 +160,10 @@ def slice_trajectory(traj: Trajectory, i: int) -> Trajectory:
 class ClosedLoop:
     """The RK-NN closed loop for one plant, case and reference, over ``cfg.batch`` environments.
 
+    A step is :meth:`observe` (measurement, EKF, estimator), :meth:`control` (the RK-NN law) and
+    :meth:`apply` (guard, actuator faults, true plant); a baseline overrides only :meth:`control`
+    (and sets ``uses_ekf = False`` for a perfect-information reference).
+
     Args:
         plant: plant name or instance (the model's plant).
         case: the case (noise, true-parameter laws, estimated parameters).
@@ -117,6 +175,9 @@ class ClosedLoop:
         per_env: per-environment values ``(B,)`` of the hyperparameters in :data:`GRID_KEYS`,
             overriding ``cfg.controller`` (and ``cfg.controller.lm.mu0``) environment by environment.
     """
+
+    uses_ekf: bool = True
+    """Run the RK-EKF and the estimator; False: x̃[n] is the true state (perfect information)."""
 
     def __init__(
         self,
@@ -266,6 +327,7 @@ class ClosedLoop:
         self.x_hat_prev = self.ekf.x.clone()
         self.nonfinite = torch.zeros(B, dtype=torch.long, device=dev)
         self.skipped_lm = torch.zeros(B, dtype=torch.long, device=dev)
+        self._span = pl.as_tensor(pl.u_max, x0) - pl.as_tensor(pl.u_min, x0)  # physical per scaled u
 
     # -------------------------------------------------------------------------------------------
     def reference_grid(self, steps: int) -> torch.Tensor:
@@ -300,13 +362,17 @@ class ClosedLoop:
         self.last_reading = meas
         return y, meas
 
-    def step(self, r_grid: torch.Tensor, times: dict[str, float]) -> dict[str, torch.Tensor]:
-        """One sampling step (see the module docstring); ``r_grid`` from :meth:`reference_grid`."""
-        pl, cc = self.plant, self.cfg.controller
-        K = cc.horizon
-        n = self.n
-        clock = time.perf_counter
+    # ---- one sampling step: observe → control → apply ------------------------------------------
+    def observe(self, r_grid: torch.Tensor) -> StepData:
+        """Measure y[n], run the EKF (step 3) and the parameter estimator (step 10).
 
+        Returns the :class:`StepData` a control law works from; times ``ekf``/``estimator`` in
+        ``StepData.times``. With ``uses_ekf = False`` (a perfect-information baseline) x̃[n] is the
+        true state and neither filter runs.
+        """
+        pl, cc = self.plant, self.cfg.controller
+        K, n = cc.horizon, self.n
+        clock = time.perf_counter
         t0 = clock()
         x_true_now = self.x
         y_true, y_meas = self.measure()
@@ -314,26 +380,53 @@ class ClosedLoop:
         r_s = pl.scale_y(r_grid[:, n : n + K + 1])  # r[n..n+K], scaled
         if not cc.preview:  # the controller knows only the current set-point
             r_s = r_s[:, :1].expand(-1, K + 1, -1)
-        t1 = clock()
-        # 3: EKF (predict with u*[n−1], correct with y[n])
-        if n > 0:
-            self.ekf.predict(u_prev_phys, self.p_hat)
-        x_hat = self.ekf.update(y_meas, u_prev_phys)
         self.meas_faults += (~torch.isfinite(y_meas).all(-1)).long()
-        # no LM update on a residual built from an unusable reading (missing, non-finite or gated)
-        meas_used = self.ekf.updated
+        t1 = clock()
+        if self.uses_ekf:
+            # 3: EKF (predict with u*[n−1], correct with y[n])
+            if n > 0:
+                self.ekf.predict(u_prev_phys, self.p_hat)
+            x_hat = self.ekf.update(y_meas, u_prev_phys)
+            meas_used = self.ekf.updated  # missing, non-finite or gated readings are not used
+        else:
+            x_hat = x_true_now.clone()
+            meas_used = torch.ones(self.batch, dtype=torch.bool, device=self.device)
         t2 = clock()
         # 10: parameter estimator from (x̃[n−1], u*[n−1], x̃[n])
-        if self.estimator is not None and n > 0:
+        if self.uses_ekf and self.estimator is not None and n > 0:
             self.p_hat = self.estimator.update(self.x_hat_prev, u_prev_phys, x_hat)
         t3 = clock()
+        times = {"ekf": (t2 - t1) * 1e3, "estimator": (t3 - t2) * 1e3, "misc": (t1 - t0) * 1e3}
+        return StepData(
+            n=n,
+            t=n * pl.T_s,
+            x_true=x_true_now,
+            y_true=y_true,
+            y_meas=y_meas,
+            x_hat=x_hat,
+            u_prev=u_prev_phys,
+            meas_used=meas_used,
+            r_s=r_s,
+            r_grid=r_grid,
+            times=times,
+        )
+
+    def control(self, d: StepData) -> ControlOutput:
+        """The RK-NN law — pseudocode steps 2 and 5–8 (features, u⁻, prediction, δu, LM, u⁺).
+
+        A baseline controller overrides only this method (:mod:`rknn_torch.baselines`).
+        """
+        pl, cc = self.plant, self.cfg.controller
+        clock = time.perf_counter
+        t3 = clock()
         # 2: features and u⁻
-        y_feat = pl.g(x_hat, u_prev_phys) if cc.feature_source == "filtered" else y_meas
+        x_hat, r_s = d.x_hat, d.r_s
+        y_feat = pl.g(x_hat, d.u_prev) if cc.feature_source == "filtered" else d.y_meas
         y_feat_s = pl.scale_y(y_feat)
-        y_feat_s = torch.where(torch.isfinite(y_feat_s), y_feat_s, pl.scale_y(pl.g(x_hat, u_prev_phys)))
+        y_feat_s = torch.where(torch.isfinite(y_feat_s), y_feat_s, pl.scale_y(pl.g(x_hat, d.u_prev)))
         e_now = r_s[:, 0] - y_feat_s
         self.e_hist = torch.cat([e_now.unsqueeze(1), self.e_hist[:, :2]], dim=1)
-        if n == 0:  # no history yet: differences start at 0
+        if d.n == 0:  # no history yet: differences start at 0
             self.e_hist = e_now.unsqueeze(1).expand(-1, 3, -1).clone()
         u_base = self.u_net if cc.u_prev_source == "network" else self.u_prev
         c = self.features.build(u_base, y_feat_s, r_s[:, 0], self.e_hist)
@@ -352,63 +445,90 @@ class ClosedLoop:
         )
         e, jm = problem.residual_and_jacobian(u_minus)
         F = objective(e)
-        active = (F > cc.lm.epsilon) & meas_used
+        active = (F > cc.lm.epsilon) & d.meas_used  # 5.2, and no LM on an unusable reading
         du = correction(e, jm, cc.correction_reg) if cc.correction else torch.zeros_like(u_minus)
         t5 = clock()
         # 6–8: LM and u⁺
         res = lm_update(self.controller, problem, self.theta, c, self.lm_state, cc.lm, u=u_minus, e=e, jm=jm)
         t6 = clock()
-        u_plus = res.u
         if cc.correction and cc.correction_order == "post":
-            e2, jm2 = problem.residual_and_jacobian(u_plus)
+            e2, jm2 = problem.residual_and_jacobian(res.u)
             du = correction(e2, jm2, cc.correction_reg)
         du = torch.where(active.unsqueeze(-1), du, torch.zeros_like(du))
-        # 9: apply
-        u_star = torch.clamp(u_plus + du, 0.0, 1.0)
-        ok = torch.isfinite(u_star).all(-1) & torch.isfinite(res.theta).all(-1)
-        # a step is non-finite when anything non-finite had to be caught: u*, Θ or the objective
-        self.nonfinite += (~ok | ~torch.isfinite(F)).long()
         self.skipped_lm += (~active).long()
-        u_star = torch.where(ok.unsqueeze(-1), u_star, self.u_prev)
-        if self.faults:  # actuator faults: what the plant really gets (and what u*[n−1] records)
-            lo, hi = pl.u_bounds(u_star)
-            u_phys = self.faults.actuator(pl.unscale_u(u_star), n, self.env_ids, lo, hi)
-            u_star = pl.scale_u(u_phys)
-        self.theta = torch.where(ok.unsqueeze(-1), res.theta, self.theta)
-        t7 = clock()
-        t_now = n * pl.T_s
-        self.x = self.sim.step(self.x, pl.unscale_u(u_star), t_now)
-        t8 = clock()
-
-        times["ekf"] = (t2 - t1) * 1e3
-        times["estimator"] = (t3 - t2) * 1e3
-        times["control_law"] = (t4 - t3) * 1e3
-        times["prediction"] = (t5 - t4) * 1e3
-        times["lm"] = (t6 - t5) * 1e3
-        times["misc"] = ((t1 - t0) + (t7 - t6)) * 1e3
-        times["plant"] = (t8 - t7) * 1e3
-
-        span = torch.tensor(pl.u_max, dtype=self.dtype, device=self.device) - torch.tensor(
-            pl.u_min, dtype=self.dtype, device=self.device
+        times = {"control_law": (t4 - t3) * 1e3, "prediction": (t5 - t4) * 1e3, "lm": (t6 - t5) * 1e3}
+        return ControlOutput(
+            u=res.u + du,
+            u_nn=res.u,
+            du=du,
+            F=F,
+            theta=res.theta,
+            mu=self.lm_state.mu.clone(),
+            caught=~torch.isfinite(F),
+            times=times,
         )
+
+    def apply(self, d: StepData, out: ControlOutput) -> tuple[torch.Tensor, dict[str, float]]:
+        """Step 9: u*[n] = clip(u) to the true plant over T_s, guarded against non-finite values.
+
+        An environment whose u* or new Θ is non-finite holds u*[n−1] and keeps its previous
+        weights; the event is counted (``nonfinite_steps``, together with ``out.caught``). Actuator
+        faults change what the plant really gets (and what u*[n−1] records). Returns u* (scaled)
+        and the times ``misc``/``plant`` (ms).
+        """
+        pl = self.plant
+        clock = time.perf_counter
+        t6 = clock()
+        u_star = torch.clamp(out.u, 0.0, 1.0)
+        ok = torch.isfinite(u_star).all(-1)
+        if out.theta is not None:
+            ok = ok & torch.isfinite(out.theta).all(-1)
+            self.theta = torch.where(ok.unsqueeze(-1), out.theta, self.theta)
+        bad = ~ok if out.caught is None else ~ok | out.caught
+        self.nonfinite += bad.long()
+        u_star = torch.where(ok.unsqueeze(-1), u_star, self.u_prev)
+        if self.faults:
+            lo, hi = pl.u_bounds(u_star)
+            u_star = pl.scale_u(self.faults.actuator(pl.unscale_u(u_star), d.n, self.env_ids, lo, hi))
+        self.u_net = torch.where(ok.unsqueeze(-1), torch.clamp(out.u_nn, 0.0, 1.0), self.u_net)
+        t7 = clock()
+        self.x = self.sim.step(self.x, pl.unscale_u(u_star), d.t)
+        t8 = clock()
+        return u_star, {"misc": (t7 - t6) * 1e3, "plant": (t8 - t7) * 1e3}
+
+    def step(self, r_grid: torch.Tensor, times: dict[str, float]) -> dict[str, torch.Tensor]:
+        """One sampling step (see the module docstring): :meth:`observe`, :meth:`control`,
+        :meth:`apply`. Fills ``times`` (ms per operation) and returns what the trajectory records."""
+        pl = self.plant
+        d = self.observe(r_grid)
+        t_c0 = time.perf_counter()
+        out = self.control(d)
+        t_c = (time.perf_counter() - t_c0) * 1e3
+        u_star, t_apply = self.apply(d, out)
+        inner = {k: float(out.times.get(k, 0.0)) for k in ("control_law", "prediction", "lm")}
+        times.update(ekf=d.times["ekf"], estimator=d.times["estimator"], **inner)
+        # misc: the bookkeeping before the EKF, around the control law and before the plant
+        times["misc"] = d.times["misc"] + t_apply["misc"] + max(0.0, t_c - sum(inner.values()))
+        times["plant"] = t_apply["plant"]
+
+        nan = torch.full((self.batch,), math.nan, dtype=self.dtype, device=self.device)
         rec = {
-            "y": y_true,
-            "y_meas": y_meas,
-            "r": r_grid[:, n],
+            "y": d.y_true,
+            "y_meas": d.y_meas,
+            "r": r_grid[:, d.n],
             "u": pl.unscale_u(u_star),
-            "u_nn": pl.unscale_u(u_plus),
-            "du": du * span,
+            "u_nn": pl.unscale_u(out.u_nn),
+            "du": out.du * self._span,
             "theta_hat": self.p_hat[:, self._est_idx],
-            "theta_true": self.sim.params_at(t_now)[:, self._est_idx],
-            "F": F,
-            "mu": self.lm_state.mu.clone(),
+            "theta_true": self.sim.params_at(d.t)[:, self._est_idx],
+            "F": out.F if out.F is not None else nan,
+            "mu": out.mu if out.mu is not None else nan,
             "theta": self.theta,
-            "x": x_true_now,
-            "x_hat": x_hat,
+            "x": d.x_true,
+            "x_hat": d.x_hat,
         }
-        self.x_hat_prev = x_hat.clone()
+        self.x_hat_prev = d.x_hat.clone()
         self.u_prev = u_star
-        self.u_net = torch.where(ok.unsqueeze(-1), torch.clamp(u_plus, 0.0, 1.0), self.u_net)
         self.n += 1
         return rec
 

@@ -1,8 +1,8 @@
 """Baseline controllers in the RK-NN harness (issue 9): RK-model NMPC, PID, do-mpc reference.
 
 Each tolerance is stated beside the error measured when it was set (2-core machine, float64).
-Runs are short: the RK NMPC costs ~40 ms per step (three Gauss–Newton iterations, each a
-torch.func Jacobian of the K-step residual), the PID ~5 ms (the EKF), do-mpc ~70–90 ms (IPOPT).
+Runs are short: the RK NMPC costs ~10 ms per step (three Gauss–Newton iterations, each a
+K-step residual with its analytic J_m), the PID ~2 ms (the EKF), do-mpc ~70–90 ms (IPOPT).
 The do-mpc tests need the optional extra (``pip install do-mpc casadi``) and are skipped without it.
 """
 
@@ -179,6 +179,30 @@ def test_pid_anti_windup_no_overshoot_once_the_reference_becomes_reachable():
     assert float(wound.max()) - at_switch > 2e-2, (
         "without anti-windup y1 should keep rising (test sensitivity)"
     )
+
+
+def test_a_baseline_overrides_only_the_control_law_and_gets_the_loops_guard():
+    """The harness (issue 9): a baseline defines ``control`` alone; ``observe``/``apply``/``step``
+    are the RK-NN loop's, so its non-finite guard and counters hold for every controller."""
+    from rknn_torch.baselines import BaselineLoop
+    from rknn_torch.loop import ClosedLoop, ControlOutput
+
+    for name in ("observe", "apply", "step", "run"):
+        assert getattr(BaselineLoop, name) is getattr(ClosedLoop, name), f"BaselineLoop redefines {name}"
+
+    class Hold(BaselineLoop):  # holds u*[n−1]; environment 1 answers NaN at step 3
+        def control(self, d):
+            u = self.u_prev.clone()
+            if d.n == 3:
+                u[1] = float("nan")
+            return ControlOutput(u=u, u_nn=u, du=torch.zeros_like(u))
+
+    loop = Hold("three_tank", Case(), Constant((0.2, 0.15)), LoopConfig(batch=2))
+    tr = loop.run(6)
+    assert torch.isfinite(tr.u).all(), "the guard replaced the NaN control"
+    torch.testing.assert_close(tr.u[1, 3], tr.u[1, 2], rtol=0, atol=0)  # held u*[n−1]
+    assert loop.counters()["nonfinite_steps"].tolist() == [0, 1]
+    assert torch.isnan(tr.F).all() and torch.isnan(tr.mu).all(), "no objective, no damping: NaN"
 
 
 def test_pid_rejects_bad_settings():

@@ -70,49 +70,117 @@ class RBFLayout:
         return torch.cat([w.reshape(b, -1), rho.reshape(b, -1), raw_from_sigma(sigma)], dim=1)
 
 
+@dataclass(frozen=True)
+class RBFWeights:
+    """Θ split into its parts once, for several evaluations at the same weights (the RK stages).
+
+    ``w (B, R, S)``, ``rho (B, S, N)``, ``sigma (B, S)``, ``inv_sigma2 = 1/σ² (B, S)`` and
+    ``dsigma = ∂σ/∂s = sigmoid(s) (B, S)``.
+    """
+
+    w: torch.Tensor
+    rho: torch.Tensor
+    sigma: torch.Tensor
+    inv_sigma2: torch.Tensor
+    dsigma: torch.Tensor
+
+    @classmethod
+    def from_theta(cls, layout: RBFLayout, theta: torch.Tensor) -> RBFWeights:
+        S, R, N = layout.S, layout.R, layout.N
+        raw = theta[:, R * S + S * N :]
+        w = theta[:, : R * S].reshape(-1, R, S)
+        rho = theta[:, R * S : R * S + S * N].reshape(-1, S, N)
+        sigma = sigma_from_raw(raw)
+        return cls(w, rho, sigma, 1.0 / (sigma * sigma), torch.sigmoid(raw))
+
+
+@dataclass(frozen=True)
+class RBFPartials:
+    """One evaluation of the subnet with the factors of its partial derivatives (see
+    :func:`rbf_partials`): ``k (B, R)``, ``psi (B, S)``, ``a = w ψ (B, R, S)``,
+    ``g = 2 (C − ρ)/σ² (B, S, N)``, ``h = 2 d/σ³ · sigmoid(s) (B, S)`` and
+    ``d_in = ∂K/∂C[:, :n_in] (B, R, n_in)``."""
+
+    k: torch.Tensor
+    psi: torch.Tensor
+    a: torch.Tensor
+    g: torch.Tensor
+    h: torch.Tensor
+    d_in: torch.Tensor
+
+
+def rbf_eval(wts: RBFWeights, c: torch.Tensor) -> torch.Tensor:
+    """Eq. (64)–(65) at prepared weights: ``K (B, R)`` for features ``c (B, N)``."""
+    diff = c.unsqueeze(1) - wts.rho  # (B, S, N)
+    psi = torch.exp(-(diff * diff).sum(-1) * wts.inv_sigma2)  # (B, S)
+    return (wts.w * psi.unsqueeze(1)).sum(-1)
+
+
+def rbf_partials(wts: RBFWeights, c: torch.Tensor, n_in: int) -> RBFPartials:
+    """Eq. (64)–(65) and the factors of its partial derivatives (the ingredients of eqs. 72–76).
+
+    With ψ_s = exp(−d_s/σ_s²), d_s = ‖C − ρ_s‖², a_rs = w_rs ψ_s and σ = σ_min + softplus(s):
+
+        ∂K_r/∂w_r's = δ_rr' ψ_s
+        ∂K_r/∂ρ_sj  = a_rs g_sj,       g_sj = 2 (C_j − ρ_sj)/σ_s²
+        ∂K_r/∂s_s   = a_rs h_s,        h_s = 2 d_s/σ_s³ · sigmoid(s_s)
+        ∂K_r/∂C_j   = −Σ_s a_rs g_sj
+
+    Unlike eqs. (72)–(75), this keeps the cross terms ∂K_r/∂(·) of the other outputs' weights
+    (zero for w, non-zero for ρ and σ, which all outputs share). ``n_in``: how many leading
+    features ∂K/∂C is wanted for (the controller needs only the u part, n_in = R).
+    """
+    diff = c.unsqueeze(1) - wts.rho  # (B, S, N)
+    d2 = (diff * diff).sum(-1)  # (B, S)
+    psi = torch.exp(-d2 * wts.inv_sigma2)
+    a = wts.w * psi.unsqueeze(1)  # (B, R, S)
+    g = (2.0 * wts.inv_sigma2).unsqueeze(-1) * diff  # (B, S, N)
+    h = 2.0 * d2 * wts.inv_sigma2 / wts.sigma * wts.dsigma
+    return RBFPartials(k=a.sum(-1), psi=psi, a=a, g=g, h=h, d_in=-(a @ g[:, :, :n_in]))
+
+
 def rbf_forward(layout: RBFLayout, c: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     """Eq. (64)–(65): ``K (B, R) = W Ψ(C)`` for features ``c (B, N)`` and weights ``Θ (B, Z)``."""
-    w, rho, sigma = layout.split(theta)
-    d2 = ((c.unsqueeze(1) - rho) ** 2).sum(-1)  # (B, S)
-    psi = torch.exp(-d2 / (sigma * sigma))
-    return torch.einsum("brs,bs->br", w, psi)
+    return rbf_eval(RBFWeights.from_theta(layout, theta), c)
+
+
+def theta_gradient(layout: RBFLayout, coef: list[torch.Tensor], parts: list[RBFPartials]) -> torch.Tensor:
+    """``Σ_l C_l ∂K(l)/∂Θ (B, R', Z)`` for coefficient matrices ``C_l (B, R', R)`` and evaluations
+    ``parts[l]`` — without forming any ``∂K(l)/∂Θ``: by the structure of :func:`rbf_partials`,
+
+        [Σ_l C_l ∂K(l)/∂w]_{r,r's} = Σ_l C_l[r,r'] ψ_l[s]
+        [Σ_l C_l ∂K(l)/∂ρ]_{r,sj}  = Σ_l (C_l a_l)[r,s] g_l[s,j]
+        [Σ_l C_l ∂K(l)/∂s]_{r,s}   = Σ_l (C_l a_l)[r,s] h_l[s]
+
+    in Θ's layout (68). The controller's G = ∂u/∂Θ is of this form (see
+    :meth:`~rknn_torch.control.rknn.RKNNController.control_jacobian`).
+    """
+    S, R, N = layout.S, layout.R, layout.N
+    B, Rp = coef[0].shape[0], coef[0].shape[1]
+    out = torch.empty(B, Rp, layout.Z, dtype=coef[0].dtype, device=coef[0].device)
+    g_w = out[:, :, : R * S].view(B, Rp, R, S)
+    g_rho = out[:, :, R * S : R * S + S * N].view(B, Rp, S, N)
+    g_s = out[:, :, R * S + S * N :]
+    for i, (c_l, q) in enumerate(zip(coef, parts, strict=True)):
+        ca = c_l @ q.a  # (B, R', S)
+        if i == 0:  # the accumulators live in ``out``: one pass, no per-stage (R' × Z) temporaries
+            torch.mul(c_l.unsqueeze(-1), q.psi[:, None, None, :], out=g_w)
+            torch.mul(ca.unsqueeze(-1), q.g.unsqueeze(1), out=g_rho)
+            torch.mul(ca, q.h.unsqueeze(1), out=g_s)
+        else:
+            g_w.addcmul_(c_l.unsqueeze(-1), q.psi[:, None, None, :])
+            g_rho.addcmul_(ca.unsqueeze(-1), q.g.unsqueeze(1))
+            g_s.addcmul_(ca, q.h.unsqueeze(1))
+    return out
 
 
 def rbf_forward_jac(
     layout: RBFLayout, c: torch.Tensor, theta: torch.Tensor, n_in: int
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Eq. (64)–(65) with its partial derivatives (the ingredients of eqs. 72–76).
+    """Eq. (64)–(65) with its full partial derivatives (see :func:`rbf_partials`).
 
-    With ψ_s = exp(−d_s/σ_s²), d_s = ‖C − ρ_s‖², a_rs = w_rs ψ_s and σ = σ_min + softplus(s):
-
-        ∂K_r/∂w_r's = δ_rr' ψ_s
-        ∂K_r/∂ρ_sj  = 2 a_rs (C_j − ρ_sj)/σ_s²
-        ∂K_r/∂s_s   = 2 a_rs d_s/σ_s³ · sigmoid(s_s)
-        ∂K_r/∂C_j   = −Σ_s ∂K_r/∂ρ_sj
-
-    Unlike eqs. (72)–(75), this keeps the cross terms ∂K_r/∂(·) of the other outputs' weights
-    (zero for w, non-zero for ρ and σ, which all outputs share).
-
-    Args:
-        c: features ``(B, N)``; theta: ``(B, Z)``; n_in: how many leading features to
-            differentiate by (the controller needs only the u part, n_in = R).
-    Returns:
-        ``K (B, R)``, ``∂K/∂Θ (B, R, Z)`` in Θ's layout (68), ``∂K/∂C[:, :n_in] (B, R, n_in)``.
+    Returns ``K (B, R)``, ``∂K/∂Θ (B, R, Z)`` in Θ's layout (68) and ``∂K/∂C[:, :n_in] (B, R, n_in)``.
     """
-    S, R, N = layout.S, layout.R, layout.N
-    w, rho, sigma = layout.split(theta)
-    diff = c.unsqueeze(1) - rho  # (B, S, N)
-    d2 = (diff * diff).sum(-1)  # (B, S)
-    inv = 1.0 / (sigma * sigma)
-    psi = torch.exp(-d2 * inv)  # (B, S)
-    a = w * psi.unsqueeze(1)  # (B, R, S)
-    k = a.sum(-1)
-    B = c.shape[0]
-    d_w = torch.zeros(B, R, R, S, dtype=c.dtype, device=c.device)
-    d_w.diagonal(dim1=1, dim2=2).copy_(psi.unsqueeze(-1).expand(B, S, R))
-    g = (2.0 * inv).unsqueeze(-1) * diff  # (B, S, N): ∂(−d_s/σ_s²)/∂ρ_sj
-    d_rho = a.unsqueeze(-1) * g.unsqueeze(1)  # (B, R, S, N)
-    d_s = a * (2.0 * d2 * inv / sigma * torch.sigmoid(theta[:, R * S + S * N :])).unsqueeze(1)  # (B, R, S)
-    d_theta = torch.cat([d_w.reshape(B, R, R * S), d_rho.reshape(B, R, S * N), d_s], dim=2)
-    d_c = -(a @ g[:, :, :n_in])  # (B, R, n_in)
-    return k, d_theta, d_c
+    q = rbf_partials(RBFWeights.from_theta(layout, theta), c, n_in)
+    eye = torch.eye(layout.R, dtype=c.dtype, device=c.device).expand(c.shape[0], -1, -1)
+    return q.k, theta_gradient(layout, [eye], [q]), q.d_in

@@ -17,7 +17,7 @@ from torch import nn
 
 from .._checks import check_shape
 from ..integrators import RK4, ButcherTableau, get_tableau, rk_step
-from .rbf import RBFLayout, rbf_forward, rbf_forward_jac
+from .rbf import RBFLayout, RBFWeights, rbf_eval, rbf_partials, theta_gradient
 
 
 class RKNNController(nn.Module):
@@ -53,13 +53,16 @@ class RKNNController(nn.Module):
     def Z(self) -> int:
         return self.layout.Z
 
-    def _slope(self, u: torch.Tensor, omega: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-        return rbf_forward(self.layout, torch.cat([u, omega], dim=1), theta)
-
     def control(self, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """Eq. (62)–(63) without checks (the hot path): ``u[n] (B, R)``."""
         R = self.layout.R
-        return rk_step(self._slope, c[:, :R], c[:, R:], theta, self.T_c, self.tableau)
+        wts = RBFWeights.from_theta(self.layout, theta)  # split Θ once for all stages
+        omega = c[:, R:]
+
+        def slope(u: torch.Tensor, om: torch.Tensor, _: torch.Tensor) -> torch.Tensor:
+            return rbf_eval(wts, torch.cat([u, om], dim=1))
+
+        return rk_step(slope, c[:, :R], omega, theta, self.T_c, self.tableau)
 
     def control_jacobian(self, theta: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``u[n] (B, R)`` and ``G = ∂u[n]/∂Θ (B, R, Z)`` — eqs. (62)–(63) differentiated (72–76).
@@ -69,29 +72,48 @@ class RKNNController(nn.Module):
             u_i = u[n−1] + T_c Σ_j a_ij K_j,        U_i = T_c Σ_j a_ij dK_j
             dK_i = ∂N/∂u(u_i) U_i + ∂N/∂Θ(u_i),     G = T_c Σ_i b_i dK_i
 
-        with the RBF partials of :func:`~rknn_torch.control.rbf.rbf_forward_jac`. This is the
-        structured LM path's G (DESIGN.md); ``tests/test_rbf_controller.py`` compares it with
-        ``torch.func`` and with finite differences.
+        Every dK_i is a combination Σ_l L_il ∂N/∂Θ(u_l) with R × R coefficients
+        (L_ii = I, L_il = ∂N/∂u(u_i) T_c Σ_j a_ij L_jl), so G = Σ_l C_l ∂N/∂Θ(u_l) with
+        C_l = T_c Σ_i b_i L_il: the recursion runs on R × R matrices, and G is assembled once
+        from the RBF factors (:func:`~rknn_torch.control.rbf.theta_gradient`) — no (R × Z)
+        tensor per stage. ``tests/test_rbf_controller.py`` compares G with ``torch.func`` and
+        with finite differences.
         """
         R = self.layout.R
         tab = self.tableau
+        wts = RBFWeights.from_theta(self.layout, theta)
         u0, omega = c[:, :R], c[:, R:]
         tc = self.T_c.unsqueeze(-1) if isinstance(self.T_c, torch.Tensor) else self.T_c  # (B, 1, 1)
-        tc_u = self.T_c  # (B, 1) or float, for the (B, R) stage values
-        ks: list[torch.Tensor] = []
-        dks: list[torch.Tensor] = []
+        eye = torch.eye(R, dtype=c.dtype, device=c.device).expand(c.shape[0], R, R)
+        parts = []
+        L: list[list[torch.Tensor | None]] = []  # L[i][l] (B, R, R); None = 0
         for i in range(tab.stages):
-            ui, dui = u0, None
-            for aij, kj, dkj in zip(tab.a[i], ks, dks, strict=True):
+            ui = u0
+            for aij, qj in zip(tab.a[i], parts, strict=True):
                 if aij != 0.0:
-                    ui = ui + (tc_u * aij) * kj
-                    dui = (tc * aij) * dkj if dui is None else dui + (tc * aij) * dkj
-            k, d_theta, d_u = rbf_forward_jac(self.layout, torch.cat([ui, omega], dim=1), theta, R)
-            ks.append(k)
-            dks.append(d_theta if dui is None else torch.baddbmm(d_theta, d_u, dui))
-        incr = sum((bi * ki for bi, ki in zip(tab.b, ks, strict=True) if bi != 0.0))
-        dincr = sum((bi * dki for bi, dki in zip(tab.b, dks, strict=True) if bi != 0.0))
-        return u0 + tc_u * incr, tc * dincr
+                    ui = ui + (self.T_c * aij) * qj.k
+            q = rbf_partials(wts, torch.cat([ui, omega], dim=1), R)
+            row: list[torch.Tensor | None] = []
+            for l in range(i):  # L_il = ∂N/∂u(u_i) · T_c Σ_j a_ij L_jl
+                p_il = None
+                for j, aij in enumerate(tab.a[i]):
+                    if aij != 0.0 and l <= j and L[j][l] is not None:
+                        term = (tc * aij) * L[j][l]
+                        p_il = term if p_il is None else p_il + term
+                row.append(None if p_il is None else q.d_in @ p_il)
+            row.append(eye)
+            L.append(row)
+            parts.append(q)
+        coef = []
+        for l in range(tab.stages):
+            c_l = None
+            for i in range(l, tab.stages):
+                if tab.b[i] != 0.0 and L[i][l] is not None:
+                    term = tab.b[i] * L[i][l]
+                    c_l = term if c_l is None else c_l + term
+            coef.append(tc * c_l if c_l is not None else torch.zeros_like(eye))
+        incr = sum((bi * qi.k for bi, qi in zip(tab.b, parts, strict=True) if bi != 0.0))
+        return u0 + self.T_c * incr, theta_gradient(self.layout, coef, parts)
 
     def forward(self, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """``u[n] (B, R)`` from weights ``Θ (B, Z)`` and features ``C[n] (B, N)``."""

@@ -81,7 +81,7 @@ class ThreeTankParams:
 def signed_sqrt(d: torch.Tensor, eps: float) -> torch.Tensor:
     """``sgn(d)·sqrt(|d|)``, smoothed to ``d·(d² + ε²)^(-1/4)`` when ``eps > 0`` (finite gradient)."""
     if eps > 0.0:
-        return d * (d * d + eps * eps).pow(-0.25)
+        return d * torch.rsqrt(torch.sqrt(d * d + eps * eps))  # (·)^(-1/4), cheaper than pow
     return torch.sign(d) * torch.sqrt(torch.abs(d))
 
 
@@ -94,7 +94,7 @@ def signed_sqrt_and_slope(d: torch.Tensor, eps: float) -> tuple[torch.Tensor, to
     if eps > 0.0:
         d2 = d * d
         rho = d2 + eps * eps
-        q = rho.pow(-0.25)
+        q = torch.rsqrt(torch.sqrt(rho))  # ρ^(-1/4)
         return d * q, q * (0.5 * d2 + eps * eps) / rho
     root = torch.sqrt(torch.abs(d))
     return torch.sign(d) * root, 0.5 / root
@@ -150,24 +150,19 @@ class ThreeTank(Plant):
         self.flow_eps = float(flow_eps)
 
     def f(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        """Eq. (77)–(78): ``dh/dt (B, 3)`` in m/s."""
-        # Slices with kept dimensions (not scalar indexing): avoids a torch 2.13 forward-mode
-        # dtype bug for float32 (see ECOSYSTEM.md) and keeps every term (B, 1).
-        h1, h2, h3 = x[:, 0:1], x[:, 1:2], x[:, 2:3]
-        az13, az32, az10, az20, az30 = (p[:, i : i + 1] for i in range(5))
-        area, sn, grav = p[:, 5:6], p[:, 6:7], p[:, 7:8]
-        c = sn * torch.sqrt(2.0 * grav)
-        e = self.flow_eps
-        q13 = az13 * c * signed_sqrt(h1 - h3, e)
-        q32 = az32 * c * signed_sqrt(h3 - h2, e)
-        q10 = az10 * c * signed_sqrt(h1, e)
-        q20 = az20 * c * signed_sqrt(h2, e)
-        q30 = az30 * c * signed_sqrt(h3, e)
-        u1, u2 = u[:, 0:1], u[:, 1:2]
-        dh1 = (u1 - q13 - q10) / area
-        dh2 = (u2 + q32 - q20) / area
-        dh3 = (q13 - q32 - q30) / area
-        return torch.cat([dh1, dh2, dh3], dim=1)
+        """Eq. (77)–(78): ``dh/dt (B, 3)`` in m/s.
+
+            A dh1/dt = u1 − q13 − q10,   A dh2/dt = u2 + q32 − q20,   A dh3/dt = q13 − q32 − q30
+            q_ij = az_ij Sn sgn(h_i − h_j) sqrt(2 g |h_i − h_j|)   (h_0 = 0: the reservoir)
+
+        evaluated in the matrix form of :meth:`f_jac` (five flows at once: a few batched ops instead
+        of five separate square roots; the tests compare it with the equations written out).
+        """
+        D, N = self._incidence(x)
+        area, grav = p[:, 5:6], p[:, 7:8]
+        coef = p[:, 0:5] * (p[:, 6:7] * torch.sqrt(2.0 * grav) / area)  # az c / A
+        pumps = torch.cat([u / area, torch.zeros_like(area)], dim=1)
+        return torch.addmm(pumps, coef * signed_sqrt(x @ D, self.flow_eps), N.T)
 
     def f_jac(
         self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor, wrt: str = "x"
@@ -190,7 +185,7 @@ class ThreeTank(Plant):
         coef = az * (c / area)  # (B, 5)
         phi = (coef * s) @ N.T  # (B, 3): N q / A
         inv_a = 1.0 / area
-        f = phi + torch.cat([u * inv_a, torch.zeros_like(inv_a)], dim=1)
+        f = phi + torch.cat([u * inv_a, torch.zeros_like(inv_a)], dim=1)  # = self.f(x, u, p)
         fx = ((coef * ds).unsqueeze(1) * N) @ D.T  # (B, 3, 3)
         if wrt == "x":
             return f, fx, None
