@@ -249,6 +249,7 @@ BAD_CONFIGS = [
     (["logger.log_every=0"], "logger.log_every"),
     (["controller.bound_penalty=-1"], "controller.bound_penalty"),
     (["model.substeps=0"], "model.substeps"),
+    (["model.derivatives=numeric"], "model.derivatives"),
 ]
 
 

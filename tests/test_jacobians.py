@@ -1,5 +1,6 @@
-"""torch.func Jacobians of the RK model against the paper's own recursions (eqs. 32–36, 40–44,
-50–55) and against central finite differences.
+"""Jacobians of the RK model — both methods, the analytic stage recursions (the default) and
+torch.func (the reference) — against the paper's own recursions (eqs. 32–36, 40–44, 50–55) and
+against central finite differences.
 
 The recursions are written out here in numpy, with hand-derived partial derivatives of
 eqs. (77)–(78) and (81) — no autograd anywhere in the references. The paper writes the slopes
@@ -14,6 +15,7 @@ import torch
 from torch.func import jacfwd, jacrev, vmap
 
 from rknn_torch.jacobians import (
+    METHODS,
     batched_jacobian,
     output_jacobian,
     param_jacobian,
@@ -304,9 +306,10 @@ def test_hand_derivatives_of_f_agree_with_central_differences(case):
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_state_jacobian_equals_paper_eqs_32_to_36(case):
+@pytest.mark.parametrize("method", METHODS)
+def test_state_jacobian_equals_paper_eqs_32_to_36(case, method):
     plant, model, x, u, p, refs = _setup(case)
-    a, x_next = state_jacobian(model, *(torch.from_numpy(v) for v in (x, u, p)))
+    a, x_next = state_jacobian(model, *(torch.from_numpy(v) for v in (x, u, p)), method=method)
     assert a.shape == (len(x), 3, 3)
     ref = np.stack([paper_state_jacobian(pl, x[b], u[b], plant.T_s) for b, pl in enumerate(refs)])
     _assert_close_rel(a.numpy(), ref, "A = ∂f̂/∂x")
@@ -315,10 +318,11 @@ def test_state_jacobian_equals_paper_eqs_32_to_36(case):
 
 
 @pytest.mark.parametrize("case, names", [(c, n) for c in sorted(CASES) for n in THETAS[c]])
-def test_param_jacobian_equals_paper_eqs_40_to_44(case, names):
+@pytest.mark.parametrize("method", METHODS)
+def test_param_jacobian_equals_paper_eqs_40_to_44(case, names, method):
     plant, model, x, u, p, refs = _setup(case)
     idx = plant.param_index(list(names))
-    dxdth, x_next = param_jacobian(model, *(torch.from_numpy(v) for v in (x, u, p)), idx)
+    dxdth, x_next = param_jacobian(model, *(torch.from_numpy(v) for v in (x, u, p)), idx, method=method)
     assert dxdth.shape == (len(x), 3, len(names))
     ref = np.stack([paper_param_sensitivity(pl, x[b], u[b], plant.T_s, names) for b, pl in enumerate(refs)])
     # column by column: parameters of very different sizes (k10 ~ 1e12 next to T0 ~ 400)
@@ -328,9 +332,12 @@ def test_param_jacobian_equals_paper_eqs_40_to_44(case, names):
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_prediction_sensitivity_equals_paper_eqs_50_to_55_over_5_steps(case):
+@pytest.mark.parametrize("method", METHODS)
+def test_prediction_sensitivity_equals_paper_eqs_50_to_55_over_5_steps(case, method):
     plant, model, x, u, p, refs = _setup(case)
-    dydu, y_pred = prediction_sensitivity(model, *(torch.from_numpy(v) for v in (x, u, p)), horizon=5)
+    dydu, y_pred = prediction_sensitivity(
+        model, *(torch.from_numpy(v) for v in (x, u, p)), horizon=5, method=method
+    )
     assert dydu.shape == (len(x), 5, plant.n_y, plant.n_u) and y_pred.shape == (len(x), 5, plant.n_y)
     ref = np.stack([paper_prediction_sensitivity(pl, x[b], u[b], plant.T_s, 5) for b, pl in enumerate(refs)])
     for k in range(5):
@@ -339,18 +346,27 @@ def test_prediction_sensitivity_equals_paper_eqs_50_to_55_over_5_steps(case):
     torch.testing.assert_close(y_pred, model.rollout(*(torch.from_numpy(v) for v in (x, u, p)), 5)[1])
 
 
-def test_output_jacobian_selects_measured_states():
+@pytest.mark.parametrize("method", METHODS)
+def test_output_jacobian_selects_measured_states(method):
     for plant, meas in ((ThreeTank(), [0, 1]), (VanDeVusse(), [1, 2])):
         x, u = plant.steady_state(3)
-        h, y = output_jacobian(RKModel(plant), x, u)
+        h, y = output_jacobian(RKModel(plant), x, u, method=method)
         torch.testing.assert_close(h, torch.eye(3, dtype=DT)[meas].expand(3, -1, -1), rtol=0, atol=0)
         torch.testing.assert_close(y, x[:, meas], rtol=0, atol=0)
 
 
-def test_state_jacobian_with_substeps_is_product_of_substep_recursions():
+def test_unknown_derivative_method_is_refused_naming_the_choices():
+    plant = ThreeTank()
+    x, u = plant.steady_state(1)
+    with pytest.raises(ValueError, match="analytic.*autograd"):
+        state_jacobian(RKModel(plant), x, u, plant.nominal_params(1), method="numeric")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_state_jacobian_with_substeps_is_product_of_substep_recursions(method):
     # Two RK4 substeps of T_s/2: A = A(x_mid) · A(x), each from eqs. (32)–(36).
     plant, model, x, u, p, refs = _setup("van_de_vusse", substeps=2)
-    a, _ = state_jacobian(model, *(torch.from_numpy(v) for v in (x, u, p)))
+    a, _ = state_jacobian(model, *(torch.from_numpy(v) for v in (x, u, p)), method=method)
     h = plant.T_s / 2
     ref = []
     for b, pl in enumerate(refs):
@@ -372,14 +388,15 @@ def _central_diff(fn, v: np.ndarray, rel: float = 1e-6) -> np.ndarray:
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_all_three_jacobians_agree_with_central_finite_differences(case):
+@pytest.mark.parametrize("method", METHODS)
+def test_all_three_jacobians_agree_with_central_finite_differences(case, method):
     plant, model, x, u, p, _ = _setup(case)
     names = THETAS[case][1]
     idx = plant.param_index(list(names))
     xt, ut, pt = (torch.from_numpy(v) for v in (x, u, p))
-    a, _ = state_jacobian(model, xt, ut, pt)
-    dth, _ = param_jacobian(model, xt, ut, pt, idx)
-    dydu, _ = prediction_sensitivity(model, xt, ut, pt, 5)
+    a, _ = state_jacobian(model, xt, ut, pt, method=method)
+    dth, _ = param_jacobian(model, xt, ut, pt, idx, method=method)
+    dydu, _ = prediction_sensitivity(model, xt, ut, pt, 5, method=method)
 
     def step_np(xx, uu, pp):
         with torch.no_grad():

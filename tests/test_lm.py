@@ -326,3 +326,42 @@ def test_step_cap_limits_the_norm_and_keeps_the_direction():
     torch.testing.assert_close(capped.norm(dim=-1), torch.full((2,), cap, dtype=DT), rtol=1e-12, atol=0)
     cos = (capped * free).sum(-1) / (capped.norm(dim=-1) * free.norm(dim=-1))
     torch.testing.assert_close(cos, torch.ones(2, dtype=DT), rtol=1e-12, atol=0)
+
+
+# ---- analytic J_m (eqs. 11, 50–55) ---------------------------------------------------------------
+@pytest.mark.parametrize("plant_name", PLANTS)
+def test_analytic_residual_jacobian_equals_torch_func_with_active_bounds_and_per_env_weights(plant_name):
+    """J_m from the RK sensitivity recursions against torch.func of the residual, with inputs
+    inside, above and below [0, 1] (the bound-penalty rows switch on) and per-environment √λ, √κ."""
+    _, problem, _, _ = make_case(plant_name, batch=4, seed=7)
+    B = 4
+    if plant_name == "three_tank":
+        u = torch.tensor([[0.4, 0.6], [1.02, 0.5], [0.3, -0.01], [-0.02, 1.03]], dtype=DT)
+    else:  # F/V within the RK4-stable range (≲ 220 1/h, see the plant); Q may leave its bounds
+        u = problem.u_prev + torch.tensor([[0.01, 0.02], [0.0, 0.5], [-0.05, -0.6], [0.02, 0.0]], dtype=DT)
+        u[1, 1], u[2, 1], u[3, 0] = 1.02, -0.01, -0.004  # Q > 0, Q < −1000, F/V < 0
+    variants = {
+        "shared": problem,
+        "per-env": dataclasses.replace(
+            problem,
+            sqrt_lam=torch.linspace(0.05, 0.4, B, dtype=DT).unsqueeze(1).expand(B, 2),
+            sqrt_bound=torch.linspace(1.0, 20.0, B, dtype=DT).unsqueeze(1),
+        ),
+        "no bound rows": dataclasses.replace(problem, sqrt_bound=0.0),
+    }
+    for what, prob in variants.items():
+        e, jm = prob.residual_and_jacobian(u)
+        ref = dataclasses.replace(prob, derivatives="autograd")
+        e_ref, jm_ref = ref.residual_and_jacobian(u)
+        assert jm.shape == jm_ref.shape, what
+        torch.testing.assert_close(e, e_ref, rtol=1e-12, atol=1e-13, msg=f"{what}: ê")
+        torch.testing.assert_close(e, prob.residual(u), rtol=1e-12, atol=1e-13, msg=f"{what}: ê = residual()")
+        scale = jm_ref.abs().amax(dim=(1, 2), keepdim=True)
+        err = float(((jm - jm_ref).abs() / scale).max())
+        assert err < 1e-12, f"{plant_name} {what}: analytic J_m vs torch.func, relative error {err:.1e}"
+
+
+def test_unknown_derivatives_setting_is_refused():
+    _, problem, _, _ = make_case("three_tank", batch=1)
+    with pytest.raises(ValueError, match="derivatives"):
+        dataclasses.replace(problem, derivatives="symbolic")

@@ -198,3 +198,41 @@ def test_counter_normal_is_standard_normal_over_1e5_draws(axis):
     assert abs(stats.pearsonr(x[:-1], x[1:]).statistic) < 5 / n**0.5, (
         "consecutive draws should be uncorrelated"
     )
+
+
+@pytest.mark.parametrize(
+    ("plant", "case", "ref", "steps"),
+    [
+        ("three_tank", Case(name="noise", noise_std=(0.05, 0.05)), (0.25, 0.2), 60),
+        (
+            "van_de_vusse",
+            Case(name="uncertain", param_laws={"C_A0": SinusoidalLaw(5.0, 0.5, 10.0)}, estimate=("C_A0",)),
+            (1.0, 408.0),
+            20,
+        ),
+    ],
+)
+def test_analytic_and_torch_func_derivatives_give_the_same_closed_loop(plant, case, ref, steps):
+    """``model.derivatives``: the analytic recursions (A, ∂x̂/∂θ, J_m, G) and torch.func drive the
+    same loop — EKF, estimator, δu and LM — to the same trajectory up to rounding.
+
+    The Van de Vusse loop amplifies rounding (measured: u differs by 1e-13 at step 1, 9e-12 at
+    step 8, and the weights visibly from step ~25 — the near-Gauss–Newton LM there is sensitive),
+    so it is compared over its first 20 steps; the three tanks stay within 1e-8 over 60."""
+    import dataclasses
+
+    from rknn_torch.config import ModelConfig
+
+    out = {}
+    for method in ("analytic", "autograd"):
+        cfg = LoopConfig(batch=2, model=ModelConfig(derivatives=method))
+        out[method] = ClosedLoop(plant, case, Constant(ref), cfg).run(steps)
+    a, b = out["analytic"], out["autograd"]
+    for name in ("u", "y", "x_hat", "theta", "theta_hat", "du"):
+        va, vb = getattr(a, name), getattr(b, name)
+        if va.numel() == 0:  # no estimated parameter in this case
+            continue
+        scale = vb.abs().amax(dim=(0, 1)).clamp_min(1e-30)
+        err = float(((va - vb).abs() / scale).max())
+        assert err < 1e-8, f"{plant}: {name} differs by {err:.1e} (relative to its range)"
+    assert dataclasses.asdict(ModelConfig())["derivatives"] == "analytic", "analytic is the default"

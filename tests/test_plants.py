@@ -404,3 +404,104 @@ def test_van_de_vusse_nonpositive_or_tiny_temperature_gives_finite_f_and_gradien
     ref = van_de_vusse_f_np(x_np, u.detach().numpy(), p.detach().numpy())[0]
     ref[2] += 20.0 * (plant.T_floor - temp)
     np.testing.assert_allclose(f.detach().numpy()[0], ref, rtol=1e-12, err_msg=f"T = {temp}: guard")
+
+
+# ---- hand-derived partials (Plant.f_jac) ----------------------------------------------------
+def _jac_points(name: str, n: int = 6):
+    """Random operating points; the three tanks include h1 = h3 (inside the flow smoothing) and
+    the reactor a temperature below the guard T_floor (where ∂rates/∂T = 0)."""
+    plant = make_plant(name)
+    rng = np.random.default_rng(70)
+    if name == "three_tank":
+        x = rng.uniform(0.02, 0.6, size=(n, 3))
+        x[0, 2] = x[0, 0]
+        u = rng.uniform(0.0, 1e-4, size=(n, 2))
+    else:
+        x = np.stack([rng.uniform(0.5, 3.0, n), rng.uniform(0.3, 1.5, n), rng.uniform(380.0, 430.0, n)], 1)
+        x[0, 2] = 150.0
+        u = np.stack([rng.uniform(1.0, 100.0, n), rng.uniform(-1000.0, 0.0, n)], axis=1)
+    p = plant.nominal_params(n).numpy() * rng.uniform(0.9, 1.1, size=(n, plant.n_p))
+    return plant, *(torch.from_numpy(v) for v in (x, u, p))
+
+
+@pytest.mark.parametrize("wrt", ["x", "u", "p"])
+def test_hand_derived_partials_match_central_differences_of_f(plant, wrt):
+    # independent of autograd: every column of ∂f/∂x, ∂f/∂u, ∂f/∂p by a central difference of f
+    pl, x, u, p = _jac_points(plant.name)
+    f, fx, fw = pl.f_jac(x, u, p, wrt)
+    torch.testing.assert_close(f, pl.f(x, u, p), rtol=1e-13, atol=1e-16)
+    args = {"x": x, "u": u, "p": p}
+    cols = {"x": fx} if wrt == "x" else {"x": fx, wrt: fw}
+    for name, jac in cols.items():
+        v = args[name]
+        for j in range(v.shape[1]):
+            h = 1e-6 * v[:, j].abs().clamp_min(1e-9)
+            e = torch.zeros_like(v)
+            e[:, j] = h
+            plus = {**args, name: v + e}
+            minus = {**args, name: v - e}
+            fd = (pl.f(**plus) - pl.f(**minus)) / (2 * h.unsqueeze(1))
+            # truncation ~h², rounding ~1e-16·|f|/h: allow 1e-5 of the column plus the rounding
+            rounding = 1e-12 * f.abs().amax(1, keepdim=True) / h.unsqueeze(1)
+            tol = 1e-5 * fd.abs().amax(1, keepdim=True) + rounding
+            worst = float(((jac[:, :, j] - fd).abs() / tol).max())
+            assert worst <= 1.0, (
+                f"{plant.name}: ∂f/∂{name}_{j} vs central differences: {worst:.1f}× the tolerance"
+            )
+
+
+@pytest.mark.parametrize("wrt", ["x", "u", "p"])
+def test_hand_derived_partials_equal_the_torch_func_default(plant, wrt):
+    from rknn_torch.plants.base import Plant
+
+    pl, x, u, p = _jac_points(plant.name)
+    got = pl.f_jac(x, u, p, wrt)
+    ref = Plant.f_jac(pl, x, u, p, wrt)  # the contract's default: torch.func of f
+    for i, (a, b) in enumerate(zip(got, ref, strict=True)):
+        if b is None:
+            assert a is None
+            continue
+        scale = b.abs().amax(1, keepdim=True).clamp_min(1e-300)
+        err = float(((a - b).abs() / scale).max())
+        assert err < 1e-13, f"{plant.name} wrt={wrt}, output {i}: relative error {err:.1e}"
+
+
+def test_a_plant_without_partials_gets_them_from_torch_func():
+    # the contract's default f_jac / g_jac on a plant with a closed-form Jacobian:
+    # dx/dt = (−a x0 + u0, x0 x1 − u1²), y = x0 + u1 (so H = [1, 0], ∂g/∂u = [0, 1])
+    from rknn_torch.plants.base import Plant, Signal
+
+    class Toy(Plant):
+        name = "toy"
+        states = (Signal("x0", "-"), Signal("x1", "-"))
+        inputs = (Signal("u0", "-"), Signal("u1", "-"))
+        outputs = (Signal("y", "-"),)
+        params = (Signal("a", "-"),)
+
+        def f(self, x, u, p):
+            return torch.stack([-p[:, 0] * x[:, 0] + u[:, 0], x[:, 0] * x[:, 1] - u[:, 1] ** 2], 1)
+
+        def g(self, x, u):
+            return (x[:, 0] + u[:, 1]).unsqueeze(1)
+
+    toy = Toy()
+    x = torch.tensor([[1.0, 2.0], [3.0, -1.0]], dtype=DT)
+    u = torch.tensor([[0.5, 0.25], [1.0, -2.0]], dtype=DT)
+    p = torch.tensor([[0.7], [1.5]], dtype=DT)
+    f, fx, fu = toy.f_jac(x, u, p, "u")
+    fx_ref = torch.stack(
+        [torch.stack([-p[:, 0], torch.zeros(2, dtype=DT)], 1), torch.stack([x[:, 1], x[:, 0]], 1)], 1
+    )
+    fu_ref = torch.stack(
+        [torch.tensor([[1.0, 0.0]] * 2, dtype=DT), torch.stack([torch.zeros(2, dtype=DT), -2 * u[:, 1]], 1)],
+        1,
+    )
+    torch.testing.assert_close(fx, fx_ref, rtol=0, atol=1e-15)
+    torch.testing.assert_close(fu, fu_ref, rtol=0, atol=1e-15)
+    _, _, fp = toy.f_jac(x, u, p, "p")
+    torch.testing.assert_close(fp, torch.stack([-x[:, 0], torch.zeros(2, dtype=DT)], 1).unsqueeze(-1))
+    y, H, gu = toy.g_jac(x, u)
+    torch.testing.assert_close(H, torch.tensor([[[1.0, 0.0]]] * 2, dtype=DT), rtol=0, atol=0)
+    torch.testing.assert_close(gu, torch.tensor([[[0.0, 1.0]]] * 2, dtype=DT), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="wrt"):
+        toy.f_jac(x, u, p, "theta")

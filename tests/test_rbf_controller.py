@@ -161,13 +161,22 @@ def test_residual_composed_with_controller_passes_gradcheck_wrt_theta_three_tank
 
 
 # ---- ∂u/∂Θ against the paper's recursions ---------------------------------------------------
+def du_dtheta(ctrl: RKNNController, theta: torch.Tensor, c: torch.Tensor, method: str):
+    """``(G, u)`` by torch.func (``"autograd"``) or by the controller's own recursion (``"analytic"``)."""
+    if method == "autograd":
+        return batched_jacobian(lambda th: ctrl.control(th, c), theta)
+    u, g = ctrl.control_jacobian(theta, c)
+    return g, u
+
+
+@pytest.mark.parametrize("method", ["autograd", "analytic"])
 @pytest.mark.parametrize(("R", "N", "S", "T_c"), [(2, 10, 2, 1.0), (2, 8, 3, 0.5), (1, 4, 2, 1.3)])
-def test_du_dtheta_from_torch_func_equals_paper_recursions_72_to_76_with_cross_terms(R, N, S, T_c):
+def test_du_dtheta_equals_paper_recursions_72_to_76_with_cross_terms(R, N, S, T_c, method):
     B = 3
     ctrl = RKNNController(n_u=R, n_features=N, neurons=S, T_c=T_c)
     theta = random_theta(ctrl.layout, B, seed=10 + N)
     c = random_features(B, N, seed=20 + N)
-    g, u = batched_jacobian(lambda th: ctrl.control(th, c), theta)
+    g, u = du_dtheta(ctrl, theta, c, method)
     for b in range(B):
         u_ref, g_ref = paper_control_and_jacobian(theta[b].numpy(), c[b].numpy(), S, R, N, T_c)
         np.testing.assert_allclose(
@@ -180,6 +189,45 @@ def test_du_dtheta_from_torch_func_equals_paper_recursions_72_to_76_with_cross_t
             atol=1e-13,
             err_msg=f"env {b}: ∂u/∂Θ should equal the recursions (72)–(76) with the full sum over r'",
         )
+
+
+@pytest.mark.parametrize("tableau", ["rk4", "rk38", "heun", "midpoint", "euler"])
+def test_analytic_du_dtheta_equals_torch_func_for_every_scheme_and_per_environment_T_c(tableau):
+    # per-environment T_c (the vectorised sweep) and every RK scheme: the R × R coefficient recursion
+    # of control_jacobian against reverse-mode autograd of the plain control law
+    B = 4
+    t_c = torch.tensor([[0.3], [1.0], [1.7], [2.5]], dtype=DT)
+    ctrl = RKNNController(n_u=2, n_features=10, neurons=3, T_c=t_c, tableau=tableau)
+    theta = random_theta(ctrl.layout, B, seed=60, w_scale=0.5)
+    c = random_features(B, 10, seed=61)
+    g_ref, u_ref = du_dtheta(ctrl, theta, c, "autograd")
+    g, u = du_dtheta(ctrl, theta, c, "analytic")
+    torch.testing.assert_close(u, u_ref, rtol=1e-14, atol=1e-15)
+    scale = g_ref.abs().amax(dim=(1, 2), keepdim=True)
+    err = float(((g - g_ref).abs() / scale).max())
+    assert err < 1e-13, f"{tableau}: analytic ∂u/∂Θ vs torch.func, relative error {err:.2e}"
+
+
+def test_rbf_forward_jac_matches_central_finite_differences():
+    # ∂K/∂Θ and ∂K/∂C of one subnet (eq. 64–65) against central differences, no autograd anywhere
+    from rknn_torch.control.rbf import rbf_forward, rbf_forward_jac
+
+    layout = RBFLayout(S=3, R=2, N=6)
+    theta = random_theta(layout, 2, seed=62, w_scale=1.0)
+    c = random_features(2, 6, seed=63)
+    k, d_theta, d_c = rbf_forward_jac(layout, c, theta, n_in=6)
+    torch.testing.assert_close(k, rbf_forward(layout, c, theta), rtol=1e-14, atol=1e-15)
+    h = 1e-6
+    for j in range(layout.Z):
+        e = torch.zeros_like(theta)
+        e[:, j] = h
+        fd = (rbf_forward(layout, c, theta + e) - rbf_forward(layout, c, theta - e)) / (2 * h)
+        torch.testing.assert_close(d_theta[:, :, j], fd, rtol=1e-6, atol=1e-8, msg=f"∂K/∂Θ_{j}")
+    for j in range(6):
+        e = torch.zeros_like(c)
+        e[:, j] = h
+        fd = (rbf_forward(layout, c + e, theta) - rbf_forward(layout, c - e, theta)) / (2 * h)
+        torch.testing.assert_close(d_c[:, :, j], fd, rtol=1e-6, atol=1e-8, msg=f"∂K/∂C_{j}")
 
 
 def test_paper_eq73_diagonal_form_misses_cross_terms_when_two_inputs():
@@ -236,9 +284,10 @@ def test_sigma_stays_positive_and_outputs_finite_for_any_raw_width(s):
     sigma = sigma_from_raw(theta[:, -2:])
     assert bool((sigma >= SIGMA_MIN).all()), f"expected σ ≥ σ_min = {SIGMA_MIN} for s = {s}, got {sigma}"
     c = random_features(2, 6, seed=41)
-    g, u = batched_jacobian(lambda th: ctrl.control(th, c), theta)
-    assert bool(torch.isfinite(u).all()), f"expected a finite u[n] for s = {s}"
-    assert bool(torch.isfinite(g).all()), f"expected a finite ∂u/∂Θ for s = {s}"
+    for method in ("autograd", "analytic"):
+        g, u = du_dtheta(ctrl, theta, c, method)
+        assert bool(torch.isfinite(u).all()), f"expected a finite u[n] for s = {s}"
+        assert bool(torch.isfinite(g).all()), f"expected a finite ∂u/∂Θ ({method}) for s = {s}"
 
 
 def test_join_then_split_recovers_weights_and_widths():
