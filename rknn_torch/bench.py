@@ -14,8 +14,10 @@ What is measured (each section independent, all written to ``bench.md`` and ``be
   ``skip_first`` steps (torch.func's first-call set-up, ~1.6 s) are left out of the statistics
   and reported as ``first_step_ms``.
 - **Throughput**: environment-steps per second and µs per environment-step over the batch sizes,
-  for each dtype and for the structured (default) and the full-Jacobian LM path, measured in the
-  same run so that their ratio is the figure to quote. A few steps after warm-up are timed
+  for each dtype and for two paths measured in the same run, so that their ratio is the figure
+  to quote: ``structured`` (the defaults: analytic RK sensitivities, structured LM solve) and
+  ``full`` (the plain torch.func path: ``controller.lm.jacobian=full`` and
+  ``model.derivatives=autograd`` — J by reverse mode over Θ, every model Jacobian by autograd). A few steps after warm-up are timed
   (``torch.cuda.synchronize`` before every clock read on CUDA). A step over ``step_budget_s``
   stops the row (``"skipped: too slow"``), so does a predicted step time (linear in B from the
   last point) over the budget; a ``RuntimeError``/``MemoryError`` about memory is ``"OOM"``, a
@@ -28,8 +30,8 @@ What is measured (each section independent, all written to ``bench.md`` and ``be
   point's own peak); ``"none"`` runs in this process (approximate: an earlier, larger run may hold
   the mark). On CUDA, ``torch.cuda.max_memory_allocated`` per point instead.
 - **torch.compile** (optional): the pure hot paths — the EKF's state/output Jacobians, the
-  estimator's parameter Jacobian, ``PredictionProblem.residual_and_jacobian`` and
-  ``lm_direction`` — compiled in a worker process (``compile_hot_paths``); first-step time
+  estimator's parameter Jacobian, ``PredictionProblem.residual_and_jacobian``/``residual``,
+  ``lm_direction`` and the control law — compiled in a worker process (``compile_hot_paths``); first-step time
   (compilation), steady step time against eager in the same process, and a second worker with
   the same inductor cache directory to see whether the cache makes a second start cheap.
 - **Profiles** (optional): one step under ``torch.profiler`` (aten ops by self CPU time) and one
@@ -313,12 +315,18 @@ def case_config(plant: str, case: str, seed: int = 0) -> dict:
 def point_config(
     base: dict, batch: int, dtype: str = "float64", jacobian: str = "structured", device: str = "cpu"
 ) -> dict:
-    """A copy of the plain config ``base`` with batch, dtype, device and LM Jacobian path set."""
+    """A copy of the plain config ``base`` with batch, dtype, device and path set.
+
+    ``jacobian="structured"`` keeps the defaults (analytic derivatives, structured LM);
+    ``"full"`` is the plain torch.func path (full J over Θ, autograd model derivatives).
+    """
     cfg = copy.deepcopy(base)
     cfg["batch"] = int(batch)
     cfg["dtype"] = dtype
     cfg["device"] = device
     cfg["controller"]["lm"]["jacobian"] = jacobian
+    if jacobian == "full":
+        cfg["model"]["derivatives"] = "autograd"
     return cfg
 
 
@@ -759,12 +767,14 @@ def compile_hot_paths(**compile_kwargs) -> Callable[[], None]:
 
     Compiled: ``jacobians.state_jacobian``/``output_jacobian`` as the EKF calls them,
     ``param_jacobian`` as the estimator calls it, ``PredictionProblem.residual_and_jacobian``
-    (ŷ, ê, J_m) and ``control.lm.lm_direction`` (G, the LM solve). The loop's bookkeeping stays
+    (ŷ, ê, J_m) and ``residual`` (the LM's trial), ``control.lm.lm_direction`` (G, the LM
+    solve) and ``RKNNController.control`` (u⁻, u⁺). The loop's bookkeeping stays
     eager, so the per-operation timers keep working. For a benchmark process only: it patches
     module attributes of this process.
     """
     from .control import lm as lm_mod
     from .control.objective import PredictionProblem
+    from .control.rknn import RKNNController
     from .estimation import ekf as ekf_mod
     from .estimation import param_estimator as pe_mod
 
@@ -775,6 +785,8 @@ def compile_hot_paths(**compile_kwargs) -> Callable[[], None]:
         (pe_mod, "param_jacobian", pe_mod.param_jacobian),
         (lm_mod, "lm_direction", lm_mod.lm_direction),
         (PredictionProblem, "residual_and_jacobian", PredictionProblem.residual_and_jacobian),
+        (PredictionProblem, "residual", PredictionProblem.residual),
+        (RKNNController, "control", RKNNController.control),
     ]
     for owner, name, fn in saved:
         setattr(owner, name, torch.compile(fn, **kw))

@@ -275,9 +275,10 @@ class ClosedLoop:
         if tuple(theta0.shape) != (B, self.controller.Z):
             raise ValueError(f"theta0: expected shape ({B}, {self.controller.Z}), got {tuple(theta0.shape)}")
         self.theta = theta0.to(dtype=dt, device=dev).clone()
+        self.theta_init = self.theta.clone()  # the pattern a stalled network restarts from
         self.lm_state = LMState.new(B, cc.lm, dt, dev)
-        if "mu0" in hp:
-            self.lm_state.mu = hp["mu0"].clone()
+        self.mu0 = hp["mu0"].clone() if "mu0" in hp else torch.full((B,), cc.lm.mu0, dtype=dt, device=dev)
+        self.lm_state.mu = self.mu0.clone()
 
         # estimation -------------------------------------------------------------------------
         ec = cfg.ekf
@@ -456,17 +457,49 @@ class ClosedLoop:
             du = correction(e2, jm2, cc.correction_reg)
         du = torch.where(active.unsqueeze(-1), du, torch.zeros_like(du))
         self.skipped_lm += (~active).long()
+        theta = self._restart_stalled(res.theta, c)
         times = {"control_law": (t4 - t3) * 1e3, "prediction": (t5 - t4) * 1e3, "lm": (t6 - t5) * 1e3}
         return ControlOutput(
             u=res.u + du,
             u_nn=res.u,
             du=du,
             F=F,
-            theta=res.theta,
+            theta=theta,
             mu=self.lm_state.mu.clone(),
             caught=~torch.isfinite(F),
             times=times,
         )
+
+    def _restart_stalled(self, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """Re-initialise the networks whose LM has stalled; returns the weights to keep.
+
+        A decision (the paper is silent; found by the 100 000-step soak, README "Long runs"):
+        an environment's network can end where the LM cannot move it — its features far from
+        every centre (ψ ≈ 0, so ∂u/∂Θ ≈ 0) or its weights wrecked by one huge near-Gauss–Newton
+        step — and then every LM step is rejected and μ sits at ``mu_max`` for good: the network
+        holds u[n−1] and δu alone controls. After ``lm.stall_patience`` consecutive steps at
+        ``mu_max`` the environment restarts from its initial weights Θ0 with the centres moved so
+        that their mean is today's features C[n] (w = Θ0's, 0 by default: the restarted network
+        holds u[n−1], so the control stays continuous), μ = μ0 and ν = 2. Counted as ``lm_resets``.
+        No host sync: the restart is a ``where`` over the batch.
+        """
+        lm, st = self.cfg.controller.lm, self.lm_state
+        if lm.stall_patience <= 0:
+            return theta
+        st.stall_run = torch.where(st.mu >= lm.mu_max, st.stall_run + 1, torch.zeros_like(st.stall_run))
+        restart = st.stall_run >= lm.stall_patience
+        lay = self.controller.layout
+        R, S, N = lay.R, lay.S, lay.N
+        rho0 = self.theta_init[:, R * S : R * S + S * N].view(-1, S, N)
+        rho = rho0 - rho0.mean(1, keepdim=True) + c.unsqueeze(1)
+        fresh = torch.cat(
+            [self.theta_init[:, : R * S], rho.reshape(-1, S * N), self.theta_init[:, R * S + S * N :]], 1
+        )
+        st.mu = torch.where(restart, self.mu0, st.mu)
+        st.nu = torch.where(restart, torch.full_like(st.nu, 2.0), st.nu)
+        st.stall_run = torch.where(restart, torch.zeros_like(st.stall_run), st.stall_run)
+        st.resets += restart.long()
+        return torch.where(restart.unsqueeze(-1), fresh, theta)
 
     def apply(self, d: StepData, out: ControlOutput) -> tuple[torch.Tensor, dict[str, float]]:
         """Step 9: u*[n] = clip(u) to the true plant over T_s, guarded against non-finite values.
@@ -586,6 +619,7 @@ class ClosedLoop:
             "p_hat",
             "e_hist",
             "x_hat_prev",
+            "theta_init",
             "nonfinite",
             "skipped_lm",
             "last_reading",
@@ -606,7 +640,7 @@ class ClosedLoop:
             "_u_last",
         ),
         "estimator": ("p", "skipped_updates"),
-        "lm_state": ("mu", "nu", "rejected", "nonfinite"),
+        "lm_state": ("mu", "nu", "rejected", "nonfinite", "stall_run", "resets"),
     }
 
     def _owners(self) -> dict[str, object]:
@@ -661,6 +695,7 @@ class ClosedLoop:
             "nonfinite_steps": self.nonfinite.clone(),
             "lm_rejected": self.lm_state.rejected.clone(),
             "lm_nonfinite": self.lm_state.nonfinite.clone(),
+            "lm_resets": self.lm_state.resets.clone(),
             "lm_skipped": self.skipped_lm.clone(),
             "ekf_skipped_updates": self.ekf.skipped_updates.clone(),
             "ekf_gated_updates": self.ekf.gated_updates.clone(),

@@ -127,6 +127,10 @@ def validate(cfg: dict) -> None:
     )
     _require(lm["iterations"] >= 1, "controller.lm.iterations", "≥ 1", lm["iterations"])
     _require(lm["epsilon"] >= 0, "controller.lm.epsilon", "≥ 0", lm["epsilon"])
+    _require(lm["max_step"] >= 0, "controller.lm.max_step", "≥ 0 (0 = no cap)", lm["max_step"])
+    _require(
+        lm["stall_patience"] >= 0, "controller.lm.stall_patience", "≥ 0 (0 = never)", lm["stall_patience"]
+    )
     _require(
         lm["jacobian"] in ("structured", "full"),
         "controller.lm.jacobian",

@@ -24,7 +24,15 @@ from rknn_torch.loop import ClosedLoop
 from rknn_torch.scenarios import Case
 
 
-def soak(steps: int, batch: int, chunk: int, out: Path, theta_bound: float = 1e3, drift: float = 3.0) -> dict:
+def soak(
+    steps: int,
+    batch: int,
+    chunk: int,
+    out: Path,
+    theta_bound: float = 1e3,
+    drift: float = 3.0,
+    save_state: bool = False,
+) -> dict:
     period = 400
 
     def reference(t: torch.Tensor) -> torch.Tensor:
@@ -42,8 +50,15 @@ def soak(steps: int, batch: int, chunk: int, out: Path, theta_bound: float = 1e3
         half = tr.t.shape[0] // 2
         rms = float(((tr.r - tr.y)[:, half:] ** 2).mean().sqrt())
         first_rms = first_rms or rms
+        err_env = ((tr.r - tr.y)[:, half:] ** 2).mean(dim=(1, 2)).sqrt()  # (B,)
+        flat = loop.theta.abs()
+        worst = int(flat.amax(1).argmax())
         row = {
             "step": loop.n,
+            "worst_theta_env": worst,
+            "worst_theta_index": int(flat[worst].argmax()),
+            "worst_rms_env": int(err_env.argmax()),
+            "worst_rms_error": float(err_env.max()),
             "finite": bool(
                 torch.isfinite(tr.u).all()
                 and torch.isfinite(loop.theta).all()
@@ -60,6 +75,9 @@ def soak(steps: int, batch: int, chunk: int, out: Path, theta_bound: float = 1e3
         ok &= row["ok"]
         rows.append(row)
         print(json.dumps(row), flush=True)
+        if save_state:  # the latest whole-loop state: replay any environment from here
+            out.mkdir(parents=True, exist_ok=True)
+            torch.save(loop.state_dict(), out / "loop_state.pt")
     out.mkdir(parents=True, exist_ok=True)
     res = {"steps": steps, "batch": batch, "ok": ok, "chunks": rows}
     (out / "soak.json").write_text(json.dumps(res, indent=2))
@@ -72,11 +90,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--chunk", type=int, default=1000)
     ap.add_argument("--out", default="outputs/soak")
+    ap.add_argument("--save-state", action="store_true", help="keep the latest loop state in <out>")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    res = soak(args.steps, args.batch, args.chunk, Path(args.out))
+    res = soak(args.steps, args.batch, args.chunk, Path(args.out), save_state=args.save_state)
     print(f"soak {'passed' if res['ok'] else 'FAILED'}: {args.steps} steps × {args.batch} environments")
     sys.exit(0 if res["ok"] else 1)
 

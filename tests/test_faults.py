@@ -150,3 +150,47 @@ def test_bad_fault_specifications_are_refused():
 def test_faults_can_target_chosen_environments():
     loop, tr = run_with([Fault("nan", start=60, length=5, envs=(1,))], steps=80, batch=3)
     assert loop.counters()["measurement_faults"].tolist() == [0, 5, 0]
+
+
+def test_a_stalled_network_is_restarted_at_todays_features_and_counted():
+    """Numerical fault found by the soak: a network whose features lie far from every centre has
+    ∂u/∂Θ ≈ 0, every LM step is rejected and μ sits at mu_max for good. After
+    ``lm.stall_patience`` steps there the environment restarts from Θ0 re-centred at C[n]."""
+    from dataclasses import replace
+
+    from rknn_torch.config import ControllerConfig
+    from rknn_torch.control.lm import LMConfig
+
+    lm = LMConfig(stall_patience=20)
+    cfg = LoopConfig(batch=2, controller=ControllerConfig(lm=lm))
+    loop = ClosedLoop("three_tank", Case(), Constant((0.25, 0.2)), cfg)
+    loop.run(30)
+    lay = loop.controller.layout
+    R, S, N = lay.R, lay.S, lay.N
+    # kill environment 1's network: centres 1e3 away (ψ = 0), non-zero output weights
+    theta = loop.theta.clone()
+    theta[1, R * S : R * S + S * N] += 1e3
+    theta[1, : R * S] = 0.7
+    loop.theta = theta
+    before = loop.theta[0].clone()
+    tr = loop.run(lm.stall_patience + 40)
+    counters = loop.counters()
+    assert counters["lm_resets"].tolist() == [0, 1], "exactly one restart, of the stalled environment"
+    mu = tr.mu[1]
+    k = int((mu >= lm.mu_max).nonzero()[0])  # first step at mu_max
+    assert bool((mu[k : k + lm.stall_patience - 1] >= lm.mu_max).all()), "stalled: μ pinned at mu_max"
+    assert float(mu[k + lm.stall_patience - 1]) == lm.mu0, "restarted on the patience-th step, μ = μ0"
+    assert float(mu[-1]) < lm.mu_max, "after the restart μ left mu_max again"
+    rho = loop.theta[1, R * S : R * S + S * N].view(S, N)
+    assert float(rho.abs().max()) < 10.0, "the centres are back where the features are"
+    assert not torch.equal(loop.theta[0], before) and int(counters["lm_resets"][0]) == 0
+    assert torch.isfinite(tr.u).all() and float((tr.y[:, -20:] - tr.r[:, -20:]).abs().max()) < 5e-3
+    # off switch
+    off = ClosedLoop(
+        "three_tank",
+        Case(),
+        Constant((0.25, 0.2)),
+        replace(cfg, controller=ControllerConfig(lm=LMConfig(stall_patience=0))),
+    )
+    off.run(2)
+    assert int(off.counters()["lm_resets"].sum()) == 0

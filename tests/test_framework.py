@@ -250,6 +250,7 @@ BAD_CONFIGS = [
     (["controller.bound_penalty=-1"], "controller.bound_penalty"),
     (["model.substeps=0"], "model.substeps"),
     (["model.derivatives=numeric"], "model.derivatives"),
+    (["controller.lm.stall_patience=-1"], "controller.lm.stall_patience"),
 ]
 
 

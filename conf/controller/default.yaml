@@ -26,3 +26,4 @@ lm:
   damping: relative
   damping_floor: 1.0e-6
   max_step: 0.0
+  stall_patience: 200  # restart a network whose μ sat at mu_max this many steps (0 = never)

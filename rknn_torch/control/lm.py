@@ -52,6 +52,8 @@ class LMConfig:
     damping: str = "relative"  # μ·trace(JᵀJ)/Z ("relative") or μ ("absolute")
     max_step: float = 0.0  # cap on ‖ΔΘ‖ (0 = none)
     damping_floor: float = 1e-6  # relative damping: μ·(trace(JᵀJ)/Z + damping_floor)
+    # re-initialise an environment's network after μ has sat at mu_max for this many steps (0 = never)
+    stall_patience: int = 200
 
     def __post_init__(self) -> None:
         if self.damping not in ("relative", "absolute"):
@@ -62,6 +64,8 @@ class LMConfig:
             raise ValueError(f"jacobian must be 'structured' or 'full', got {self.jacobian!r}")
         if self.iterations < 1:
             raise ValueError(f"iterations must be ≥ 1, got {self.iterations}")
+        if self.stall_patience < 0:
+            raise ValueError(f"stall_patience must be ≥ 0, got {self.stall_patience}")
         if not 0 < self.mu_min <= self.mu0 <= self.mu_max:
             raise ValueError("need 0 < mu_min ≤ mu0 ≤ mu_max")
 
@@ -74,6 +78,8 @@ class LMState:
     nu: torch.Tensor  # (B,)
     rejected: torch.Tensor = field(default=None)  # (B,) long, cumulative
     nonfinite: torch.Tensor = field(default=None)  # (B,) long, cumulative
+    stall_run: torch.Tensor = field(default=None)  # (B,) long, consecutive steps with μ at mu_max
+    resets: torch.Tensor = field(default=None)  # (B,) long, cumulative stall re-initialisations
 
     @classmethod
     def new(cls, batch: int, cfg: LMConfig, dtype: torch.dtype, device) -> LMState:
@@ -83,6 +89,8 @@ class LMState:
             nu=torch.full((batch,), 2.0, dtype=dtype, device=device),
             rejected=z.clone(),
             nonfinite=z.clone(),
+            stall_run=z.clone(),
+            resets=z.clone(),
         )
 
 
