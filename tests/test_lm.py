@@ -168,7 +168,7 @@ def test_structured_lm_step_equals_full_jacobian_step_and_explicit_normal_equati
 @pytest.mark.parametrize("plant", PLANTS)
 def test_one_lm_step_reduces_the_objective(plant):
     ctrl, problem, theta, c = make_case(plant, batch=3, seed=3)
-    cfg = LMConfig(damping="absolute", mu0=REASONABLE_MU[plant], iterations=1)
+    cfg = LMConfig(damping="absolute", max_step=0.0, mu0=REASONABLE_MU[plant], iterations=1)
     state = LMState.new(3, cfg, DT, "cpu")
     f_old = (problem.residual(ctrl.control(theta, c)) ** 2).sum(-1)
     res = lm_update(ctrl, problem, theta, c, state, cfg)
@@ -183,7 +183,7 @@ def test_one_lm_step_reduces_the_objective(plant):
 @pytest.mark.parametrize("plant", PLANTS)
 def test_rejected_step_raises_mu_by_nu_and_keeps_theta(plant, monkeypatch):
     ctrl, problem, theta, c = make_case(plant, batch=2, seed=4)
-    cfg = LMConfig(damping="absolute", mu0=1e-2, iterations=1)
+    cfg = LMConfig(damping="absolute", max_step=0.0, mu0=1e-2, iterations=1)
     state = LMState.new(2, cfg, DT, "cpu")
     u = ctrl.control(theta, c)
     e, jm = problem.residual_and_jacobian(u)
@@ -207,7 +207,7 @@ def test_overshooting_step_from_tiny_mu_is_rejected_naturally():
     """Van de Vusse, seed 3, env 0, μ = 1e-2: the near-Gauss–Newton step overshoots (measured:
     predicted reduction 7.9, actual −94.6), so the gain ratio is negative without any patching."""
     ctrl, problem, theta, c = make_case("van_de_vusse", batch=3, seed=3)
-    cfg = LMConfig(damping="absolute", mu0=1e-2, iterations=1)
+    cfg = LMConfig(damping="absolute", max_step=0.0, mu0=1e-2, iterations=1)
     state = LMState.new(3, cfg, DT, "cpu")
     res = lm_update(ctrl, problem, theta, c, state, cfg)
     assert not bool(res.accepted[0]), "expected env 0's overshooting step to be rejected"
@@ -221,7 +221,7 @@ def test_overshooting_step_from_tiny_mu_is_rejected_naturally():
 def test_accepted_step_lowers_mu_by_nielsen_factor(plant):
     ctrl, problem, theta, c = make_case(plant, batch=3, seed=5)
     mu0 = REASONABLE_MU[plant]
-    cfg = LMConfig(damping="absolute", mu0=mu0, iterations=1)
+    cfg = LMConfig(damping="absolute", max_step=0.0, mu0=mu0, iterations=1)
     state = LMState.new(3, cfg, DT, "cpu")
     state.nu = torch.full((3,), 8.0, dtype=DT)  # as after two rejections: must reset to 2
     res = lm_update(ctrl, problem, theta, c, state, cfg)
@@ -256,7 +256,7 @@ def test_environments_with_objective_below_epsilon_keep_theta_and_mu():
     f = objective(problem.residual(ctrl.control(theta, c)))
     assert f[1] > 2 * f[0]
     eps = float(f[0] + f[1]) / 2
-    cfg = LMConfig(damping="absolute", mu0=1e-2, iterations=1, epsilon=eps)
+    cfg = LMConfig(damping="absolute", max_step=0.0, mu0=1e-2, iterations=1, epsilon=eps)
     state = LMState.new(2, cfg, DT, "cpu")
     res = lm_update(ctrl, problem, theta, c, state, cfg)
     assert res.active.tolist() == [False, True], f"expected only env 1 active (F > ε), got {res.active}"

@@ -25,5 +25,5 @@ lm:
   jacobian: structured
   damping: relative
   damping_floor: 1.0e-6
-  max_step: 0.0
+  max_step: 1.0  # cap on ‖ΔΘ‖ (trust-region radius; 0 = none)
   stall_patience: 200  # restart a network whose μ sat at mu_max this many steps (0 = never)

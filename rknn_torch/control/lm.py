@@ -23,8 +23,14 @@ Scale (a decision): with ``damping="relative"`` (default) the damping added to J
 orders of magnitude (‖J_m‖ ≈ 1 for the three tanks, 50–340 for Van de Vusse), and an absolute μ
 that is cautious for one is pure Gauss–Newton for the other (whose early full steps drove both
 RBF widths to σ_min and the network dead). trace(JᵀJ) = trace(M G Gᵀ) is an R × R quantity, so
-the structured solve keeps its size. ``max_step`` > 0 additionally caps ‖ΔΘ‖ (a trust-region
-radius in weight space).
+the structured solve keeps its size.
+
+Step cap (a decision, found by the 100 000-step soak): μ spends most steps at ``mu_min``
+(accepted steps shrink it), i.e. the LM is Gauss–Newton, and once in ~10⁴–10⁵ steps an
+ill-conditioned G (a neuron whose ψ ≈ 0) gives a step of ‖ΔΘ‖ ≈ 10³ for a 0.2 % predicted gain;
+the gain ratio accepts it and the network is wrecked. ``max_step`` = 1 (scaled units; typical
+healthy steps are 0.1–3) caps ‖ΔΘ‖ — a trust-region radius in weight space. The eight paper
+scenarios meet every aim with and without it (README "Results"); 0 gives the uncapped eq. (69).
 """
 
 from __future__ import annotations
@@ -50,7 +56,7 @@ class LMConfig:
     epsilon: float = 0.0
     jacobian: str = "structured"  # or "full"
     damping: str = "relative"  # μ·trace(JᵀJ)/Z ("relative") or μ ("absolute")
-    max_step: float = 0.0  # cap on ‖ΔΘ‖ (0 = none)
+    max_step: float = 1.0  # cap on ‖ΔΘ‖, scaled units (0 = none); see the module docstring
     damping_floor: float = 1e-6  # relative damping: μ·(trace(JᵀJ)/Z + damping_floor)
     # re-initialise an environment's network after μ has sat at mu_max for this many steps (0 = never)
     stall_patience: int = 200
