@@ -1041,8 +1041,15 @@ def markdown_report(results: dict) -> str:
                         else:
                             row.append(p["status"])
                     rows.append(row)
-        lines += _table(["plant", "dtype", "LM Jacobian", *[f"B={B}" for B in batches]], rows)
-        lines += ["", "### Full ÷ structured (step time, same run)", ""]
+        lines += _table(["plant", "dtype", "path", *[f"B={B}" for B in batches]], rows)
+        lines += [
+            "",
+            "`structured`: the defaults (analytic RK sensitivities, structured LM solve); `full`: the",
+            "plain torch.func path (full J over Θ, `model.derivatives=autograd`).",
+            "",
+            "### Full ÷ structured (step time, same run)",
+            "",
+        ]
         rows = []
         for plant in dict.fromkeys(p["plant"] for p in tp):
             for dtype in dict.fromkeys(p["dtype"] for p in tp):
@@ -1062,7 +1069,7 @@ def markdown_report(results: dict) -> str:
                 continue
             o = p["ops_median_ms"]
             rows.append([p["plant"], p["jacobian"], str(p["batch"]), *[o[k] for k in (*OPERATIONS, "plant")]])
-        lines += _table(["plant", "LM Jacobian", "B", *OPERATIONS, "plant sim"], rows)
+        lines += _table(["plant", "path", "B", *OPERATIONS, "plant sim"], rows)
         lines += [""]
     mem = results.get("memory") or {}
     if mem.get("rows"):
@@ -1088,7 +1095,7 @@ def markdown_report(results: dict) -> str:
                 else:
                     row.append(f"{q['kib_per_env']:.1f} ({q['peak_kib'] / 1024:.0f} MiB)")
             rows.append(row)
-        lines += _table(["plant", "dtype", "LM Jacobian", *[f"B={B}" for B in batches]], rows)
+        lines += _table(["plant", "dtype", "path", *[f"B={B}" for B in batches]], rows)
         lines += [""]
     comp = results.get("compile")
     if comp:
