@@ -64,7 +64,7 @@ class ModelConfig:
     substeps: int = 1  # RK steps per sampling period
     tableau: str = "rk4"
     # Jacobians A, ∂x̂/∂θ, J_m and G = ∂u/∂Θ: "analytic" (the paper's RK sensitivity recursions,
-    # hand-derived partials) or "autograd" (torch.func; the reference, and ~5× slower)
+    # hand-derived partials) or "autograd" (torch.func: the tests' reference, slower)
     derivatives: str = "analytic"
 
 
