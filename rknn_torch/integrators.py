@@ -99,15 +99,19 @@ def rk_step(
     Returns:
         ``x⁺ (B, n_x)`` — eqs. (19)–(24) for RK4.
     """
+    scalar = not isinstance(h, torch.Tensor)
     ks: list[torch.Tensor] = []
     for i in range(tableau.stages):
         xi = x
         for aij, kj in zip(tableau.a[i], ks, strict=True):
-            if aij != 0.0:
-                xi = xi + (h * aij) * kj
+            if aij != 0.0:  # x + (h a_ij) k_j, one fused op when h is a number
+                xi = torch.add(xi, kj, alpha=h * aij) if scalar else xi + (h * aij) * kj
         ks.append(f(xi, u, p))
-    incr = sum((bi * ki for bi, ki in zip(tableau.b, ks, strict=True) if bi != 0.0))
-    return x + h * incr
+    out = x
+    for bi, ki in zip(tableau.b, ks, strict=True):
+        if bi != 0.0:
+            out = torch.add(out, ki, alpha=h * bi) if scalar else out + (h * bi) * ki
+    return out
 
 
 JacDynamics = Callable[
@@ -149,7 +153,9 @@ def rk_step_sensitivity(
     Returns:
         ``(x⁺ (B, n_x), S⁺ (B, n_x, m))``.
     """
-    if wrt == "x" and s is None:
+    h = float(h)
+    eye_start = wrt == "x" and s is None  # S = I: the first stage's dk is f_x itself
+    if eye_start:
         s = torch.eye(x.shape[1], dtype=x.dtype, device=x.device).expand(x.shape[0], -1, -1)
     ks: list[torch.Tensor] = []
     dks: list[torch.Tensor] = []
@@ -157,18 +163,22 @@ def rk_step_sensitivity(
         xi, si = x, s
         for aij, kj, dkj in zip(tableau.a[i], ks, dks, strict=True):
             if aij != 0.0:
-                xi = xi + (h * aij) * kj
-                si = (h * aij) * dkj if si is None else si + (h * aij) * dkj
+                xi = torch.add(xi, kj, alpha=h * aij)
+                si = (h * aij) * dkj if si is None else torch.add(si, dkj, alpha=h * aij)
         f, fx, fw = f_jac(xi, u, p, wrt)
         if fw is not None and index is not None:
             fw = fw[:, :, index]
         if si is None:  # S_i = 0 (w = u or p, first stage of a step that starts at S = 0)
             dk = fw
+        elif eye_start and i == 0:
+            dk = fx
         else:
             dk = fx @ si if fw is None else torch.baddbmm(fw, fx, si)
         ks.append(f)
         dks.append(dk)
-    incr = sum((bi * ki for bi, ki in zip(tableau.b, ks, strict=True) if bi != 0.0))
-    dincr = sum((bi * dki for bi, dki in zip(tableau.b, dks, strict=True) if bi != 0.0))
-    s_next = h * dincr if s is None else s + h * dincr
-    return x + h * incr, s_next
+    x_next, s_next = x, s
+    for bi, ki, dki in zip(tableau.b, ks, dks, strict=True):
+        if bi != 0.0:
+            x_next = torch.add(x_next, ki, alpha=h * bi)
+            s_next = (h * bi) * dki if s_next is None else torch.add(s_next, dki, alpha=h * bi)
+    return x_next, s_next

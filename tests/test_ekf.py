@@ -400,3 +400,17 @@ def test_float32_runs_and_agrees_with_float64():
     # Measured: max |Δx| = 2.8e-8 m, max |Δaz13| = 7.2e-7 after 40 samples.
     torch.testing.assert_close(out[torch.float32][0], out[torch.float64][0], rtol=0, atol=1e-6)
     torch.testing.assert_close(out[torch.float32][1], out[torch.float64][1], rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_small_spd_solve_equals_a_general_solver(n):
+    from rknn_torch.estimation.ekf import spd_solve
+
+    g = torch.Generator().manual_seed(n)
+    a = torch.randn(5, n, n, generator=g, dtype=torch.float64)
+    S = a @ a.transpose(1, 2) + 0.1 * torch.eye(n, dtype=torch.float64)
+    S[0] = S[0] * 1e-6  # badly scaled
+    rhs = torch.randn(5, n, 4, generator=g, dtype=torch.float64)
+    L = torch.linalg.cholesky(S)
+    ref = torch.linalg.solve(S, rhs)
+    torch.testing.assert_close(spd_solve(S, L, rhs), ref, rtol=1e-10, atol=0)

@@ -122,7 +122,9 @@ def test_explicit_jacobian_agrees_with_central_differences(plant):
 def test_structured_lm_step_equals_full_jacobian_step_and_explicit_normal_equations(plant, mu):
     """Structured (R × R), full (Z × Z by torch.func) and the explicit-J references all agree.
 
-    Measured (seed 2): structured vs the SVD reference ≤ 2e-11 relative for every case; anything
+    Measured (seed 2): structured vs the SVD reference ≤ 2e-11 relative with torch.func's J_m and
+    G, ≤ 1.4e-10 with the analytic ones (they differ from autograd's at 1e-15, which the R × R
+    solve amplifies by its condition number for Van de Vusse at μ = 1e-3), held to 1e-9; anything
     that solves the Z × Z normal equations (the code's ``"full"`` path, numpy's solve) loses
     accuracy in proportion to cond(JᵀJ + μI) — up to 3e-10 for Van de Vusse at μ = 1e-3 — so those
     are held to 1e-10 + 10·ε_mach·cond.
@@ -142,7 +144,7 @@ def test_structured_lm_step_equals_full_jacobian_step_and_explicit_normal_equati
         cond = 1.0 + np.linalg.norm(j, 2) ** 2 / mu
         tol_normal = 1e-10 + 10 * np.finfo(float).eps * cond
         checks = (
-            ("structured", d_s[b].numpy(), 1e-10),
+            ("structured", d_s[b].numpy(), 1e-9),
             ("full", d_f[b].numpy(), tol_normal),
             ("numpy normal-equations", d_normal, tol_normal),
         )

@@ -71,6 +71,25 @@ from ..model import RKModel, expand_params
 __all__ = ["RKEKF", "validate_covariance"]
 
 
+def spd_solve(S: torch.Tensor, L: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """``S⁻¹ rhs`` for symmetric positive definite ``S (B, n, n)`` with Cholesky factor ``L``.
+
+    For n ≤ 2 (both paper plants measure two outputs) the closed form — 1/s, or the adjugate
+    over the determinant — replaces ``torch.cholesky_solve``, whose batched call costs ~10 ms at
+    B = 16 384 for 2 × 2 systems on this CPU against well under 1 ms for the formula; the
+    accuracy is the same order (relative error ~cond(S)·ε). Larger n uses ``L``.
+    """
+    n = S.shape[-1]
+    if n == 1:
+        return rhs / S
+    if n == 2:
+        a, b, d = S[:, 0:1, 0:1], S[:, 0:1, 1:2], S[:, 1:2, 1:2]
+        det = a * d - b * b
+        r0, r1 = rhs[:, 0:1], rhs[:, 1:2]
+        return torch.cat([d * r0 - b * r1, a * r1 - b * r0], dim=1) / det
+    return torch.cholesky_solve(rhs, L)
+
+
 def validate_covariance(
     name: str,
     M: torch.Tensor,
@@ -298,13 +317,12 @@ class RKEKF:
         # their results are discarded below.
         eye_y = torch.eye(self.n_y, dtype=S.dtype, device=S.device)
         L = torch.where(chol_ok[:, None, None], L, eye_y)
-        K = torch.cholesky_solve(PHt.transpose(1, 2), L).transpose(1, 2)  # P Hᵀ S⁻¹, (B, n_x, n_y)
+        K = spd_solve(S, L, PHt.transpose(1, 2)).transpose(1, 2)  # P Hᵀ S⁻¹, (B, n_x, n_y)
         x_new = x_pr + (K @ nu.unsqueeze(-1)).squeeze(-1)
         I_KH = self._eye - K @ H
         P_new = I_KH @ P_pr @ I_KH.transpose(1, 2) + K @ self.R @ K.transpose(1, 2)
         P_new = 0.5 * (P_new + P_new.transpose(1, 2))
-        w = torch.linalg.solve_triangular(L, nu.unsqueeze(-1), upper=False).squeeze(-1)
-        nis = (w * w).sum(dim=1)
+        nis = (nu * spd_solve(S, L, nu.unsqueeze(-1)).squeeze(-1)).sum(dim=1)  # νᵀ S⁻¹ ν
         numeric_ok = chol_ok & torch.isfinite(x_new).all(dim=1) & torch.isfinite(P_new).all(dim=(1, 2))
         ok = measured & numeric_ok
         if self.gate is not None:
