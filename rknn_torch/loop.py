@@ -446,18 +446,34 @@ class ClosedLoop:
         )
         e, jm = problem.residual_and_jacobian(u_minus)
         F = objective(e)
-        active = (F > cc.lm.epsilon) & d.meas_used  # 5.2, and no LM on an unusable reading
+        active = (F > cc.lm.epsilon) & d.meas_used  # 5.2; δu only where the EKF used y[n]
+        # no LM step on a residual built from a predict-only estimate of a missing or non-finite
+        # reading; a gated (outlier) reading still adapts Θ, on the prior estimate (measured: the
+        # gate fires in the first steps of a Van de Vusse set-point change, and freezing the LM
+        # there destabilised the loop)
+        reading_ok = torch.isfinite(d.y_meas).all(-1)
         du = correction(e, jm, cc.correction_reg) if cc.correction else torch.zeros_like(u_minus)
         t5 = clock()
         # 6–8: LM and u⁺
-        res = lm_update(self.controller, problem, self.theta, c, self.lm_state, cc.lm, u=u_minus, e=e, jm=jm)
+        res = lm_update(
+            self.controller,
+            problem,
+            self.theta,
+            c,
+            self.lm_state,
+            cc.lm,
+            u=u_minus,
+            e=e,
+            jm=jm,
+            mask=reading_ok,
+        )
         t6 = clock()
         if cc.correction and cc.correction_order == "post":
             e2, jm2 = problem.residual_and_jacobian(res.u)
             du = correction(e2, jm2, cc.correction_reg)
         du = torch.where(active.unsqueeze(-1), du, torch.zeros_like(du))
         self.skipped_lm += (~active).long()
-        theta = self._restart_stalled(res.theta, c)
+        theta = self._restart_stalled(res.theta, c, (F > cc.lm.epsilon) & reading_ok)
         times = {"control_law": (t4 - t3) * 1e3, "prediction": (t5 - t4) * 1e3, "lm": (t6 - t5) * 1e3}
         return ControlOutput(
             u=res.u + du,
@@ -470,7 +486,7 @@ class ClosedLoop:
             times=times,
         )
 
-    def _restart_stalled(self, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    def _restart_stalled(self, theta: torch.Tensor, c: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
         """Re-initialise the networks whose LM has stalled; returns the weights to keep.
 
         A decision (the paper is silent; found by the 100 000-step soak, README "Long runs"):
@@ -481,12 +497,14 @@ class ClosedLoop:
         ``mu_max`` the environment restarts from its initial weights Θ0 with the centres moved so
         that their mean is today's features C[n] (w = Θ0's, 0 by default: the restarted network
         holds u[n−1], so the control stays continuous), μ = μ0 and ν = 2. Counted as ``lm_resets``.
-        No host sync: the restart is a ``where`` over the batch.
+        Only steps on which the LM ran (``active``) count; others leave the count as it is. No host
+        sync: the restart is a ``where`` over the batch.
         """
         lm, st = self.cfg.controller.lm, self.lm_state
         if lm.stall_patience <= 0:
             return theta
-        st.stall_run = torch.where(st.mu >= lm.mu_max, st.stall_run + 1, torch.zeros_like(st.stall_run))
+        run = torch.where(st.mu >= lm.mu_max, st.stall_run + 1, torch.zeros_like(st.stall_run))
+        st.stall_run = torch.where(active, run, st.stall_run)
         restart = st.stall_run >= lm.stall_patience
         lay = self.controller.layout
         R, S, N = lay.R, lay.S, lay.N

@@ -420,7 +420,10 @@ class Samples:
             c, x, p, r = c[idx], x[idx], p[idx], r[idx]
         R = loop.plant.n_u
         sl = loop.sqrt_lam if loop.sqrt_lam.dim() == 1 else loop.sqrt_lam[:1]
-        return PredictionProblem(loop.model, x, p, r, c[:, :R], sl, loop.sqrt_bound), c
+        problem = PredictionProblem(
+            loop.model, x, p, r, c[:, :R], sl, loop.sqrt_bound, loop.cfg.model.derivatives
+        )
+        return problem, c
 
     def __len__(self) -> int:
         return self.c.shape[0]
@@ -504,7 +507,10 @@ def pooled_lm(
 
     def local(t: torch.Tensor):
         tb = t.expand(M, -1)
-        u, g = controller.control_jacobian(tb, c)  # analytic G = ∂u/∂Θ (eqs. 72–76)
+        if problem.derivatives == "analytic":
+            u, g = controller.control_jacobian(tb, c)  # G = ∂u/∂Θ through the RK stages (72–76)
+        else:
+            g, u = batched_jacobian(lambda a: controller.control(a, c), tb)
         g = g[..., free]  # (M, R, Z_free)
         e, jm = problem.residual_and_jacobian(u)
         m = jm.transpose(1, 2) @ jm  # (M, R, R)

@@ -341,7 +341,10 @@ def _check_writable(out_dir: Path) -> None:
         raise PermissionError(f"output directory {out_dir} is not writable: {err}") from None
 
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+"""2: the loop state holds the stall-restart state (``theta_init``, ``lm_state.stall_run``/``resets``)
+and the config ``model.derivatives``/``controller.lm.stall_patience``; version-1 checkpoints
+(before them) cannot be resumed exactly and are refused."""
 
 
 def save_checkpoint(path: Path, plain: dict, loop: ClosedLoop, traj: Trajectory, wall: float) -> None:
@@ -366,8 +369,13 @@ def load_checkpoint(run_dir: str | Path) -> dict:
             f"resume: no checkpoint at {path} (was the run started with checkpoint_every > 0?)"
         )
     ck = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(ck, dict) or ck.get("format_version") != CHECKPOINT_VERSION:
-        raise ValueError(f"resume: {path} is not a version-{CHECKPOINT_VERSION} rknn-torch loop checkpoint")
+    if not isinstance(ck, dict) or "format_version" not in ck:
+        raise ValueError(f"resume: {path} is not an rknn-torch loop checkpoint")
+    if ck["format_version"] != CHECKPOINT_VERSION:
+        raise ValueError(
+            f"resume: {path} has format version {ck['format_version']}, this rknn-torch writes and "
+            f"resumes version {CHECKPOINT_VERSION} (the loop state changed); rerun it from the start"
+        )
     return ck
 
 

@@ -38,6 +38,10 @@ def err(tr):
 
 def test_a_dropout_stretch_is_predict_only_counted_and_recovered():
     loop, tr = run_with([Fault("nan", start=60, length=15)])
+    # no LM update on a residual built from a predict-only estimate: Θ and μ frozen over the gap
+    assert torch.equal(tr.theta[0, 59], tr.theta[0, 74]), "Θ must not change while readings are missing"
+    assert torch.equal(tr.mu[0, 59], tr.mu[0, 74]), "μ must not change while readings are missing"
+    assert not torch.equal(tr.theta[0, 40], tr.theta[0, 59]), "(Θ does adapt when readings are there)"
     c = loop.counters()
     assert c["measurement_faults"].item() == 15, "each missing sample is counted"
     assert c["ekf_skipped_updates"].item() >= 15 and c["lm_skipped"].item() >= 15, (

@@ -429,7 +429,9 @@ def test_hand_derived_partials_match_central_differences_of_f(plant, wrt):
     # independent of autograd: every column of ∂f/∂x, ∂f/∂u, ∂f/∂p by a central difference of f
     pl, x, u, p = _jac_points(plant.name)
     f, fx, fw = pl.f_jac(x, u, p, wrt)
-    torch.testing.assert_close(f, pl.f(x, u, p), rtol=1e-13, atol=1e-16)
+    for dt in (torch.float64, torch.float32):  # bit-identical: the LM's gain ratio compares both
+        got = pl.f_jac(x.to(dt), u.to(dt), p.to(dt), wrt)[0]
+        assert torch.equal(got, pl.f(x.to(dt), u.to(dt), p.to(dt))), f"{plant.name}: f_jac's f ≠ f ({dt})"
     args = {"x": x, "u": u, "p": p}
     cols = {"x": fx} if wrt == "x" else {"x": fx, wrt: fw}
     for name, jac in cols.items():
@@ -505,3 +507,32 @@ def test_a_plant_without_partials_gets_them_from_torch_func():
     torch.testing.assert_close(gu, torch.tensor([[[0.0, 1.0]]] * 2, dtype=DT), rtol=0, atol=0)
     with pytest.raises(ValueError, match="wrt"):
         toy.f_jac(x, u, p, "theta")
+
+
+def test_a_subclass_that_changes_g_or_f_does_not_inherit_the_parents_partials():
+    """Redefining g without output_states (or f without f_jac) falls back to torch.func, so the
+    analytic derivatives stay those of the subclass's equations."""
+    from rknn_torch.jacobians import output_jacobian, prediction_sensitivity
+
+    class TanksOneThree(ThreeTank):  # measures h1 and h3 instead of h1 and h2
+        def g(self, x, u):
+            return x[:, [0, 2]].clone()
+
+    class Leaky(ThreeTank):  # an extra leak out of tank 3
+        def f(self, x, u, p):
+            return super().f(x, u, p) - torch.cat([torch.zeros_like(x[:, :2]), 1e-3 * x[:, 2:3]], 1)
+
+    assert TanksOneThree.output_states is None and TanksOneThree.f_jac is ThreeTank.f_jac
+    assert Leaky.f_jac is not ThreeTank.f_jac and Leaky.output_states == (0, 1)
+    for cls in (TanksOneThree, Leaky):
+        pl = cls()
+        model = RKModel(pl)
+        x, u = pl.steady_state(2)
+        x = x + torch.tensor([[0.01, -0.02, 0.005], [0.0, 0.01, -0.01]], dtype=DT)
+        p = pl.nominal_params(2)
+        for fn, args in ((prediction_sensitivity, (model, x, u, p, 3)), (output_jacobian, (model, x, u))):
+            a, b = fn(*args, method="analytic"), fn(*args, method="autograd")
+            for va, vb in zip(a, b, strict=True):
+                torch.testing.assert_close(
+                    va, vb, rtol=1e-12, atol=1e-15, msg=f"{cls.__name__} {fn.__name__}"
+                )

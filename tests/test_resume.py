@@ -136,3 +136,18 @@ def test_a_checkpoint_with_a_wrong_shape_is_refused(uninterrupted, tmp_path):
     bad["loop"]["theta"] = bad["loop"]["theta"][:, :3]
     with pytest.raises(ValueError, match="loop.theta expected shape"):
         loop.load_state_dict(bad)
+
+
+def test_a_checkpoint_of_an_older_format_is_refused_naming_both_versions(uninterrupted, tmp_path):
+    from rknn_torch.runner import CHECKPOINT_VERSION
+
+    ck = load_checkpoint(uninterrupted[0])
+    ck["format_version"] = CHECKPOINT_VERSION - 1
+    torch.save(ck, tmp_path / "checkpoint.pt")
+    with pytest.raises(
+        ValueError, match=rf"format version {CHECKPOINT_VERSION - 1}.*version {CHECKPOINT_VERSION}"
+    ):
+        load_checkpoint(tmp_path)
+    torch.save({"something": "else"}, tmp_path / "checkpoint.pt")
+    with pytest.raises(ValueError, match="not an rknn-torch loop checkpoint"):
+        load_checkpoint(tmp_path)

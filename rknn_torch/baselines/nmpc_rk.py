@@ -76,7 +76,14 @@ class NMPCLoop(BaselineLoop):
         s = self.settings
         u0 = self.u_prev
         problem = PredictionProblem(
-            self.model, d.x_hat, self.p_hat, d.r_s[:, 1:], u0, self.sqrt_lam, self.sqrt_bound
+            self.model,
+            d.x_hat,
+            self.p_hat,
+            d.r_s[:, 1:],
+            u0,
+            self.sqrt_lam,
+            self.sqrt_bound,
+            self.cfg.model.derivatives,
         )
         u = u0.clone()
         alpha = torch.ones(u.shape[0], 1, dtype=u.dtype, device=u.device)

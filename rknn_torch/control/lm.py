@@ -184,8 +184,13 @@ def lm_update(
     u: torch.Tensor | None = None,
     e: torch.Tensor | None = None,
     jm: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
 ) -> LMResult:
     """``cfg.iterations`` trust-region LM iterations on Θ (pseudocode steps 5.2, 6, 7, 8).
+
+    ``mask (B,)`` bool, optional: environments to adapt at all (the loop passes False where the
+    reading was unusable — no LM step on a residual built from a predict-only estimate); the
+    others keep Θ and μ exactly, like the environments with F ≤ ε.
 
     ``u, e, jm`` — u⁻ = f_NN(Θ⁻, C) with its ê and J_m — may be passed in when the caller has
     them already (the loop computes them for δu); otherwise they are computed here.
@@ -197,6 +202,8 @@ def lm_update(
         e, jm = problem.residual_and_jacobian(u)
     f_old = objective(e)
     active = f_old > cfg.epsilon
+    if mask is not None:
+        active = active & mask
     accepted = torch.zeros_like(active)
     for it in range(cfg.iterations):
         if it > 0:

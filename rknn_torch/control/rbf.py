@@ -153,7 +153,9 @@ def theta_gradient(layout: RBFLayout, coef: list[torch.Tensor], parts: list[RBFP
         [Σ_l C_l ∂K(l)/∂s]_{r,s}   = Σ_l (C_l a_l)[r,s] h_l[s]
 
     in Θ's layout (68). The controller's G = ∂u/∂Θ is of this form (see
-    :meth:`~rknn_torch.control.rknn.RKNNController.control_jacobian`).
+    :meth:`~rknn_torch.control.rknn.RKNNController.control_jacobian`). The result is written
+    in place (``out=``/``addcmul_``), so it is not itself differentiable by autograd; nothing
+    differentiates G (the LM needs it only as a matrix).
     """
     S, R, N = layout.S, layout.R, layout.N
     B, Rp = coef[0].shape[0], coef[0].shape[1]

@@ -77,7 +77,8 @@ def spd_solve(S: torch.Tensor, L: torch.Tensor, rhs: torch.Tensor) -> torch.Tens
     For n ≤ 2 (both paper plants measure two outputs) the closed form — 1/s, or the adjugate
     over the determinant — replaces ``torch.cholesky_solve``, whose batched call costs ~10 ms at
     B = 16 384 for 2 × 2 systems on this CPU against well under 1 ms for the formula; the
-    accuracy is the same order (relative error ~cond(S)·ε). Larger n uses ``L``.
+    accuracy is the same order (relative error ~cond(S)·ε). Larger n uses ``L`` (unused for
+    n ≤ 2). The result is meaningful only where S is positive definite (the caller's ``chol_ok``).
     """
     n = S.shape[-1]
     if n == 1:

@@ -83,6 +83,16 @@ class Plant(nn.Module):
     u0: ClassVar[tuple[float, ...]]
     output_states: ClassVar[tuple[int, ...] | None] = None
 
+    def __init_subclass__(cls, **kwargs) -> None:
+        """A subclass that redefines ``f`` (or ``g``) without its own ``f_jac`` (or
+        ``output_states``) must not inherit its parent's hand-written partials (or constant H):
+        they describe the parent's equations. It falls back to the torch.func default."""
+        super().__init_subclass__(**kwargs)
+        if "f" in cls.__dict__ and "f_jac" not in cls.__dict__:
+            cls.f_jac = Plant.f_jac
+        if "g" in cls.__dict__ and "output_states" not in cls.__dict__:
+            cls.output_states = None
+
     # ---- sizes -----------------------------------------------------------------------------
     @property
     def n_x(self) -> int:

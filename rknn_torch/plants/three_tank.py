@@ -183,9 +183,9 @@ class ThreeTank(Plant):
         c = sn * torch.sqrt(2.0 * grav)
         s, ds = signed_sqrt_and_slope(x @ D, self.flow_eps)  # (B, 5) each
         coef = az * (c / area)  # (B, 5)
-        phi = (coef * s) @ N.T  # (B, 3): N q / A
         inv_a = 1.0 / area
-        f = phi + torch.cat([u * inv_a, torch.zeros_like(inv_a)], dim=1)  # = self.f(x, u, p)
+        pumps = torch.cat([u / area, torch.zeros_like(area)], dim=1)
+        f = torch.addmm(pumps, coef * s, N.T)  # the op sequence of self.f: bit-identical f
         fx = ((coef * ds).unsqueeze(1) * N) @ D.T  # (B, 3, 3)
         if wrt == "x":
             return f, fx, None
@@ -195,6 +195,7 @@ class ThreeTank(Plant):
             fu[:, 1, 1] = inv_a[:, 0]
             return f, fx, fu
         if wrt == "p":
+            phi = (coef * s) @ N.T  # (B, 3): N q / A, the flow part of f
             f_az = (c * inv_a * s).unsqueeze(1) * N  # (B, 3, 5)
             rest = torch.stack([-f * inv_a, phi / sn, phi / (2.0 * grav)], dim=2)  # A, Sn, g
             return f, fx, torch.cat([f_az, rest], dim=2)

@@ -139,19 +139,36 @@ class VanDeVusse(Plant):
     T_floor = 200.0  # K, see the module docstring
 
     def f(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        """Eq. (81): ``d(C_A, C_B, T)/dt (B, 3)`` in mol/(l·h), mol/(l·h), K/h."""
+        """Eq. (81): ``d(C_A, C_B, T)/dt (B, 3)`` in mol/(l·h), mol/(l·h), K/h.
+
+        dC_A/dt = F/V (C_A0 − C_A) − r1 − r3,     dC_B/dt = −F/V C_B + r1 − r2
+        dT/dt   = (−ΔH1 r1 − ΔH2 r2 − ΔH3 r3 + Q)/(ρ C_p) + F/V (T0 − T)
+        r1 = k1 C_A, r2 = k2 C_B, r3 = k3 C_A²,   k_i = k_i0 exp(−E_i / T)
+        """
+        return self._kinetics(x, u, p)["f"]
+
+    def _kinetics(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Eq. (81) and its intermediate terms, one op sequence for :meth:`f` and :meth:`f_jac`
+        (so the two give bit-identical f: the LM's gain ratio compares F from both)."""
         ca, cb, temp = x[:, 0:1], x[:, 1:2], x[:, 2:3]
         k10, k20, k30, e1, e2, e3, dh1, dh2, dh3, ca0, t0, rho, cp = (p[:, i : i + 1] for i in range(13))
         dil, heat = u[:, 0:1], u[:, 1:2]
         t_safe = torch.clamp(temp, min=self.T_floor)
-        r1 = k10 * torch.exp(-e1 / t_safe) * ca
-        r2 = k20 * torch.exp(-e2 / t_safe) * cb
-        r3 = k30 * torch.exp(-e3 / t_safe) * ca * ca
-        dca = dil * (ca0 - ca) - r1 - r3
-        dcb = -dil * cb + r1 - r2
+        x1, x2, x3 = torch.exp(-e1 / t_safe), torch.exp(-e2 / t_safe), torch.exp(-e3 / t_safe)
+        k1, k2, k3 = k10 * x1, k20 * x2, k30 * x3
+        ca2 = ca * ca
+        r1, r2, r3 = k1 * ca, k2 * cb, k3 * ca2
         rcp = rho * cp
-        dtemp = (r1 * (-dh1) + r2 * (-dh2) + r3 * (-dh3)) / rcp + dil * (t0 - temp) + heat / rcp
-        return torch.cat([dca, dcb, dtemp], dim=1)
+        heat_x = -(dh1 * r1 + dh2 * r2 + dh3 * r3) + heat  # X
+        f = torch.cat(
+            [dil * (ca0 - ca) - r1 - r3, -dil * cb + r1 - r2, heat_x / rcp + dil * (t0 - temp)], dim=1
+        )
+        return {
+            "f": f, "ca": ca, "cb": cb, "temp": temp, "t_safe": t_safe, "ca2": ca2, "rcp": rcp,
+            "heat_x": heat_x, "k1": k1, "k2": k2, "k3": k3, "x1": x1, "x2": x2, "x3": x3,
+            "r1": r1, "r2": r2, "r3": r3, "e1": e1, "e2": e2, "e3": e3, "dh1": dh1, "dh2": dh2,
+            "dh3": dh3, "ca0": ca0, "t0": t0, "rho": rho, "cp": cp, "dil": dil,
+        }  # fmt: skip
 
     def f_jac(
         self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor, wrt: str = "x"
@@ -169,22 +186,19 @@ class VanDeVusse(Plant):
         and ∂f/∂p column by column below. The T guard (``T_floor``) is a clamp: where it is active
         the rates do not depend on T (∂k_i/∂T = 0), as autograd of :meth:`f` gives.
         """
-        ca, cb, temp = x[:, 0:1], x[:, 1:2], x[:, 2:3]
-        k10, k20, k30, e1, e2, e3, dh1, dh2, dh3, ca0, t0, rho, cp = (p[:, i : i + 1] for i in range(13))
-        dil, heat = u[:, 0:1], u[:, 1:2]
-        t_safe = torch.clamp(temp, min=self.T_floor)
+        t = self._kinetics(x, u, p)
+        ca, cb, temp, t_safe, ca2, rcp, heat_x, f = (
+            t[k] for k in ("ca", "cb", "temp", "t_safe", "ca2", "rcp", "heat_x", "f")
+        )
+        k1, k2, k3, x1, x2, x3, r1, r2, r3 = (
+            t[k] for k in ("k1", "k2", "k3", "x1", "x2", "x3", "r1", "r2", "r3")
+        )
+        e1, e2, e3, dh1, dh2, dh3, ca0, t0, rho, cp, dil = (
+            t[k] for k in ("e1", "e2", "e3", "dh1", "dh2", "dh3", "ca0", "t0", "rho", "cp", "dil")
+        )
         live = (temp >= self.T_floor).to(x.dtype)  # d t_safe / dT (1 where the clamp is inactive)
-        x1, x2, x3 = torch.exp(-e1 / t_safe), torch.exp(-e2 / t_safe), torch.exp(-e3 / t_safe)
-        k1, k2, k3 = k10 * x1, k20 * x2, k30 * x3
         inv_t2 = live / (t_safe * t_safe)
         k1t, k2t, k3t = k1 * e1 * inv_t2, k2 * e2 * inv_t2, k3 * e3 * inv_t2  # ∂k_i/∂T
-        ca2 = ca * ca
-        r1, r2, r3 = k1 * ca, k2 * cb, k3 * ca2
-        rcp = rho * cp
-        heat_x = -(dh1 * r1 + dh2 * r2 + dh3 * r3) + heat  # X
-        f = torch.cat(
-            [dil * (ca0 - ca) - r1 - r3, -dil * cb + r1 - r2, heat_x / rcp + dil * (t0 - temp)], dim=1
-        )
         zero = torch.zeros_like(ca)
         fx = torch.cat(
             [
