@@ -42,3 +42,13 @@ def batched_jacobian(
     jac, out = jacrev(summed, has_aux=True)(arg)  # jac: (*out, B, *in)
     n_out = out.dim() - 1
     return jac.movedim(n_out, 0), out
+
+
+METHODS = ("analytic", "autograd")
+"""How derivatives are computed: the hand-derived recursions, or ``torch.func`` (the reference)."""
+
+
+def check_method(method: str) -> None:
+    """Raise ``ValueError`` naming the choices unless ``method`` is one of :data:`METHODS`."""
+    if method not in METHODS:
+        raise ValueError(f"derivatives must be one of {METHODS}, got {method!r}")

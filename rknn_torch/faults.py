@@ -73,15 +73,18 @@ class FaultSchedule:
     def __bool__(self) -> bool:
         return bool(self.faults)
 
+    def _active(self, kinds, n: int, env_ids: torch.Tensor, width: int):
+        """The faults of ``kinds`` active at step ``n``, each with its ``(B, width)`` mask."""
+        for f in self.faults:
+            if f.kind in kinds and f.active(n):
+                yield f, f.mask(env_ids, width)
+
     def measurement(
         self, y: torch.Tensor, n: int, env_ids: torch.Tensor, last: torch.Tensor | None
     ) -> torch.Tensor:
         """The reading the controller gets at step ``n``, ``(B, Q)``; ``last`` = the previous reading."""
         out = y
-        for f in self.faults:
-            if f.kind not in MEASUREMENT_FAULTS or not f.active(n):
-                continue
-            m = f.mask(env_ids, y.shape[1])
+        for f, m in self._active(MEASUREMENT_FAULTS, n, env_ids, y.shape[1]):
             if f.kind == "nan":
                 out = torch.where(m, torch.full_like(out, float("nan")), out)
             elif f.kind == "inf":
@@ -97,10 +100,7 @@ class FaultSchedule:
     ) -> torch.Tensor:
         """The physically applied input at step ``n`` (physical units), ``(B, R)``."""
         out = u
-        for f in self.faults:
-            if f.kind not in ACTUATOR_FAULTS or not f.active(n):
-                continue
-            m = f.mask(env_ids, u.shape[1])
+        for f, m in self._active(ACTUATOR_FAULTS, n, env_ids, u.shape[1]):
             if f.kind == "stuck":
                 out = torch.where(m, torch.full_like(out, f.value), out)
             else:

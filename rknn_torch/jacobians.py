@@ -20,10 +20,8 @@ from collections.abc import Sequence
 
 import torch
 
-from .autodiff import batched_jacobian
+from .autodiff import METHODS, batched_jacobian, check_method
 from .model import RKModel
-
-METHODS = ("analytic", "autograd")
 
 __all__ = [
     "METHODS",
@@ -34,12 +32,6 @@ __all__ = [
     "prediction_sensitivity",
     "state_jacobian",
 ]
-
-
-def check_method(method: str) -> None:
-    """Raise ``ValueError`` naming the choices unless ``method`` is one of :data:`METHODS`."""
-    if method not in METHODS:
-        raise ValueError(f"derivatives must be one of {METHODS}, got {method!r}")
 
 
 def state_jacobian(

@@ -507,10 +507,7 @@ def pooled_lm(
 
     def local(t: torch.Tensor):
         tb = t.expand(M, -1)
-        if problem.derivatives == "analytic":
-            u, g = controller.control_jacobian(tb, c)  # G = ∂u/∂Θ through the RK stages (72–76)
-        else:
-            g, u = batched_jacobian(lambda a: controller.control(a, c), tb)
+        u, g = controller.control_jacobian(tb, c, problem.derivatives)  # G = ∂u/∂Θ (eqs. 72–76)
         g = g[..., free]  # (M, R, Z_free)
         e, jm = problem.residual_and_jacobian(u)
         m = jm.transpose(1, 2) @ jm  # (M, R, R)

@@ -120,10 +120,7 @@ def lm_direction(
     """
     Z = theta.shape[-1]
     if jacobian == "structured":
-        if problem.derivatives == "analytic":
-            _, g = controller.control_jacobian(theta, c)  # (B, R, Z)
-        else:
-            g, _ = batched_jacobian(lambda th: controller.control(th, c), theta)
+        _, g = controller.control_jacobian(theta, c, problem.derivatives)  # (B, R, Z)
         m = jm.transpose(1, 2) @ jm  # (B, R, R)
         R = m.shape[-1]
         eye = torch.eye(R, dtype=m.dtype, device=m.device)

@@ -84,7 +84,11 @@ class PredictionProblem:
     def residual(self, u_s: torch.Tensor) -> torch.Tensor:
         """ê ``(B, QK + R [+ R])`` in the paper's order (5): output-major errors, then √λ Δu, then
         (when ``sqrt_bound > 0``) √κ times the bound violation of each scaled input."""
-        e = self.r - self.predict(u_s)  # (B, K, Q)
+        return self._assemble(self.predict(u_s), u_s)
+
+    def _assemble(self, y_s: torch.Tensor, u_s: torch.Tensor) -> torch.Tensor:
+        """ê from the scaled prediction ``y_s (B, K, Q)`` at ``u_s`` — eq. (5), (71)."""
+        e = self.r - y_s  # (B, K, Q)
         e = e.transpose(1, 2).reshape(e.shape[0], -1)  # q-major: e_1[n+1..n+K], e_2[…]
         parts = [e, self.sqrt_lam * (u_s - self.u_prev)]
         if self.has_bound_rows:
@@ -101,18 +105,13 @@ class PredictionProblem:
         _, y, dy = self.model.rollout_sensitivity(self.x, plant.unscale_u(u_s), self.p, self.horizon)
         lo, hi = plant.u_bounds(u_s)
         y_scale = plant.as_tensor(plant.y_scale, u_s)
-        e = self.r - plant.scale_y(y)  # (B, K, Q)
-        e = e.transpose(1, 2).reshape(B, -1)  # q-major, as in residual()
         # ∂ŷ_s/∂u_s = diag(1/y_scale) ∂y/∂u diag(u_max − u_min); the residual is r − ŷ
         jp = dy * ((hi - lo) / y_scale.unsqueeze(-1))  # (B, K, Q, R)
-        jp = -jp.transpose(1, 2).reshape(B, -1, R)
-        e_parts = [e, self.sqrt_lam * (u_s - self.u_prev)]
-        j_parts = [jp, torch.diag_embed(self.sqrt_lam.expand(B, R))]
+        j_parts = [-jp.transpose(1, 2).reshape(B, -1, R), torch.diag_embed(self.sqrt_lam.expand(B, R))]
         if self.has_bound_rows:
-            e_parts.append(self.sqrt_bound * bound_violation(u_s))
             outside = ((u_s > 1.0) | (u_s < 0.0)).to(u_s.dtype)
             j_parts.append(torch.diag_embed(self.sqrt_bound * outside))
-        return torch.cat(e_parts, dim=1), torch.cat(j_parts, dim=1)
+        return self._assemble(plant.scale_y(y), u_s), torch.cat(j_parts, dim=1)
 
 
 def bound_violation(u_s: torch.Tensor) -> torch.Tensor:

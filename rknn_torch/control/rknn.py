@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from .._checks import check_shape
+from ..autodiff import batched_jacobian, check_method
 from ..integrators import RK4, ButcherTableau, get_tableau, rk_step
 from .rbf import RBFLayout, RBFWeights, rbf_eval, rbf_partials, theta_gradient
 
@@ -64,8 +65,13 @@ class RKNNController(nn.Module):
 
         return rk_step(slope, c[:, :R], omega, theta, self.T_c, self.tableau)
 
-    def control_jacobian(self, theta: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def control_jacobian(
+        self, theta: torch.Tensor, c: torch.Tensor, method: str = "analytic"
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``u[n] (B, R)`` and ``G = ∂u[n]/∂Θ (B, R, Z)`` — eqs. (62)–(63) differentiated (72–76).
+
+        ``method="autograd"`` gives the same by ``torch.func`` (the reference, see
+        :mod:`rknn_torch.jacobians`); the default is the recursion below.
 
         The chain rule through the controller's RK stages (u[n−1] and Ω[n] do not depend on Θ):
 
@@ -79,6 +85,10 @@ class RKNNController(nn.Module):
         tensor per stage. ``tests/test_rbf_controller.py`` compares G with ``torch.func`` and
         with finite differences.
         """
+        check_method(method)
+        if method == "autograd":
+            g, u = batched_jacobian(lambda th: self.control(th, c), theta)
+            return u, g
         R = self.layout.R
         tab = self.tableau
         wts = RBFWeights.from_theta(self.layout, theta)

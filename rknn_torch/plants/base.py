@@ -158,9 +158,9 @@ class Plant(nn.Module):
         the constant selection matrix (no autograd); otherwise ``torch.func`` differentiates ``g``.
         """
         if self.output_states is not None:
-            idx = list(self.output_states)
-            H = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)[idx]
-            return self.g(x, u), H.expand(x.shape[0], -1, -1), None
+            nx = x.shape[1]
+            rows = tuple(tuple(float(i == j) for j in range(nx)) for i in self.output_states)
+            return self.g(x, u), self.as_tensor(rows, x).expand(x.shape[0], -1, -1), None
         nx = x.shape[1]
         jac, y = batched_jacobian(lambda z: self.g(z[:, :nx], z[:, nx:]), torch.cat([x, u], dim=1))
         return y, jac[:, :, :nx], jac[:, :, nx:]
@@ -213,8 +213,9 @@ class Plant(nn.Module):
                 )
 
     # ---- bounds and scales -----------------------------------------------------------------
-    def as_tensor(self, vals: tuple[float, ...], like: torch.Tensor) -> torch.Tensor:
-        """A constant vector (bounds, scales) as a tensor of ``like``'s dtype and device.
+    def as_tensor(self, vals: tuple, like: torch.Tensor) -> torch.Tensor:
+        """A constant (a tuple: bounds and scales; nested tuples: a matrix) as a tensor of ``like``'s
+        dtype and device.
 
         Cached per (values, dtype, device): the loop asks for the same few constants every step,
         and building a tensor from a tuple costs more than the arithmetic at B = 1. The result

@@ -78,10 +78,18 @@ class ThreeTankParams:
     g: float = 9.81  # m/s²
 
 
+def _quarter_root(d: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(d², ρ = d² + ε², ρ^(-1/4))`` — the one op sequence behind :func:`signed_sqrt` and its slope,
+    so that ``f`` and ``f_jac`` give bit-identical values."""
+    d2 = d * d
+    rho = d2 + eps * eps
+    return d2, rho, torch.rsqrt(torch.sqrt(rho))  # ρ^(-1/4), cheaper than pow
+
+
 def signed_sqrt(d: torch.Tensor, eps: float) -> torch.Tensor:
     """``sgn(d)·sqrt(|d|)``, smoothed to ``d·(d² + ε²)^(-1/4)`` when ``eps > 0`` (finite gradient)."""
     if eps > 0.0:
-        return d * torch.rsqrt(torch.sqrt(d * d + eps * eps))  # (·)^(-1/4), cheaper than pow
+        return d * _quarter_root(d, eps)[2]
     return torch.sign(d) * torch.sqrt(torch.abs(d))
 
 
@@ -92,9 +100,7 @@ def signed_sqrt_and_slope(d: torch.Tensor, eps: float) -> tuple[torch.Tensor, to
     Exact (ε = 0): ``s' = 1 / (2 sqrt|d|)``, infinite at d = 0 — the reason for the smoothing.
     """
     if eps > 0.0:
-        d2 = d * d
-        rho = d2 + eps * eps
-        q = torch.rsqrt(torch.sqrt(rho))  # ρ^(-1/4)
+        d2, rho, q = _quarter_root(d, eps)
         return d * q, q * (0.5 * d2 + eps * eps) / rho
     root = torch.sqrt(torch.abs(d))
     return torch.sign(d) * root, 0.5 / root
@@ -202,14 +208,8 @@ class ThreeTank(Plant):
         raise ValueError(f"wrt must be 'x', 'u' or 'p', got {wrt!r}")
 
     def _incidence(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        key = (like.dtype, like.device)
-        cache = self.__dict__.setdefault("_incidence_cache", {})
-        if key not in cache:
-            cache[key] = (
-                torch.tensor(_D, dtype=like.dtype, device=like.device),
-                torch.tensor(_N, dtype=like.dtype, device=like.device),
-            )
-        return cache[key]
+        """``(D, N)`` as tensors of ``like``'s dtype and device (cached by :meth:`Plant.as_tensor`)."""
+        return self.as_tensor(_D, like), self.as_tensor(_N, like)
 
     def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Measured levels ``(h1, h2)``: ``(B, 2)``."""
