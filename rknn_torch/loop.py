@@ -98,8 +98,8 @@ class StepData:
         n: the step; t: n·T_s; x_true: the true state x[n] ``(B, n_x)`` (only a perfect-model
         reference may use it); y_true: g(x[n]) ``(B, Q)``; y_meas: the reading y[n] ``(B, Q)``;
         x_hat: x̃[n] ``(B, n_x)`` (the true state when the loop runs no EKF); u_prev: u*[n−1]
-        ``(B, R)``; meas_used: ``(B,)`` bool, whether the EKF used y[n] (False: missing,
-        non-finite or gated); r_s: r[n..n+K] scaled ``(B, K+1, Q)`` (held at r[n] unless
+        ``(B, R)``; reading_ok: ``(B,)`` bool, y[n] is finite (not missing); meas_used: ``(B,)``
+        bool, whether the EKF used y[n] (False: missing, non-finite or gated); r_s: r[n..n+K] scaled ``(B, K+1, Q)`` (held at r[n] unless
         ``controller.preview``); r_grid: the whole physical reference grid ``(B, T, Q)``;
         times: ms of ``ekf``, ``estimator`` and ``misc`` spent in :meth:`ClosedLoop.observe`.
     """
@@ -111,6 +111,7 @@ class StepData:
     y_meas: torch.Tensor
     x_hat: torch.Tensor
     u_prev: torch.Tensor
+    reading_ok: torch.Tensor
     meas_used: torch.Tensor
     r_s: torch.Tensor
     r_grid: torch.Tensor
@@ -381,7 +382,8 @@ class ClosedLoop:
         r_s = pl.scale_y(r_grid[:, n : n + K + 1])  # r[n..n+K], scaled
         if not cc.preview:  # the controller knows only the current set-point
             r_s = r_s[:, :1].expand(-1, K + 1, -1)
-        self.meas_faults += (~torch.isfinite(y_meas).all(-1)).long()
+        reading_ok = torch.isfinite(y_meas).all(-1)
+        self.meas_faults += (~reading_ok).long()
         t1 = clock()
         if self.uses_ekf:
             # 3: EKF (predict with u*[n−1], correct with y[n])
@@ -406,6 +408,7 @@ class ClosedLoop:
             y_meas=y_meas,
             x_hat=x_hat,
             u_prev=u_prev_phys,
+            reading_ok=reading_ok,
             meas_used=meas_used,
             r_s=r_s,
             r_grid=r_grid,
@@ -451,7 +454,7 @@ class ClosedLoop:
         # reading; a gated (outlier) reading still adapts Θ, on the prior estimate (measured: the
         # gate fires in the first steps of a Van de Vusse set-point change, and freezing the LM
         # there destabilised the loop)
-        reading_ok = torch.isfinite(d.y_meas).all(-1)
+        reading_ok = d.reading_ok
         du = correction(e, jm, cc.correction_reg) if cc.correction else torch.zeros_like(u_minus)
         t5 = clock()
         # 6–8: LM and u⁺

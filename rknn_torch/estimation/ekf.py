@@ -318,12 +318,14 @@ class RKEKF:
         # their results are discarded below.
         eye_y = torch.eye(self.n_y, dtype=S.dtype, device=S.device)
         L = torch.where(chol_ok[:, None, None], L, eye_y)
-        K = spd_solve(S, L, PHt.transpose(1, 2)).transpose(1, 2)  # P Hᵀ S⁻¹, (B, n_x, n_y)
+        # one solve for both S⁻¹ H P (the gain) and S⁻¹ ν (the NIS)
+        sol = spd_solve(S, L, torch.cat([PHt.transpose(1, 2), nu.unsqueeze(-1)], dim=2))
+        K = sol[:, :, : self.n_x].transpose(1, 2)  # P Hᵀ S⁻¹, (B, n_x, n_y)
         x_new = x_pr + (K @ nu.unsqueeze(-1)).squeeze(-1)
         I_KH = self._eye - K @ H
         P_new = I_KH @ P_pr @ I_KH.transpose(1, 2) + K @ self.R @ K.transpose(1, 2)
         P_new = 0.5 * (P_new + P_new.transpose(1, 2))
-        nis = (nu * spd_solve(S, L, nu.unsqueeze(-1)).squeeze(-1)).sum(dim=1)  # νᵀ S⁻¹ ν
+        nis = (nu * sol[:, :, self.n_x]).sum(dim=1)  # νᵀ S⁻¹ ν
         numeric_ok = chol_ok & torch.isfinite(x_new).all(dim=1) & torch.isfinite(P_new).all(dim=(1, 2))
         ok = measured & numeric_ok
         if self.gate is not None:
