@@ -98,7 +98,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from .checkpoint import load_controller, save_controller
-from .config import ControllerConfig, EKFConfig, EstimatorConfig, ModelConfig, SimConfig
+from .config import SimConfig
 from .control.features import PAPER_FEATURES
 from .control.objective import PredictionProblem, objective
 from .control.rknn import RKNNController
@@ -106,7 +106,7 @@ from .jacobians import batched_jacobian
 from .loop import ClosedLoop, Trajectory
 from .noise import counter_normal
 from .plants import Plant, make_plant
-from .schema import CaseConfig, LoggerConfig, PlantConfig
+from .schema import CommonConfig
 from .simulator import PlantSimulator
 
 # noise streams of the pretraining draws (the loop uses 1: measurement noise, 2: initial Θ)
@@ -147,22 +147,12 @@ class PretrainSettings:
 
 
 @dataclass
-class PretrainConfig:
+class PretrainConfig(CommonConfig):
     """Root schema of ``conf/pretrain.yaml`` (registered as ``pretrain_schema``)."""
 
-    plant: PlantConfig = field(default_factory=PlantConfig)
-    case: CaseConfig = field(default_factory=CaseConfig)
-    controller: ControllerConfig = field(default_factory=ControllerConfig)
-    ekf: EKFConfig = field(default_factory=EKFConfig)
-    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
-    model: ModelConfig = field(default_factory=ModelConfig)
-    logger: LoggerConfig = field(default_factory=LoggerConfig)
     pretrain: PretrainSettings = field(default_factory=PretrainSettings)
     name: str = "pretrain"
     seed: int = 1  # ≠ the runs' default 0: pretraining never sees a run's own noise stream
-    dtype: str = "float64"
-    device: str = "cpu"
-    threads: int | None = None
 
 
 def register_configs() -> None:

@@ -96,23 +96,29 @@ class GridConfig:
 
 
 @dataclass
-class RunConfig:
+class CommonConfig:
+    """What a run and a pretraining share: plant, case, controller, filters, model, logger, numerics."""
+
     plant: PlantConfig = field(default_factory=PlantConfig)
     case: CaseConfig = field(default_factory=CaseConfig)
-    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     ekf: EKFConfig = field(default_factory=EKFConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
-    sim: SimConfig = field(default_factory=SimConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     name: str = "run"
-    steps: int | None = None  # None → reference.steps
     seed: int = 0
-    batch: int = 1
     dtype: str = "float64"
     device: str = "cpu"
     threads: int | None = None  # torch.set_num_threads; None → torch's default
+
+
+@dataclass
+class RunConfig(CommonConfig):
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    steps: int | None = None  # None → reference.steps
+    batch: int = 1
     grid: GridConfig = field(default_factory=GridConfig)
     faults: list[FaultConfig] = field(default_factory=list)  # injected sensor/actuator faults
     checkpoint_every: int = 500  # save the whole loop state every n steps (0 = never)
