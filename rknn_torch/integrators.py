@@ -99,6 +99,17 @@ def rk_step(
     Returns:
         ``x⁺ (B, n_x)`` — eqs. (19)–(24) for RK4.
     """
+    return rk_advance(lambda z: f(z, u, p), x, h, tableau)
+
+
+def rk_advance(
+    f: Callable[[torch.Tensor], torch.Tensor],
+    x: torch.Tensor,
+    h: float | torch.Tensor,
+    tableau: ButcherTableau = RK4,
+) -> torch.Tensor:
+    """:func:`rk_step` for dynamics with the input and parameters already held, ``f(x) -> dx/dt``
+    (a :meth:`HeldDynamics.f <rknn_torch.plants.base.HeldDynamics.f>`): ``x⁺ (B, n_x)``."""
     scalar = not isinstance(h, torch.Tensor)
     ks: list[torch.Tensor] = []
     for i in range(tableau.stages):
@@ -106,7 +117,7 @@ def rk_step(
         for aij, kj in zip(tableau.a[i], ks, strict=True):
             if aij != 0.0:  # x + (h a_ij) k_j, one fused op when h is a number
                 xi = torch.add(xi, kj, alpha=h * aij) if scalar else xi + (h * aij) * kj
-        ks.append(f(xi, u, p))
+        ks.append(f(xi))
     out = x
     for bi, ki in zip(tableau.b, ks, strict=True):
         if bi != 0.0:
@@ -117,6 +128,7 @@ def rk_step(
 JacDynamics = Callable[
     [torch.Tensor, torch.Tensor, torch.Tensor, str], tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]
 ]
+HeldJacDynamics = Callable[[torch.Tensor, str], tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]]
 
 
 def rk_step_sensitivity(
@@ -153,6 +165,20 @@ def rk_step_sensitivity(
     Returns:
         ``(x⁺ (B, n_x), S⁺ (B, n_x, m))``.
     """
+    return rk_advance_sensitivity(lambda z, w: f_jac(z, u, p, w), x, h, wrt, s, index, tableau)
+
+
+def rk_advance_sensitivity(
+    f_jac: HeldJacDynamics,
+    x: torch.Tensor,
+    h: float,
+    wrt: str,
+    s: torch.Tensor | None = None,
+    index: list[int] | None = None,
+    tableau: ButcherTableau = RK4,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`rk_step_sensitivity` for held dynamics, ``f_jac(x, wrt)`` (a
+    :meth:`HeldDynamics.f_jac <rknn_torch.plants.base.HeldDynamics.f_jac>`)."""
     h = float(h)
     eye_start = wrt == "x" and s is None  # S = I: the first stage's dk is f_x itself
     if eye_start:
@@ -165,7 +191,7 @@ def rk_step_sensitivity(
             if aij != 0.0:
                 xi = torch.add(xi, kj, alpha=h * aij)
                 si = (h * aij) * dkj if si is None else torch.add(si, dkj, alpha=h * aij)
-        f, fx, fw = f_jac(xi, u, p, wrt)
+        f, fx, fw = f_jac(xi, wrt)
         if fw is not None and index is not None:
             fw = fw[:, :, index]
         if si is None:  # S_i = 0 (w = u or p, first stage of a step that starts at S = 0)

@@ -22,8 +22,8 @@ import torch
 from torch import nn
 
 from ._checks import check_shape
-from .integrators import RK4, ButcherTableau, get_tableau, rk_step, rk_step_sensitivity
-from .plants.base import Plant
+from .integrators import RK4, ButcherTableau, get_tableau, rk_advance, rk_advance_sensitivity
+from .plants.base import HeldDynamics, Plant
 
 
 class RKModel(nn.Module):
@@ -56,9 +56,13 @@ class RKModel(nn.Module):
     def step(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """One sampling period: ``x̂[n+1] (B, n_x)`` from ``x̂[n] (B, n_x)``, ``u[n] (B, n_u)``,
         ``θ (B, n_p)`` — eq. (25)."""
+        return self._advance(self.plant.hold(u, p), x)
+
+    def _advance(self, dyn: HeldDynamics, x: torch.Tensor) -> torch.Tensor:
+        """One sampling period of the held dynamics ``dyn`` (its substeps)."""
         h = self.T_s / self.substeps
         for _ in range(self.substeps):
-            x = rk_step(self.plant.f, x, u, p, h, self.tableau)
+            x = rk_advance(dyn.f, x, h, self.tableau)
         return x
 
     def forward(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
@@ -79,8 +83,9 @@ class RKModel(nn.Module):
         if horizon < 1:
             raise ValueError(f"horizon K must be ≥ 1, got {horizon}")
         xs, ys = [], []
+        dyn = self.plant.hold(u, p)  # u and θ held over the horizon: their terms computed once
         for _ in range(horizon):
-            x = self.step(x, u, p)
+            x = self._advance(dyn, x)
             xs.append(x)
             ys.append(self.plant.g(x, u))
         return torch.stack(xs, dim=1), torch.stack(ys, dim=1)
@@ -100,9 +105,20 @@ class RKModel(nn.Module):
         ``index`` (eqs. 38–44); ``"u"``: ∂x̂[n+1]/∂u[n] given ``s = ∂x̂[n]/∂u`` (eqs. 50–55).
         See :func:`~rknn_torch.integrators.rk_step_sensitivity`. Returns ``(x̂[n+1], S⁺)``.
         """
+        return self._advance_sensitivity(self.plant.hold(u, p), x, wrt, s, index)
+
+    def _advance_sensitivity(
+        self,
+        dyn: HeldDynamics,
+        x: torch.Tensor,
+        wrt: str,
+        s: torch.Tensor | None = None,
+        index: list[int] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`step_sensitivity` of the held dynamics ``dyn``."""
         h = self.T_s / self.substeps
         for _ in range(self.substeps):
-            x, s = rk_step_sensitivity(self.plant.f_jac, x, u, p, h, wrt, s, index, self.tableau)
+            x, s = rk_advance_sensitivity(dyn.f_jac, x, h, wrt, s, index, self.tableau)
         return x, s
 
     def rollout_sensitivity(
@@ -119,8 +135,9 @@ class RKModel(nn.Module):
         sel = plant.output_states
         xs, ys, dys = [], [], []
         s = None
+        dyn = plant.hold(u, p)
         for _ in range(horizon):
-            x, s = self.step_sensitivity(x, u, p, "u", s)
+            x, s = self._advance_sensitivity(dyn, x, "u", s)
             xs.append(x)
             if sel is not None:  # y = x[:, sel]: H S is a row selection
                 ys.append(plant.g(x, u))

@@ -14,7 +14,7 @@ from collections.abc import Callable
 import torch
 
 from ._checks import check_shape
-from .integrators import RK4, ButcherTableau, get_tableau, rk_step
+from .integrators import RK4, ButcherTableau, get_tableau, rk_advance
 from .plants.base import Plant
 
 ParamLaw = Callable[[float], torch.Tensor]
@@ -59,9 +59,11 @@ class PlantSimulator:
         """State at ``t + T_s`` from the state ``x (B, n_x)`` at ``t`` and the held ``u (B, n_u)``."""
         self.plant.check_inputs(x, u)
         h = self.T_s / self.substeps
+        dyn = None if callable(self.params) else self.plant.hold(u, self.params_at(t))
         for i in range(self.substeps):
-            p = self.params_at(t + i * h)
-            x = self.plant.clip_x(rk_step(self.plant.f, x, u, p, h, self.tableau))
+            if callable(self.params):  # time-varying: held over each substep
+                dyn = self.plant.hold(u, self.params_at(t + i * h))
+            x = self.plant.clip_x(rk_advance(dyn.f, x, h, self.tableau))
         return x
 
     def measure(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:

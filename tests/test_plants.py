@@ -16,6 +16,7 @@ from scipy.optimize import fsolve
 from rknn_torch.jacobians import state_jacobian
 from rknn_torch.model import RKModel
 from rknn_torch.plants import PLANTS, ThreeTank, VanDeVusse, make_plant
+from rknn_torch.plants.base import HeldDynamics, Plant
 
 DT = torch.float64
 PLANT_NAMES = sorted(PLANTS)
@@ -454,7 +455,6 @@ def test_hand_derived_partials_match_central_differences_of_f(plant, wrt):
 
 @pytest.mark.parametrize("wrt", ["x", "u", "p"])
 def test_hand_derived_partials_equal_the_torch_func_default(plant, wrt):
-    from rknn_torch.plants.base import Plant
 
     pl, x, u, p = _jac_points(plant.name)
     got = pl.f_jac(x, u, p, wrt)
@@ -471,7 +471,7 @@ def test_hand_derived_partials_equal_the_torch_func_default(plant, wrt):
 def test_a_plant_without_partials_gets_them_from_torch_func():
     # the contract's default f_jac / g_jac on a plant with a closed-form Jacobian:
     # dx/dt = (−a x0 + u0, x0 x1 − u1²), y = x0 + u1 (so H = [1, 0], ∂g/∂u = [0, 1])
-    from rknn_torch.plants.base import Plant, Signal
+    from rknn_torch.plants.base import Signal
 
     class Toy(Plant):
         name = "toy"
@@ -509,6 +509,28 @@ def test_a_plant_without_partials_gets_them_from_torch_func():
         toy.f_jac(x, u, p, "theta")
 
 
+@pytest.mark.parametrize("wrt", ["x", "u", "p"])
+def test_held_dynamics_reused_over_many_states_match_fresh_evaluations(plant, wrt):
+    """``plant.hold(u, p)`` computes the parameter terms once and is then evaluated at the states
+    of every RK stage: at each new state it must give what ``f``/``f_jac`` give from scratch (a
+    term cached from the first state would show here), and its f must equal ``f`` bit for bit."""
+    pl, x, u, p = _jac_points(plant.name)
+    held = pl.hold(u, p)
+    assert type(held) is not HeldDynamics, "the built-in plants hold their parameter terms"
+    for scale in (1.0, 1.03, 0.97):  # one held object, three different states
+        xs = x * scale
+        f, fx, fw = held.f_jac(xs, wrt)
+        ref = pl.f_jac(xs, u, p, wrt)
+        assert torch.equal(held.f(xs), pl.f(xs, u, p)), f"held f ≠ f at scale {scale}"
+        assert torch.equal(f, held.f(xs)), f"held f_jac's f ≠ held f at scale {scale}"
+        torch.testing.assert_close(fx, ref[1], rtol=1e-13, atol=0, msg=f"∂f/∂x at scale {scale}")
+        if wrt != "x":
+            torch.testing.assert_close(fw, ref[2], rtol=1e-13, atol=0, msg=f"∂f/∂{wrt} at scale {scale}")
+        # and against the torch.func default of the base class, evaluated on plant.f
+        auto = Plant.f_jac(pl, xs, u, p, wrt)
+        torch.testing.assert_close(fx, auto[1], rtol=1e-10, atol=1e-12)
+
+
 def test_a_subclass_that_changes_g_or_f_does_not_inherit_the_parents_partials():
     """Redefining g without output_states (or f without f_jac) falls back to torch.func, so the
     analytic derivatives stay those of the subclass's equations."""
@@ -524,6 +546,8 @@ def test_a_subclass_that_changes_g_or_f_does_not_inherit_the_parents_partials():
 
     assert TanksOneThree.output_states is None and TanksOneThree.f_jac is ThreeTank.f_jac
     assert Leaky.f_jac is not ThreeTank.f_jac and Leaky.output_states == (0, 1)
+    # the held dynamics of a changed f are the delegating default, not the parent's equations
+    assert TanksOneThree.hold is ThreeTank.hold and Leaky.hold is Plant.hold
     for cls in (TanksOneThree, Leaky):
         pl = cls()
         model = RKModel(pl)

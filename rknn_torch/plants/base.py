@@ -35,6 +35,33 @@ class Signal:
     description: str = ""
 
 
+class HeldDynamics:
+    """``f(·, u, p)`` with the input and the parameters held: what one RK step, a K-step rollout
+    and their sensitivities evaluate at every stage (u and θ are constant over a sampling period
+    and over the horizon: eqs. 25, 45–55).
+
+    :meth:`Plant.hold` builds one per call of :meth:`RKModel.step
+    <rknn_torch.model.RKModel.step>`, ``rollout`` or ``rollout_sensitivity``, so a plant that
+    returns its own subclass computes its parameter-only terms once instead of at each of the
+    4·K stages (the built-in plants do: measured, the three-tank ``f`` drops from 20 to 8 ops at
+    B = 1, where per-op dispatch sets the cost). This default delegates to the plant's
+    :meth:`~Plant.f` and :meth:`~Plant.f_jac`, so it is right for any plant.
+    """
+
+    def __init__(self, plant: Plant, u: torch.Tensor, p: torch.Tensor) -> None:
+        self.plant, self.u, self.p = plant, u, p
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        """``dx/dt (B, n_x)`` at ``x (B, n_x)``."""
+        return self.plant.f(x, self.u, self.p)
+
+    def f_jac(
+        self, x: torch.Tensor, wrt: str = "x"
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """``(f, ∂f/∂x, ∂f/∂wrt | None)`` at ``x`` — :meth:`Plant.f_jac` with u and p held."""
+        return self.plant.f_jac(x, self.u, self.p, wrt)
+
+
 class Plant(nn.Module):
     """Base class of every plant. Subclasses set the class variables and implement ``f`` and ``g``.
 
@@ -86,10 +113,14 @@ class Plant(nn.Module):
     def __init_subclass__(cls, **kwargs) -> None:
         """A subclass that redefines ``f`` (or ``g``) without its own ``f_jac`` (or
         ``output_states``) must not inherit its parent's hand-written partials (or constant H):
-        they describe the parent's equations. It falls back to the torch.func default."""
+        they describe the parent's equations. It falls back to the torch.func default. Likewise a
+        subclass that redefines ``f`` or ``f_jac`` without its own ``hold`` gets the delegating
+        :class:`HeldDynamics`, not its parent's specialised one."""
         super().__init_subclass__(**kwargs)
         if "f" in cls.__dict__ and "f_jac" not in cls.__dict__:
             cls.f_jac = Plant.f_jac
+        if ("f" in cls.__dict__ or "f_jac" in cls.__dict__) and "hold" not in cls.__dict__:
+            cls.hold = Plant.hold
         if "g" in cls.__dict__ and "output_states" not in cls.__dict__:
             cls.output_states = None
 
@@ -148,6 +179,11 @@ class Plant(nn.Module):
         jac, f = batched_jacobian(fn, torch.cat([x, u, p], dim=1))
         other = {"x": None, "u": jac[:, :, nx : nx + nu], "p": jac[:, :, nx + nu :]}[wrt]
         return f, jac[:, :, :nx], other
+
+    def hold(self, u: torch.Tensor, p: torch.Tensor) -> HeldDynamics:
+        """``f`` with ``u (B, n_u)`` and ``p (B, n_p)`` held, for the many stage evaluations of one
+        step or rollout (see :class:`HeldDynamics`; a plant may return a faster subclass)."""
+        return HeldDynamics(self, u, p)
 
     def g_jac(
         self, x: torch.Tensor, u: torch.Tensor

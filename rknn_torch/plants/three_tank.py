@@ -62,7 +62,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .base import Plant, Signal
+from .base import HeldDynamics, Plant, Signal
 from .registry import register_plant
 
 
@@ -164,48 +164,17 @@ class ThreeTank(Plant):
         evaluated in the matrix form of :meth:`f_jac` (five flows at once: a few batched ops instead
         of five separate square roots; the tests compare it with the equations written out).
         """
-        D, N = self._incidence(x)
-        area, grav = p[:, 5:6], p[:, 7:8]
-        coef = p[:, 0:5] * (p[:, 6:7] * torch.sqrt(2.0 * grav) / area)  # az c / A
-        pumps = torch.cat([u / area, torch.zeros_like(area)], dim=1)
-        return torch.addmm(pumps, coef * signed_sqrt(x @ D, self.flow_eps), N.T)
+        return HeldThreeTank(self, u, p).f(x)
 
     def f_jac(
         self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor, wrt: str = "x"
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """Eq. (77)–(78) with hand-derived partials (see :meth:`Plant.f_jac`).
+        """Eq. (77)–(78) with hand-derived partials (see :meth:`Plant.f_jac` and :class:`HeldThreeTank`)."""
+        return HeldThreeTank(self, u, p).f_jac(x, wrt)
 
-        In matrix form the five flows are ``q = az ⊙ c s(h D)`` (D: head differences, 3 × 5) and
-        ``dh/dt = (B u + N q) / A`` (N: where each flow goes, 3 × 5; B: pumps into tanks 1, 2):
-
-            ∂f/∂h  = N diag(az c s'(h D)) Dᵀ / A
-            ∂f/∂u  = B / A
-            ∂f/∂az_k = N_k c s_k / A,  ∂f/∂A = −f/A,  ∂f/∂Sn = φ/Sn,  ∂f/∂g = φ/(2g)
-
-        with φ = N q / A the flow part of f (c = Sn sqrt(2g) is linear in Sn and ∝ sqrt(g)).
-        """
-        D, N = self._incidence(x)
-        az, area, sn, grav = p[:, 0:5], p[:, 5:6], p[:, 6:7], p[:, 7:8]
-        c = sn * torch.sqrt(2.0 * grav)
-        s, ds = signed_sqrt_and_slope(x @ D, self.flow_eps)  # (B, 5) each
-        coef = az * (c / area)  # (B, 5)
-        inv_a = 1.0 / area
-        pumps = torch.cat([u / area, torch.zeros_like(area)], dim=1)
-        f = torch.addmm(pumps, coef * s, N.T)  # the op sequence of self.f: bit-identical f
-        fx = ((coef * ds).unsqueeze(1) * N) @ D.T  # (B, 3, 3)
-        if wrt == "x":
-            return f, fx, None
-        if wrt == "u":
-            fu = torch.zeros(x.shape[0], 3, 2, dtype=x.dtype, device=x.device)
-            fu[:, 0, 0] = inv_a[:, 0]
-            fu[:, 1, 1] = inv_a[:, 0]
-            return f, fx, fu
-        if wrt == "p":
-            phi = (coef * s) @ N.T  # (B, 3): N q / A, the flow part of f
-            f_az = (c * inv_a * s).unsqueeze(1) * N  # (B, 3, 5)
-            rest = torch.stack([-f * inv_a, phi / sn, phi / (2.0 * grav)], dim=2)  # A, Sn, g
-            return f, fx, torch.cat([f_az, rest], dim=2)
-        raise ValueError(f"wrt must be 'x', 'u' or 'p', got {wrt!r}")
+    def hold(self, u: torch.Tensor, p: torch.Tensor) -> HeldThreeTank:
+        """The dynamics with u and p held, their parameter terms computed once (:class:`HeldThreeTank`)."""
+        return HeldThreeTank(self, u, p)
 
     def _incidence(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(D, N)`` as tensors of ``like``'s dtype and device (cached by :meth:`Plant.as_tensor`)."""
@@ -214,3 +183,57 @@ class ThreeTank(Plant):
     def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Measured levels ``(h1, h2)``: ``(B, 2)``."""
         return x[:, 0:2].clone()  # a copy: writing into y must never touch the state
+
+
+class HeldThreeTank(HeldDynamics):
+    """Eq. (77)–(78) with the pump flows and the parameters held (see :class:`HeldDynamics`).
+
+    In matrix form the five flows are ``q = az ⊙ c s(h D)`` (D: head differences, 3 × 5) and
+    ``dh/dt = (B u + N q) / A`` (N: where each flow goes, 3 × 5; B: pumps into tanks 1, 2), with
+    c = Sn sqrt(2g). The constructor computes what depends on u and p only — az c / A (5 per
+    environment), B u / A and ∂f/∂u = B / A — and every stage evaluates
+
+        f      = B u / A + N (az c s(h D)) / A
+        ∂f/∂h  = N diag(az c s'(h D)) Dᵀ / A
+        ∂f/∂az_k = N_k c s_k / A,  ∂f/∂A = −f/A,  ∂f/∂Sn = φ/Sn,  ∂f/∂g = φ/(2g)
+
+    with φ = N q / A the flow part of f (c is linear in Sn and ∝ sqrt(g)). ``f`` and ``f_jac``
+    share one op sequence for f, so they give bit-identical values (the LM's gain ratio compares
+    F from both).
+    """
+
+    def __init__(self, plant: ThreeTank, u: torch.Tensor, p: torch.Tensor) -> None:
+        super().__init__(plant, u, p)
+        self.eps = plant.flow_eps
+        self.D, N = plant._incidence(p)
+        self.N, self.NT = N, N.T
+        self.area = p[:, 5:6]
+        self.c_over_a = (p[:, 6:7] * torch.sqrt(2.0 * p[:, 7:8])) / self.area  # (B, 1)
+        self.coef = p[:, 0:5] * self.c_over_a  # az c / A, (B, 5)
+        self.pumps = torch.cat([u / self.area, torch.zeros_like(self.area)], dim=1)  # B u / A
+        self._fu: torch.Tensor | None = None
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.addmm(self.pumps, self.coef * signed_sqrt(x @ self.D, self.eps), self.NT)
+
+    def f_jac(
+        self, x: torch.Tensor, wrt: str = "x"
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        s, ds = signed_sqrt_and_slope(x @ self.D, self.eps)  # (B, 5) each
+        q = self.coef * s  # the flows over A
+        f = torch.addmm(self.pumps, q, self.NT)  # the op sequence of f: bit-identical
+        fx = ((self.coef * ds).unsqueeze(1) * self.N) @ self.D.T  # (B, 3, 3)
+        if wrt == "x":
+            return f, fx, None
+        if wrt == "u":
+            if self._fu is None:  # B / A: the same at every stage
+                pump_into = self.plant.as_tensor(((1.0, 0.0), (0.0, 1.0), (0.0, 0.0)), x)
+                self._fu = pump_into / self.area.unsqueeze(-1)
+            return f, fx, self._fu
+        if wrt == "p":
+            p = self.p
+            phi = q @ self.NT  # (B, 3): N q / A, the flow part of f
+            f_az = (self.c_over_a * s).unsqueeze(1) * self.N  # (B, 3, 5)
+            rest = torch.stack([-f / self.area, phi / p[:, 6:7], phi / (2.0 * p[:, 7:8])], dim=2)  # A, Sn, g
+            return f, fx, torch.cat([f_az, rest], dim=2)
+        raise ValueError(f"wrt must be 'x', 'u' or 'p', got {wrt!r}")

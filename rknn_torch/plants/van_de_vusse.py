@@ -67,7 +67,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .base import Plant, Signal
+from .base import HeldDynamics, Plant, Signal
 from .registry import register_plant
 
 
@@ -144,87 +144,121 @@ class VanDeVusse(Plant):
         dC_A/dt = F/V (C_A0 − C_A) − r1 − r3,     dC_B/dt = −F/V C_B + r1 − r2
         dT/dt   = (−ΔH1 r1 − ΔH2 r2 − ΔH3 r3 + Q)/(ρ C_p) + F/V (T0 − T)
         r1 = k1 C_A, r2 = k2 C_B, r3 = k3 C_A²,   k_i = k_i0 exp(−E_i / T)
-        """
-        return self._kinetics(x, u, p)["f"]
 
-    def _kinetics(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Eq. (81) and its intermediate terms, one op sequence for :meth:`f` and :meth:`f_jac`
-        (so the two give bit-identical f: the LM's gain ratio compares F from both)."""
-        ca, cb, temp = x[:, 0:1], x[:, 1:2], x[:, 2:3]
-        k10, k20, k30, e1, e2, e3, dh1, dh2, dh3, ca0, t0, rho, cp = (p[:, i : i + 1] for i in range(13))
-        dil, heat = u[:, 0:1], u[:, 1:2]
-        t_safe = torch.clamp(temp, min=self.T_floor)
-        x1, x2, x3 = torch.exp(-e1 / t_safe), torch.exp(-e2 / t_safe), torch.exp(-e3 / t_safe)
-        k1, k2, k3 = k10 * x1, k20 * x2, k30 * x3
-        ca2 = ca * ca
-        r1, r2, r3 = k1 * ca, k2 * cb, k3 * ca2
-        rcp = rho * cp
-        heat_x = -(dh1 * r1 + dh2 * r2 + dh3 * r3) + heat  # X
-        f = torch.cat(
-            [dil * (ca0 - ca) - r1 - r3, -dil * cb + r1 - r2, heat_x / rcp + dil * (t0 - temp)], dim=1
-        )
-        return {
-            "f": f, "ca": ca, "cb": cb, "temp": temp, "t_safe": t_safe, "ca2": ca2, "rcp": rcp,
-            "heat_x": heat_x, "k1": k1, "k2": k2, "k3": k3, "x1": x1, "x2": x2, "x3": x3,
-            "r1": r1, "r2": r2, "r3": r3, "e1": e1, "e2": e2, "e3": e3, "dh1": dh1, "dh2": dh2,
-            "dh3": dh3, "ca0": ca0, "t0": t0, "rho": rho, "cp": cp, "dil": dil,
-        }  # fmt: skip
+        evaluated in the matrix form of :class:`HeldVanDeVusse` (the tests compare it with the
+        equations written out).
+        """
+        return HeldVanDeVusse(self, u, p).f(x)
 
     def f_jac(
         self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor, wrt: str = "x"
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """Eq. (81) with hand-derived partials (see :meth:`Plant.f_jac`).
+        """Eq. (81) with hand-derived partials (see :meth:`Plant.f_jac` and :class:`HeldVanDeVusse`)."""
+        return HeldVanDeVusse(self, u, p).f_jac(x, wrt)
 
-        With ``k_i = k_i0 exp(−E_i/T)`` (so ``∂k_i/∂T = k_i E_i/T²``), r1 = k1 C_A, r2 = k2 C_B,
-        r3 = k3 C_A², ρc = ρ C_p and the heat term X = −ΔH1 r1 − ΔH2 r2 − ΔH3 r3 + Q:
+    def hold(self, u: torch.Tensor, p: torch.Tensor) -> HeldVanDeVusse:
+        """The dynamics with u and p held, their parameter terms computed once (:class:`HeldVanDeVusse`)."""
+        return HeldVanDeVusse(self, u, p)
 
-            ∂f/∂x = [[−F/V − k1 − 2k3C_A,  0,         −k1'C_A − k3'C_A²],
-                     [k1,                 −F/V − k2,  k1'C_A − k2'C_B],
-                     [(−ΔH1 k1 − 2ΔH3 k3 C_A)/ρc, −ΔH2 k2/ρc, (−ΔH1 k1'C_A − ΔH2 k2'C_B − ΔH3 k3'C_A²)/ρc − F/V]]
-            ∂f/∂(F/V, Q) = [[C_A0 − C_A, 0], [−C_B, 0], [T0 − T, 1/ρc]]
+    def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Measured ``(C_B, T)``: ``(B, 2)``."""
+        return x[:, 1:3].clone()  # a copy: writing into y must never touch the state
 
-        and ∂f/∂p column by column below. The T guard (``T_floor``) is a clamp: where it is active
-        the rates do not depend on T (∂k_i/∂T = 0), as autograd of :meth:`f` gives.
-        """
-        t = self._kinetics(x, u, p)
-        ca, cb, temp, t_safe, ca2, rcp, heat_x, f = (
-            t[k] for k in ("ca", "cb", "temp", "t_safe", "ca2", "rcp", "heat_x", "f")
-        )
-        k1, k2, k3, x1, x2, x3, r1, r2, r3 = (
-            t[k] for k in ("k1", "k2", "k3", "x1", "x2", "x3", "r1", "r2", "r3")
-        )
-        e1, e2, e3, dh1, dh2, dh3, ca0, t0, rho, cp, dil = (
-            t[k] for k in ("e1", "e2", "e3", "dh1", "dh2", "dh3", "ca0", "t0", "rho", "cp", "dil")
-        )
-        live = (temp >= self.T_floor).to(x.dtype)  # d t_safe / dT (1 where the clamp is inactive)
+
+class HeldVanDeVusse(HeldDynamics):
+    """Eq. (81) with the inputs and the parameters held (see :class:`HeldDynamics`).
+
+    With the rates r = (k1 C_A, k2 C_B, k3 C_A²), k_i = k_i0 exp(−E_i/T), the feed x_in =
+    (C_A0, 0, T0) and ρc = ρ C_p, eq. (81) is
+
+        f = F/V (x_in − x) + (0, 0, Q/ρc) + Wᵀ r,     W = [[−1,  1, −ΔH1/ρc],
+                                                           [ 0, −1, −ΔH2/ρc],
+                                                           [−1,  0, −ΔH3/ρc]]
+
+    (row i of W: where rate i goes). The constructor computes what depends on u and p only — W,
+    x_in, Q/ρc, −E — and every stage evaluates the rates and
+
+        ∂f/∂x = Wᵀ ∂r/∂x − F/V I,   ∂r/∂x = [[k1, 0, k1' C_A], [0, k2, k2' C_B], [2 k3 C_A, 0, k3' C_A²]]
+        ∂f/∂(F/V, Q) = [x_in − x | (0, 0, 1/ρc)]
+
+    with k_i' = ∂k_i/∂T = k_i E_i/T², and ∂f/∂p column by column. The T guard (``T_floor``) is a
+    clamp: where it is active the rates do not depend on T (k_i' = 0), as autograd of f gives.
+    ``f`` and ``f_jac`` share one op sequence for f (bit-identical values: the LM's gain ratio
+    compares F from both).
+    """
+
+    def __init__(self, plant: VanDeVusse, u: torch.Tensor, p: torch.Tensor) -> None:
+        super().__init__(plant, u, p)
+        self.t_floor = plant.T_floor
+        zero = torch.zeros_like(p[:, 0:1])
+        self.k0, self.e, self.neg_e, self.dh = p[:, 0:3], p[:, 3:6], -p[:, 3:6], p[:, 6:9]
+        self.rcp = p[:, 11:12] * p[:, 12:13]  # ρ C_p
+        self.dil = u[:, 0:1]
+        self.feed = torch.cat([p[:, 9:10], zero, p[:, 10:11]], dim=1)  # x_in
+        self.heat = torch.cat([zero, zero, u[:, 1:2] / self.rcp], dim=1)  # Q/ρc into T
+        stoich = plant.as_tensor(((-1.0, 1.0, 0.0), (0.0, -1.0, 0.0), (-1.0, 0.0, 0.0)), p)
+        into_t = plant.as_tensor((0.0, 0.0, 1.0), p)
+        self.W = torch.addcmul(stoich, (-self.dh / self.rcp).unsqueeze(-1), into_t)  # (B, 3, 3)
+        self._fixed: dict[str, torch.Tensor] = {}
+
+    def _rates(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(f, t_safe, exp(−E/T), k, (C_A, C_B, C_A²), r, x_in − x)`` at ``x``."""
+        t_safe = torch.clamp(x[:, 2:3], min=self.t_floor)
+        arr = torch.exp(self.neg_e / t_safe)  # (B, 3)
+        k = self.k0 * arr
+        conc = torch.cat([x[:, 0:2], x[:, 0:1] * x[:, 0:1]], dim=1)
+        r = k * conc
+        diff = self.feed - x
+        base = torch.addcmul(self.heat, self.dil, diff)
+        f = torch.baddbmm(base.unsqueeze(1), r.unsqueeze(1), self.W).squeeze(1)
+        return f, t_safe, arr, k, conc, r, diff
+
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        return self._rates(x)[0]
+
+    def _const(self, name: str, make) -> torch.Tensor:
+        """A term that depends on u and p only, made at its first use and kept for the other stages."""
+        t = self._fixed.get(name)
+        if t is None:
+            t = self._fixed[name] = make()
+        return t
+
+    def f_jac(
+        self, x: torch.Tensor, wrt: str = "x"
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        f, t_safe, arr, k, conc, r, diff = self._rates(x)
+        ca, cb, temp = x[:, 0:1], x[:, 1:2], x[:, 2:3]
+        live = (temp >= self.t_floor).to(x.dtype)  # d t_safe / dT (1 where the clamp is inactive)
         inv_t2 = live / (t_safe * t_safe)
-        k1t, k2t, k3t = k1 * e1 * inv_t2, k2 * e2 * inv_t2, k3 * e3 * inv_t2  # ∂k_i/∂T
+        rt = k * self.e * inv_t2 * conc  # ∂r_i/∂T = k_i' conc_i
         zero = torch.zeros_like(ca)
-        fx = torch.cat(
-            [
-                -dil - k1 - 2.0 * k3 * ca,
-                zero,
-                -k1t * ca - k3t * ca2,
-                k1,
-                -dil - k2,
-                k1t * ca - k2t * cb,
-                -(dh1 * k1 + 2.0 * dh3 * k3 * ca) / rcp,
-                -dh2 * k2 / rcp,
-                -(dh1 * k1t * ca + dh2 * k2t * cb + dh3 * k3t * ca2) / rcp - dil,
-            ],
-            dim=1,
-        ).view(-1, 3, 3)
+        dr = torch.cat([
+            k[:, 0:1], zero, rt[:, 0:1],  # ∂r1/∂(C_A, C_B, T)
+            zero, k[:, 1:2], rt[:, 1:2],  # ∂r2/∂x
+            2.0 * k[:, 2:3] * ca, zero, rt[:, 2:3],  # ∂r3/∂x
+        ], dim=1).view(-1, 3, 3)  # fmt: skip
+        eye = self.plant.as_tensor(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), x)
+        neg_dil = self._const("neg_dil", lambda: -self.dil.unsqueeze(-1) * eye)  # −F/V I
+        fx = torch.baddbmm(neg_dil, self.W.transpose(1, 2), dr)
         if wrt == "x":
             return f, fx, None
         if wrt == "u":
-            fu = torch.cat([ca0 - ca, zero, -cb, zero, t0 - temp, 1.0 / rcp], dim=1).view(-1, 3, 2)
-            return f, fx, fu
+            q_col = self._const("q_col", lambda: torch.cat([zero, zero, 1.0 / self.rcp], dim=1).unsqueeze(-1))
+            return f, fx, torch.cat([diff.unsqueeze(-1), q_col], dim=2)
         if wrt == "p":
-            # one (B, 3) column per parameter, in the order of ``p``
-            def col(a, b, c):
+            p = self.p
+            rho, cp, rcp = p[:, 11:12], p[:, 12:13], self.rcp
+            x1, x2, x3 = arr[:, 0:1], arr[:, 1:2], arr[:, 2:3]
+            r1, r2, r3 = r[:, 0:1], r[:, 1:2], r[:, 2:3]
+            ca2 = conc[:, 2:3]
+            dh1, dh2, dh3 = self.dh[:, 0:1], self.dh[:, 1:2], self.dh[:, 2:3]
+            dil = self.dil
+            heat_x = self.u[:, 1:2] - (self.dh * r).sum(1, keepdim=True)  # X = Q − Σ ΔH_i r_i
+            inv_t = 1.0 / t_safe
+
+            def col(a, b, c):  # one (B, 3) column per parameter, in the order of ``p``
                 return torch.cat([a, b, c], dim=1)
 
-            inv_t = 1.0 / t_safe
             cols = [
                 col(-ca * x1, ca * x1, -dh1 * ca * x1 / rcp),  # k10
                 col(zero, -cb * x2, -dh2 * cb * x2 / rcp),  # k20
@@ -242,7 +276,3 @@ class VanDeVusse(Plant):
             ]
             return f, fx, torch.stack(cols, dim=2)
         raise ValueError(f"wrt must be 'x', 'u' or 'p', got {wrt!r}")
-
-    def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Measured ``(C_B, T)``: ``(B, 2)``."""
-        return x[:, 1:3].clone()  # a copy: writing into y must never touch the state
