@@ -90,7 +90,7 @@ def signed_sqrt(d: torch.Tensor, eps: float) -> torch.Tensor:
     """``sgn(d)·sqrt(|d|)``, smoothed to ``d·(d² + ε²)^(-1/4)`` when ``eps > 0`` (finite gradient)."""
     if eps > 0.0:
         return d * _quarter_root(d, eps)[2]
-    return torch.sign(d) * torch.sqrt(torch.abs(d))
+    return torch.copysign(torch.sqrt(torch.abs(d)), d)
 
 
 def signed_sqrt_and_slope(d: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -110,6 +110,9 @@ def signed_sqrt_and_slope(d: torch.Tensor, eps: float) -> tuple[torch.Tensor, to
 # head differences D (h ↦ (h1 − h3, h3 − h2, h1, h2, h3)) and where they go, N (dh/dt = (B u + N q)/A).
 _D = ((1.0, 0.0, 1.0, 0.0, 0.0), (0.0, -1.0, 0.0, 1.0, 0.0), (-1.0, 1.0, 0.0, 0.0, 1.0))  # (3, 5): d = h D
 _N = ((-1.0, 0.0, -1.0, 0.0, 0.0), (0.0, 1.0, 0.0, -1.0, 0.0), (1.0, -1.0, 0.0, 0.0, -1.0))  # (3, 5)
+# ∂f/∂h = N diag(w) Dᵀ = Σ_k w_k N[:, k] D[:, k]ᵀ: row k of _NDT is that outer product flattened, so
+# the Jacobian is one (B, 5) @ (5, 9) product (two ops at B = 1, one GEMM at large B)
+_NDT = tuple(tuple(_N[i][k] * _D[j][k] for i in range(3) for j in range(3)) for k in range(5))
 
 
 @register_plant
@@ -222,7 +225,7 @@ class HeldThreeTank(HeldDynamics):
         s, ds = signed_sqrt_and_slope(x @ self.D, self.eps)  # (B, 5) each
         q = self.coef * s  # the flows over A
         f = torch.addmm(self.pumps, q, self.NT)  # the op sequence of f: bit-identical
-        fx = ((self.coef * ds).unsqueeze(1) * self.N) @ self.D.T  # (B, 3, 3)
+        fx = ((self.coef * ds) @ self.plant.as_tensor(_NDT, x)).view(-1, 3, 3)  # N diag(w) Dᵀ
         if wrt == "x":
             return f, fx, None
         if wrt == "u":
