@@ -95,11 +95,35 @@ class RBFWeights:
 
 
 @dataclass(frozen=True)
+class FixedFeatures:
+    """The part of the features that all RK stages of one control step share.
+
+    The controller's slope is evaluated at C_i = [u_i; Ω[n]] (eq. 63): u_i changes from stage to
+    stage, Ω[n] does not. With C = [v; Ω] (v the first ``n_in`` features), the squared distance
+    to a centre splits as ‖C − ρ_s‖² = ‖v − ρ_s^v‖² + ‖Ω − ρ_s^Ω‖², and the second term — most
+    of the features (N − R of N) — is computed once here instead of at every stage:
+    ``diff = Ω − ρ^Ω (B, S, N − n_in)`` and ``d2 = ‖Ω − ρ^Ω‖² (B, S)``.
+    """
+
+    n_in: int
+    diff: torch.Tensor
+    d2: torch.Tensor
+
+    @classmethod
+    def of(cls, wts: RBFWeights, omega: torch.Tensor) -> FixedFeatures:
+        """From the prepared weights and the fixed features ``omega (B, N − n_in)``."""
+        n_in = wts.rho.shape[-1] - omega.shape[-1]
+        diff = omega.unsqueeze(1) - wts.rho[:, :, n_in:]
+        return cls(n_in, diff, (diff * diff).sum(-1))
+
+
+@dataclass(frozen=True)
 class RBFPartials:
     """One evaluation of the subnet with the factors of its partial derivatives (see
     :func:`rbf_partials`): ``k (B, R)``, ``psi (B, S)``, ``a = w ψ (B, R, S)``,
-    ``g = 2 (C − ρ)/σ² (B, S, N)``, ``h = 2 d/σ³ · sigmoid(s) (B, S)`` and
-    ``d_in = ∂K/∂C[:, :n_in] (B, R, n_in)``."""
+    ``g = 2 (v − ρ^v)/σ² (B, S, n_in)`` (the stage-dependent features only; the fixed ones'
+    factor is the same at every stage), ``h = 2 d/σ³ · sigmoid(s) (B, S)`` and
+    ``d_in = ∂K/∂v (B, R, n_in)``."""
 
     k: torch.Tensor
     psi: torch.Tensor
@@ -109,14 +133,20 @@ class RBFPartials:
     d_in: torch.Tensor
 
 
-def rbf_eval(wts: RBFWeights, c: torch.Tensor) -> torch.Tensor:
-    """Eq. (64)–(65) at prepared weights: ``K (B, R)`` for features ``c (B, N)``."""
-    diff = c.unsqueeze(1) - wts.rho  # (B, S, N)
-    psi = torch.exp(-(diff * diff).sum(-1) * wts.inv_sigma2)  # (B, S)
+def _distance2(wts: RBFWeights, v: torch.Tensor, fixed: FixedFeatures) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(v − ρ^v (B, S, n_in), ‖C − ρ‖² (B, S))`` for C = [v; Ω]."""
+    dv = v.unsqueeze(1) - wts.rho[:, :, : fixed.n_in]
+    return dv, fixed.d2 + (dv * dv).sum(-1)
+
+
+def rbf_eval(wts: RBFWeights, v: torch.Tensor, fixed: FixedFeatures) -> torch.Tensor:
+    """Eq. (64)–(65) at prepared weights: ``K (B, R)`` for the features C = [v; Ω], ``v (B, n_in)``
+    and Ω held in ``fixed``."""
+    psi = torch.exp(-_distance2(wts, v, fixed)[1] * wts.inv_sigma2)  # (B, S)
     return (wts.w * psi.unsqueeze(1)).sum(-1)
 
 
-def rbf_partials(wts: RBFWeights, c: torch.Tensor, n_in: int) -> RBFPartials:
+def rbf_partials(wts: RBFWeights, v: torch.Tensor, fixed: FixedFeatures) -> RBFPartials:
     """Eq. (64)–(65) and the factors of its partial derivatives (the ingredients of eqs. 72–76).
 
     With ψ_s = exp(−d_s/σ_s²), d_s = ‖C − ρ_s‖², a_rs = w_rs ψ_s and σ = σ_min + softplus(s):
@@ -127,29 +157,38 @@ def rbf_partials(wts: RBFWeights, c: torch.Tensor, n_in: int) -> RBFPartials:
         ∂K_r/∂C_j   = −Σ_s a_rs g_sj
 
     Unlike eqs. (72)–(75), this keeps the cross terms ∂K_r/∂(·) of the other outputs' weights
-    (zero for w, non-zero for ρ and σ, which all outputs share). ``n_in``: how many leading
-    features ∂K/∂C is wanted for (the controller needs only the u part, n_in = R).
+    (zero for w, non-zero for ρ and σ, which all outputs share). C = [v; Ω] with Ω in ``fixed``;
+    g and ∂K/∂C are returned for the v part (the controller needs ∂K/∂u only, v = u); g over Ω
+    is ``2 fixed.diff/σ²`` at every stage (:func:`theta_gradient` uses it once).
     """
-    diff = c.unsqueeze(1) - wts.rho  # (B, S, N)
-    d2 = (diff * diff).sum(-1)  # (B, S)
+    dv, d2 = _distance2(wts, v, fixed)
     psi = torch.exp(-d2 * wts.inv_sigma2)
     a = wts.w * psi.unsqueeze(1)  # (B, R, S)
-    g = (2.0 * wts.inv_sigma2).unsqueeze(-1) * diff  # (B, S, N)
+    g = (2.0 * wts.inv_sigma2).unsqueeze(-1) * dv  # (B, S, n_in)
     h = 2.0 * d2 * wts.inv_sigma2 / wts.sigma * wts.dsigma
-    return RBFPartials(k=a.sum(-1), psi=psi, a=a, g=g, h=h, d_in=-(a @ g[:, :, :n_in]))
+    return RBFPartials(k=a.sum(-1), psi=psi, a=a, g=g, h=h, d_in=-(a @ g))
 
 
 def rbf_forward(layout: RBFLayout, c: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     """Eq. (64)–(65): ``K (B, R) = W Ψ(C)`` for features ``c (B, N)`` and weights ``Θ (B, Z)``."""
-    return rbf_eval(RBFWeights.from_theta(layout, theta), c)
+    wts = RBFWeights.from_theta(layout, theta)
+    return rbf_eval(wts, c[:, : layout.R], FixedFeatures.of(wts, c[:, layout.R :]))
 
 
-def theta_gradient(layout: RBFLayout, coef: list[torch.Tensor], parts: list[RBFPartials]) -> torch.Tensor:
+def theta_gradient(
+    layout: RBFLayout,
+    coef: list[torch.Tensor],
+    parts: list[RBFPartials],
+    wts: RBFWeights,
+    fixed: FixedFeatures,
+) -> torch.Tensor:
     """``Σ_l C_l ∂K(l)/∂Θ (B, R', Z)`` for coefficient matrices ``C_l (B, R', R)`` and evaluations
-    ``parts[l]`` — without forming any ``∂K(l)/∂Θ``: by the structure of :func:`rbf_partials`,
+    ``parts[l]`` at C_l = [v_l; Ω] — without forming any ``∂K(l)/∂Θ``: by the structure of
+    :func:`rbf_partials`,
 
         [Σ_l C_l ∂K(l)/∂w]_{r,r's} = Σ_l C_l[r,r'] ψ_l[s]
-        [Σ_l C_l ∂K(l)/∂ρ]_{r,sj}  = Σ_l (C_l a_l)[r,s] g_l[s,j]
+        [Σ_l C_l ∂K(l)/∂ρ]_{r,sj}  = Σ_l (C_l a_l)[r,s] g_l[s,j]     (j in v)
+                                   = (Σ_l C_l a_l)[r,s] g^Ω[s,j]    (j in Ω: g^Ω the same at every l)
         [Σ_l C_l ∂K(l)/∂s]_{r,s}   = Σ_l (C_l a_l)[r,s] h_l[s]
 
     in Θ's layout (68). The controller's G = ∂u/∂Θ is of this form (see
@@ -158,21 +197,28 @@ def theta_gradient(layout: RBFLayout, coef: list[torch.Tensor], parts: list[RBFP
     differentiates G (the LM needs it only as a matrix).
     """
     S, R, N = layout.S, layout.R, layout.N
+    n = fixed.n_in
     B, Rp = coef[0].shape[0], coef[0].shape[1]
     out = torch.empty(B, Rp, layout.Z, dtype=coef[0].dtype, device=coef[0].device)
     g_w = out[:, :, : R * S].view(B, Rp, R, S)
     g_rho = out[:, :, R * S : R * S + S * N].view(B, Rp, S, N)
+    g_rho_v, g_rho_fixed = g_rho[..., :n], g_rho[..., n:]
     g_s = out[:, :, R * S + S * N :]
+    ca_sum = None
     for i, (c_l, q) in enumerate(zip(coef, parts, strict=True)):
         ca = c_l @ q.a  # (B, R', S)
         if i == 0:  # the accumulators live in ``out``: one pass, no per-stage (R' × Z) temporaries
             torch.mul(c_l.unsqueeze(-1), q.psi[:, None, None, :], out=g_w)
-            torch.mul(ca.unsqueeze(-1), q.g.unsqueeze(1), out=g_rho)
+            g_rho_v.copy_(ca.unsqueeze(-1) * q.g.unsqueeze(1))
             torch.mul(ca, q.h.unsqueeze(1), out=g_s)
+            ca_sum = ca
         else:
             g_w.addcmul_(c_l.unsqueeze(-1), q.psi[:, None, None, :])
-            g_rho.addcmul_(ca.unsqueeze(-1), q.g.unsqueeze(1))
+            g_rho_v.addcmul_(ca.unsqueeze(-1), q.g.unsqueeze(1))
             g_s.addcmul_(ca, q.h.unsqueeze(1))
+            ca_sum = ca_sum + ca
+    g_fixed = (2.0 * wts.inv_sigma2).unsqueeze(-1) * fixed.diff  # (B, S, N − n)
+    g_rho_fixed.copy_(ca_sum.unsqueeze(-1) * g_fixed.unsqueeze(1))
     return out
 
 
@@ -183,6 +229,8 @@ def rbf_forward_jac(
 
     Returns ``K (B, R)``, ``∂K/∂Θ (B, R, Z)`` in Θ's layout (68) and ``∂K/∂C[:, :n_in] (B, R, n_in)``.
     """
-    q = rbf_partials(RBFWeights.from_theta(layout, theta), c, n_in)
+    wts = RBFWeights.from_theta(layout, theta)
+    fixed = FixedFeatures.of(wts, c[:, n_in:])
+    q = rbf_partials(wts, c[:, :n_in], fixed)
     eye = torch.eye(layout.R, dtype=c.dtype, device=c.device).expand(c.shape[0], -1, -1)
-    return q.k, theta_gradient(layout, [eye], [q]), q.d_in
+    return q.k, theta_gradient(layout, [eye], [q], wts, fixed), q.d_in

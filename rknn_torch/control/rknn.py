@@ -17,8 +17,8 @@ from torch import nn
 
 from .._checks import check_shape
 from ..autodiff import batched_jacobian, check_method
-from ..integrators import RK4, ButcherTableau, get_tableau, rk_step
-from .rbf import RBFLayout, RBFWeights, rbf_eval, rbf_partials, theta_gradient
+from ..integrators import RK4, ButcherTableau, get_tableau, rk_advance
+from .rbf import FixedFeatures, RBFLayout, RBFWeights, rbf_eval, rbf_partials, theta_gradient
 
 
 class RKNNController(nn.Module):
@@ -58,12 +58,8 @@ class RKNNController(nn.Module):
         """Eq. (62)–(63) without checks (the hot path): ``u[n] (B, R)``."""
         R = self.layout.R
         wts = RBFWeights.from_theta(self.layout, theta)  # split Θ once for all stages
-        omega = c[:, R:]
-
-        def slope(u: torch.Tensor, om: torch.Tensor, _: torch.Tensor) -> torch.Tensor:
-            return rbf_eval(wts, torch.cat([u, om], dim=1))
-
-        return rk_step(slope, c[:, :R], omega, theta, self.T_c, self.tableau)
+        fixed = FixedFeatures.of(wts, c[:, R:])  # Ω[n]: the same at every stage
+        return rk_advance(lambda u: rbf_eval(wts, u, fixed), c[:, :R], self.T_c, self.tableau)
 
     def control_jacobian(
         self, theta: torch.Tensor, c: torch.Tensor, method: str = "analytic"
@@ -92,7 +88,8 @@ class RKNNController(nn.Module):
         R = self.layout.R
         tab = self.tableau
         wts = RBFWeights.from_theta(self.layout, theta)
-        u0, omega = c[:, :R], c[:, R:]
+        u0 = c[:, :R]
+        fixed = FixedFeatures.of(wts, c[:, R:])
         tc = self.T_c.unsqueeze(-1) if isinstance(self.T_c, torch.Tensor) else self.T_c  # (B, 1, 1)
         eye = torch.eye(R, dtype=c.dtype, device=c.device).expand(c.shape[0], R, R)
         parts = []
@@ -102,7 +99,7 @@ class RKNNController(nn.Module):
             for aij, qj in zip(tab.a[i], parts, strict=True):
                 if aij != 0.0:
                     ui = ui + (self.T_c * aij) * qj.k
-            q = rbf_partials(wts, torch.cat([ui, omega], dim=1), R)
+            q = rbf_partials(wts, ui, fixed)
             row: list[torch.Tensor | None] = []
             for l in range(i):  # L_il = ∂N/∂u(u_i) · T_c Σ_j a_ij L_jl
                 p_il = None
@@ -123,7 +120,7 @@ class RKNNController(nn.Module):
                     c_l = term if c_l is None else c_l + term
             coef.append(tc * c_l if c_l is not None else torch.zeros_like(eye))
         incr = sum((bi * qi.k for bi, qi in zip(tab.b, parts, strict=True) if bi != 0.0))
-        return u0 + self.T_c * incr, theta_gradient(self.layout, coef, parts)
+        return u0 + self.T_c * incr, theta_gradient(self.layout, coef, parts, wts, fixed)
 
     def forward(self, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """``u[n] (B, R)`` from weights ``Θ (B, Z)`` and features ``C[n] (B, N)``."""
