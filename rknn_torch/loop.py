@@ -46,6 +46,7 @@ from .estimation import RKEKF, RKParameterEstimator
 from .faults import Fault, FaultSchedule
 from .model import RKModel
 from .noise import counter_normal
+from .ops import finite_rows
 from .plants import Plant, make_plant
 from .scenarios.cases import Case
 from .simulator import PlantSimulator
@@ -382,7 +383,7 @@ class ClosedLoop:
         r_s = pl.scale_y(r_grid[:, n : n + K + 1])  # r[n..n+K], scaled
         if not cc.preview:  # the controller knows only the current set-point
             r_s = r_s[:, :1].expand(-1, K + 1, -1)
-        reading_ok = torch.isfinite(y_meas).all(-1)
+        reading_ok = finite_rows(y_meas)
         self.meas_faults += (~reading_ok).long()
         t1 = clock()
         if self.uses_ekf:
@@ -534,9 +535,9 @@ class ClosedLoop:
         clock = time.perf_counter
         t6 = clock()
         u_star = torch.clamp(out.u, 0.0, 1.0)
-        ok = torch.isfinite(u_star).all(-1)
+        ok = finite_rows(u_star)
         if out.theta is not None:
-            ok = ok & torch.isfinite(out.theta).all(-1)
+            ok = ok & finite_rows(out.theta)
             self.theta = torch.where(ok.unsqueeze(-1), out.theta, self.theta)
         bad = ~ok if out.caught is None else ~ok | out.caught
         self.nonfinite += bad.long()

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..jacobians import batched_jacobian
+from ..ops import finite_rows
 from .objective import PredictionProblem, objective
 from .rknn import RKNNController
 
@@ -224,7 +225,7 @@ def lm_update(
         f_new = objective(problem.residual(u_new))
         predicted = f_old - objective(e_lin)
         ratio = (f_old - f_new) / torch.clamp(predicted, min=torch.finfo(f_old.dtype).tiny)
-        finite = torch.isfinite(f_new) & torch.isfinite(dtheta).all(-1) & torch.isfinite(u_new).all(-1)
+        finite = torch.isfinite(f_new) & finite_rows(dtheta) & finite_rows(u_new)
         accepted = active & finite & (predicted > 0) & (ratio > cfg.accept_ratio)
         # μ: Nielsen's rule on acceptance, ν-growth on rejection (active environments only).
         shrink = torch.clamp(1.0 - (2.0 * ratio - 1.0) ** 3, min=1.0 / 3.0)

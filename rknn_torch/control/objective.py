@@ -36,6 +36,7 @@ import torch
 
 from ..jacobians import batched_jacobian, check_method
 from ..model import RKModel
+from ..ops import sum_last
 
 
 @dataclass
@@ -121,7 +122,7 @@ def bound_violation(u_s: torch.Tensor) -> torch.Tensor:
 
 def objective(e: torch.Tensor) -> torch.Tensor:
     """F = ‖ê‖² per environment, ``(B,)`` — eq. (2)."""
-    return (e * e).sum(-1)
+    return sum_last(e * e)
 
 
 def correction(e: torch.Tensor, jm: torch.Tensor, reg: float = 1e-8) -> torch.Tensor:

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ..ops import sum_last
+
 SIGMA_MIN = 1e-3
 
 
@@ -114,7 +116,7 @@ class FixedFeatures:
         """From the prepared weights and the fixed features ``omega (B, N − n_in)``."""
         n_in = wts.rho.shape[-1] - omega.shape[-1]
         diff = omega.unsqueeze(1) - wts.rho[:, :, n_in:]
-        return cls(n_in, diff, (diff * diff).sum(-1))
+        return cls(n_in, diff, sum_last(diff * diff))
 
 
 @dataclass(frozen=True)
@@ -136,14 +138,14 @@ class RBFPartials:
 def _distance2(wts: RBFWeights, v: torch.Tensor, fixed: FixedFeatures) -> tuple[torch.Tensor, torch.Tensor]:
     """``(v − ρ^v (B, S, n_in), ‖C − ρ‖² (B, S))`` for C = [v; Ω]."""
     dv = v.unsqueeze(1) - wts.rho[:, :, : fixed.n_in]
-    return dv, fixed.d2 + (dv * dv).sum(-1)
+    return dv, fixed.d2 + sum_last(dv * dv)
 
 
 def rbf_eval(wts: RBFWeights, v: torch.Tensor, fixed: FixedFeatures) -> torch.Tensor:
     """Eq. (64)–(65) at prepared weights: ``K (B, R)`` for the features C = [v; Ω], ``v (B, n_in)``
     and Ω held in ``fixed``."""
     psi = torch.exp(-_distance2(wts, v, fixed)[1] * wts.inv_sigma2)  # (B, S)
-    return (wts.w * psi.unsqueeze(1)).sum(-1)
+    return (wts.w @ psi.unsqueeze(-1)).squeeze(-1)  # Σ_s w_rs ψ_s
 
 
 def rbf_partials(wts: RBFWeights, v: torch.Tensor, fixed: FixedFeatures) -> RBFPartials:
@@ -166,7 +168,7 @@ def rbf_partials(wts: RBFWeights, v: torch.Tensor, fixed: FixedFeatures) -> RBFP
     a = wts.w * psi.unsqueeze(1)  # (B, R, S)
     g = (2.0 * wts.inv_sigma2).unsqueeze(-1) * dv  # (B, S, n_in)
     h = 2.0 * d2 * wts.inv_sigma2 / wts.sigma * wts.dsigma
-    return RBFPartials(k=a.sum(-1), psi=psi, a=a, g=g, h=h, d_in=-(a @ g))
+    return RBFPartials(k=sum_last(a), psi=psi, a=a, g=g, h=h, d_in=-(a @ g))
 
 
 def rbf_forward(layout: RBFLayout, c: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:

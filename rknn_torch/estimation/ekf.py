@@ -67,6 +67,7 @@ import torch
 from .._checks import check_float, check_shape
 from ..jacobians import check_method, output_jacobian, state_jacobian
 from ..model import RKModel, expand_params
+from ..ops import finite_rows, sum_last
 
 __all__ = ["RKEKF", "validate_covariance"]
 
@@ -277,7 +278,7 @@ class RKEKF:
         A, x_new = state_jacobian(self.model, self.x, u, p, self.derivatives)  # eqs. (30)–(36)
         P_new = A @ self.P @ A.transpose(1, 2) + self.Q
         P_new = 0.5 * (P_new + P_new.transpose(1, 2))
-        ok = torch.isfinite(x_new).all(dim=1) & torch.isfinite(P_new).all(dim=(1, 2))
+        ok = finite_rows(x_new) & finite_rows(P_new)
         # A failed prediction holds the last estimate with the uncertainty of one more period.
         self.x = torch.where(ok[:, None], x_new, self.x)
         self.P = torch.where(ok[:, None, None], P_new, self.P + self.Q)
@@ -306,14 +307,14 @@ class RKEKF:
         self._check("u", u, self.plant.n_u)
         x_pr, P_pr = self.x, self.P
         H, y_hat = output_jacobian(self.model, x_pr, u, self.derivatives)  # eq. (30), at the prior
-        measured = torch.isfinite(y).all(dim=1)
+        measured = finite_rows(y)
         innovation = y - y_hat
         nu = torch.where(measured[:, None], innovation, torch.zeros_like(innovation))
         PHt = P_pr @ H.transpose(1, 2)  # (B, n_x, n_y)
         S = H @ PHt + self.R
         S = 0.5 * (S + S.transpose(1, 2))
         L, info = torch.linalg.cholesky_ex(S)
-        chol_ok = (info == 0) & torch.isfinite(L).all(dim=(1, 2))
+        chol_ok = (info == 0) & finite_rows(L)
         # Environments whose S failed get an identity factor, so no NaN enters the arithmetic;
         # their results are discarded below.
         eye_y = torch.eye(self.n_y, dtype=S.dtype, device=S.device)
@@ -325,8 +326,8 @@ class RKEKF:
         I_KH = self._eye - K @ H
         P_new = I_KH @ P_pr @ I_KH.transpose(1, 2) + K @ self.R @ K.transpose(1, 2)
         P_new = 0.5 * (P_new + P_new.transpose(1, 2))
-        nis = (nu * sol[:, :, self.n_x]).sum(dim=1)  # νᵀ S⁻¹ ν
-        numeric_ok = chol_ok & torch.isfinite(x_new).all(dim=1) & torch.isfinite(P_new).all(dim=(1, 2))
+        nis = sum_last(nu * sol[:, :, self.n_x])  # νᵀ S⁻¹ ν
+        numeric_ok = chol_ok & finite_rows(x_new) & finite_rows(P_new)
         ok = measured & numeric_ok
         if self.gate is not None:
             gated = ok & (nis > self.gate) & (self.gated_run < self.gate_patience)
