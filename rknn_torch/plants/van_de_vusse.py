@@ -196,9 +196,10 @@ class HeldVanDeVusse(HeldDynamics):
         self.dil = u[:, 0:1]
         self.feed = torch.cat([p[:, 9:10], zero, p[:, 10:11]], dim=1)  # x_in
         self.heat = torch.cat([zero, zero, u[:, 1:2] / self.rcp], dim=1)  # Q/ρc into T
-        stoich = plant.as_tensor(((-1.0, 1.0, 0.0), (0.0, -1.0, 0.0), (-1.0, 0.0, 0.0)), p)
-        into_t = plant.as_tensor((0.0, 0.0, 1.0), p)
-        self.W = torch.addcmul(stoich, (-self.dh / self.rcp).unsqueeze(-1), into_t)  # (B, 3, 3)
+        # W (B, 3, 3): the constant stoichiometry with −ΔH/ρc as its T column (a cat: a broadcast
+        # addcmul of the same took 1.2 ms at B = 16 384)
+        stoich = plant.as_tensor(((-1.0, 1.0), (0.0, -1.0), (-1.0, 0.0)), p)  # rates → (C_A, C_B)
+        self.W = torch.cat([stoich.expand(p.shape[0], 3, 2), (-self.dh / self.rcp).unsqueeze(-1)], dim=2)
         self._fixed: dict[str, torch.Tensor] = {}
 
     def _rates(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -239,7 +240,8 @@ class HeldVanDeVusse(HeldDynamics):
         ], dim=1).view(-1, 3, 3)  # fmt: skip
         eye = self.plant.as_tensor(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), x)
         neg_dil = self._const("neg_dil", lambda: -self.dil.unsqueeze(-1) * eye)  # −F/V I
-        fx = torch.baddbmm(neg_dil, self.W.transpose(1, 2), dr)
+        w_t = self._const("w_t", lambda: self.W.transpose(1, 2).contiguous())  # a view: copied by each bmm
+        fx = torch.baddbmm(neg_dil, w_t, dr)  # Wᵀ ∂r/∂x − F/V I
         if wrt == "x":
             return f, fx, None
         if wrt == "u":
