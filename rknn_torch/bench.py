@@ -978,7 +978,9 @@ def markdown_report(results: dict) -> str:
             "Median and maximum over the run (the first step, torch.func's first-call set-up, "
             "left out: see *first step*); *paper* is the paper's maximum (2.2 GHz Core i7), "
             "*÷* our maximum over the paper's. Total = the sum of the operations in each step "
-            "(the simulated plant is not part of the controller: row *plant (not in total)*).",
+            "(the simulated plant is not part of the controller: row *plant (not in total)*). "
+            "*Controller law* includes G = ∂u/∂Θ, computed in the same pass as u⁻ and used by the "
+            "LM's first iteration.",
             "",
         ]
         if m["device"].startswith("cuda"):

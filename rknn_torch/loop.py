@@ -435,7 +435,11 @@ class ClosedLoop:
             self.e_hist = e_now.unsqueeze(1).expand(-1, 3, -1).clone()
         u_base = self.u_net if cc.u_prev_source == "network" else self.u_prev
         c = self.features.build(u_base, y_feat_s, r_s[:, 0], self.e_hist)
-        u_minus = self.controller.control(self.theta, c)
+        g = None
+        if cc.lm.jacobian == "structured":  # u⁻ and G = ∂u⁻/∂Θ in one pass (the LM's first step needs G)
+            u_minus, g = self.controller.control_jacobian(self.theta, c, self.cfg.model.derivatives)
+        else:
+            u_minus = self.controller.control(self.theta, c)
         t4 = clock()
         # 5: prediction, objective, J_m, δu
         problem = PredictionProblem(
@@ -470,6 +474,7 @@ class ClosedLoop:
             e=e,
             jm=jm,
             mask=reading_ok,
+            g=g,
         )
         t6 = clock()
         if cc.correction and cc.correction_order == "post":

@@ -205,6 +205,23 @@ def test_rejected_step_raises_mu_by_nu_and_keeps_theta(plant, monkeypatch):
     torch.testing.assert_close(state.mu, mu0 * nu0 * 2 * nu0, rtol=1e-15, atol=0, msg="μ·ν·2ν after two")
 
 
+@pytest.mark.parametrize("plant", PLANTS)
+def test_passing_g_gives_the_step_that_computing_it_gives(plant):
+    """The loop hands the LM the G = ∂u/∂Θ it got with u⁻ (one control_jacobian pass); the update
+    must be the one lm_update computes on its own, bit for bit."""
+    ctrl, problem, theta, c = make_case(plant, batch=3, seed=6)
+    cfg = LMConfig(iterations=2)
+    u, g = ctrl.control_jacobian(theta, c)
+    e, jm = problem.residual_and_jacobian(u)
+    runs = []
+    for given in (None, g):
+        state = LMState.new(3, cfg, DT, "cpu")
+        res = lm_update(ctrl, problem, theta, c, state, cfg, u=u, e=e, jm=jm, g=given)
+        runs.append((res.theta, res.u, state.mu.clone()))
+    for a, b in zip(*runs, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
 def test_overshooting_step_from_tiny_mu_is_rejected_naturally():
     """Van de Vusse, seed 3, env 0, μ = 1e-2: the near-Gauss–Newton step overshoots (measured:
     predicted reduction 7.9, actual −94.6), so the gain ratio is negative without any patching."""

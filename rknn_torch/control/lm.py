@@ -113,15 +113,19 @@ def lm_direction(
     damping: str = "absolute",
     max_step: float = 0.0,
     damping_floor: float = 0.0,
+    g: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The LM step ``ΔΘ (B, Z)`` and the linearised residual ``ê + JΔΘ (B, QK+R)`` at Θ.
 
-    ``e``/``jm`` are ê and J_m at u = f_NN(Θ, C) (used by the structured path). ``damping`` and
-    ``max_step`` as in :class:`LMConfig` (this low-level function defaults to the plain eq. 69).
+    ``e``/``jm`` are ê and J_m at u = f_NN(Θ, C) (used by the structured path); ``g`` = G =
+    ∂u/∂Θ at Θ ``(B, R, Z)`` when the caller has it (structured path; computed here otherwise).
+    ``damping`` and ``max_step`` as in :class:`LMConfig` (this low-level function defaults to the
+    plain eq. 69).
     """
     Z = theta.shape[-1]
     if jacobian == "structured":
-        _, g = controller.control_jacobian(theta, c, problem.derivatives)  # (B, R, Z)
+        if g is None:
+            _, g = controller.control_jacobian(theta, c, problem.derivatives)  # (B, R, Z)
         m = jm.transpose(1, 2) @ jm  # (B, R, R)
         R = m.shape[-1]
         eye = torch.eye(R, dtype=m.dtype, device=m.device)
@@ -183,6 +187,7 @@ def lm_update(
     e: torch.Tensor | None = None,
     jm: torch.Tensor | None = None,
     mask: torch.Tensor | None = None,
+    g: torch.Tensor | None = None,
 ) -> LMResult:
     """``cfg.iterations`` trust-region LM iterations on Θ (pseudocode steps 5.2, 6, 7, 8).
 
@@ -191,7 +196,9 @@ def lm_update(
     others keep Θ and μ exactly, like the environments with F ≤ ε.
 
     ``u, e, jm`` — u⁻ = f_NN(Θ⁻, C) with its ê and J_m — may be passed in when the caller has
-    them already (the loop computes them for δu); otherwise they are computed here.
+    them already (the loop computes them for δu); otherwise they are computed here. So may
+    ``g`` = ∂u/∂Θ at Θ⁻ (used by the first iteration of the structured path; the loop gets u⁻
+    and G from one :meth:`~rknn_torch.control.rknn.RKNNController.control_jacobian` pass).
     ``state`` (μ, ν, counters) is updated in place. Returns Θ⁺ and u⁺ = f_NN(Θ⁺, C).
     """
     if u is None:
@@ -219,6 +226,7 @@ def lm_update(
             cfg.damping,
             cfg.max_step,
             cfg.damping_floor,
+            g if it == 0 else None,
         )
         theta_new = theta + dtheta
         u_new = controller.control(theta_new, c)
