@@ -767,8 +767,8 @@ def compile_hot_paths(**compile_kwargs) -> Callable[[], None]:
 
     Compiled: ``jacobians.state_jacobian``/``output_jacobian`` as the EKF calls them,
     ``param_jacobian`` as the estimator calls it, ``PredictionProblem.residual_and_jacobian``
-    (ŷ, ê, J_m) and ``residual`` (the LM's trial), ``control.lm.lm_direction`` (G, the LM
-    solve) and ``RKNNController.control`` (u⁻, u⁺). The loop's bookkeeping stays
+    (ŷ, ê, J_m) and ``residual`` (the LM's trial), ``control.lm.lm_direction`` (the LM
+    solve), ``RKNNController.control_jacobian`` (u⁻ and G) and ``RKNNController.control`` (u⁺). The loop's bookkeeping stays
     eager, so the per-operation timers keep working. For a benchmark process only: it patches
     module attributes of this process.
     """
@@ -787,6 +787,7 @@ def compile_hot_paths(**compile_kwargs) -> Callable[[], None]:
         (PredictionProblem, "residual_and_jacobian", PredictionProblem.residual_and_jacobian),
         (PredictionProblem, "residual", PredictionProblem.residual),
         (RKNNController, "control", RKNNController.control),
+        (RKNNController, "control_jacobian", RKNNController.control_jacobian),
     ]
     for owner, name, fn in saved:
         setattr(owner, name, torch.compile(fn, **kw))
