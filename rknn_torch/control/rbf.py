@@ -211,7 +211,7 @@ def theta_gradient(
         ca = c_l @ q.a  # (B, R', S)
         if i == 0:  # the accumulators live in ``out``: one pass, no per-stage (R' × Z) temporaries
             torch.mul(c_l.unsqueeze(-1), q.psi[:, None, None, :], out=g_w)
-            g_rho_v.copy_(ca.unsqueeze(-1) * q.g.unsqueeze(1))
+            torch.mul(ca.unsqueeze(-1), q.g.unsqueeze(1), out=g_rho_v)  # a strided view of ``out``
             torch.mul(ca, q.h.unsqueeze(1), out=g_s)
             ca_sum = ca
         else:
@@ -220,7 +220,7 @@ def theta_gradient(
             g_s.addcmul_(ca, q.h.unsqueeze(1))
             ca_sum = ca_sum + ca
     g_fixed = (2.0 * wts.inv_sigma2).unsqueeze(-1) * fixed.diff  # (B, S, N − n)
-    g_rho_fixed.copy_(ca_sum.unsqueeze(-1) * g_fixed.unsqueeze(1))
+    torch.mul(ca_sum.unsqueeze(-1), g_fixed.unsqueeze(1), out=g_rho_fixed)
     return out
 
 
