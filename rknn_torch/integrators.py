@@ -110,18 +110,24 @@ def rk_advance(
 ) -> torch.Tensor:
     """:func:`rk_step` for dynamics with the input and parameters already held, ``f(x) -> dx/dt``
     (a :meth:`HeldDynamics.f <rknn_torch.plants.base.HeldDynamics.f>`): ``x⁺ (B, n_x)``."""
-    scalar = not isinstance(h, torch.Tensor)
     ks: list[torch.Tensor] = []
     for i in range(tableau.stages):
-        xi = x
-        for aij, kj in zip(tableau.a[i], ks, strict=True):
-            if aij != 0.0:  # x + (h a_ij) k_j, one fused op when h is a number
-                xi = torch.add(xi, kj, alpha=h * aij) if scalar else xi + (h * aij) * kj
-        ks.append(f(xi))
+        ks.append(f(rk_combine(x, ks, tableau.a[i], h)))
+    return rk_combine(x, ks, tableau.b, h)
+
+
+def rk_combine(
+    x: torch.Tensor, ks: list[torch.Tensor], weights: tuple[float, ...], h: float | torch.Tensor
+) -> torch.Tensor:
+    """``x + h Σ_j w_j k_j`` over the given slopes (a stage's input, or the step's output) — the
+    one op sequence of every RK combination, so that a caller that repeats a step by hand (the
+    controller's G pass) gets bit-identical values: one fused ``add(alpha=)`` per non-zero weight
+    when h is a number, ``x + (h w_j) k_j`` when it is a per-environment ``(B, 1)`` tensor."""
+    scalar = not isinstance(h, torch.Tensor)
     out = x
-    for bi, ki in zip(tableau.b, ks, strict=True):
-        if bi != 0.0:
-            out = torch.add(out, ki, alpha=h * bi) if scalar else out + (h * bi) * ki
+    for w, k in zip(weights, ks, strict=True):
+        if w != 0.0:
+            out = torch.add(out, k, alpha=h * w) if scalar else out + (h * w) * k
     return out
 
 

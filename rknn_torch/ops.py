@@ -10,16 +10,21 @@ a few dozen times per step, on tensors of a handful of columns per environment.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 _ONES: dict[tuple[int, torch.dtype, torch.device], torch.Tensor] = {}
 
 
 def _ones(n: int, like: torch.Tensor) -> torch.Tensor:
+    """A cached ``ones(n)`` of ``like``'s dtype and device — a normal tensor even when first made
+    inside ``torch.inference_mode`` (an inference tensor could not be saved for a later backward)."""
     key = (n, like.dtype, like.device)
     t = _ONES.get(key)
     if t is None:
-        t = _ONES[key] = torch.ones(n, dtype=like.dtype, device=like.device)
+        with torch.inference_mode(False):
+            t = _ONES[key] = torch.ones(n, dtype=like.dtype, device=like.device)
     return t
 
 
@@ -38,5 +43,5 @@ def finite_rows(x: torch.Tensor) -> torch.Tensor:
     +Inf + −Inf is NaN). A row of finite values whose sum overflows (entries near 1e308) is
     reported as non-finite too — conservative, and such a value is a fault in this framework.
     """
-    flat = x.reshape(x.shape[0], -1)
+    flat = x.reshape(x.shape[0], math.prod(x.shape[1:]))  # B = 0 allowed (no −1 to infer)
     return torch.isfinite(flat @ _ones(flat.shape[1], flat))

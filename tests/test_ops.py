@@ -42,3 +42,17 @@ def test_finite_rows_flags_every_row_with_a_nan_or_an_inf(shape):
 def test_finite_rows_is_conservative_where_a_finite_row_sum_overflows():
     x = torch.tensor([[1e308, 1e308], [1.0, 2.0]], dtype=torch.float64)
     assert finite_rows(x).tolist() == [False, True]  # documented: such a row counts as a fault
+
+
+def test_an_empty_batch_gives_empty_results():
+    assert finite_rows(torch.zeros(0, 3, 3, dtype=torch.float64)).shape == (0,)
+    assert sum_last(torch.zeros(0, 4, dtype=torch.float64)).shape == (0,)
+
+
+def test_the_ones_cache_made_in_inference_mode_still_serves_autograd():
+    n = 23  # a length nothing else uses, so the cache entry is made here
+    with torch.inference_mode():
+        sum_last(torch.ones(2, n, dtype=torch.float64))
+    x = torch.randn(2, n, dtype=torch.float64, requires_grad=True)
+    sum_last(x * x).sum().backward()
+    torch.testing.assert_close(x.grad, 2 * x.detach())

@@ -208,6 +208,21 @@ def test_analytic_du_dtheta_equals_torch_func_for_every_scheme_and_per_environme
     assert err < 1e-13, f"{tableau}: analytic ∂u/∂Θ vs torch.func, relative error {err:.2e}"
 
 
+@pytest.mark.parametrize("tableau", ["rk4", "rk38", "heun", "midpoint", "euler"])
+@pytest.mark.parametrize("per_env_tc", [False, True])
+def test_u_from_the_g_pass_is_bit_identical_to_the_control_law(tableau, per_env_tc):
+    """The loop takes u⁻ from control_jacobian and the LM's trial u⁺ from control(); the gain ratio
+    compares F at both, so the two must be the same function to the last bit, not just close."""
+    B = 4
+    t_c = torch.tensor([[0.3], [1.0], [1.7], [2.5]], dtype=DT) if per_env_tc else 1.3
+    for R, N, S in ((2, 10, 2), (1, 4, 3), (3, 4, 5)):
+        ctrl = RKNNController(n_u=R, n_features=N, neurons=S, T_c=t_c, tableau=tableau)
+        theta = random_theta(ctrl.layout, B, seed=62, w_scale=0.5)
+        c = random_features(B, N, seed=63)
+        u_g, _ = ctrl.control_jacobian(theta, c)
+        assert torch.equal(u_g, ctrl.control(theta, c)), f"{tableau} R={R} N={N} S={S}"
+
+
 def test_rbf_forward_jac_matches_central_finite_differences():
     # ∂K/∂Θ and ∂K/∂C of one subnet (eq. 64–65) against central differences, no autograd anywhere
     from rknn_torch.control.rbf import rbf_forward, rbf_forward_jac

@@ -145,7 +145,14 @@ def rbf_eval(wts: RBFWeights, v: torch.Tensor, fixed: FixedFeatures) -> torch.Te
     """Eq. (64)–(65) at prepared weights: ``K (B, R)`` for the features C = [v; Ω], ``v (B, n_in)``
     and Ω held in ``fixed``."""
     psi = torch.exp(-_distance2(wts, v, fixed)[1] * wts.inv_sigma2)  # (B, S)
-    return (wts.w @ psi.unsqueeze(-1)).squeeze(-1)  # Σ_s w_rs ψ_s
+    return _output(wts, psi)
+
+
+def _output(wts: RBFWeights, psi: torch.Tensor) -> torch.Tensor:
+    """``K_r = Σ_s w_rs ψ_s (B, R)``: one op sequence for :func:`rbf_eval` and
+    :func:`rbf_partials` (bit-identical K, so u from the controller's G pass equals u from
+    :meth:`~rknn_torch.control.rknn.RKNNController.control`)."""
+    return (wts.w @ psi.unsqueeze(-1)).squeeze(-1)
 
 
 def rbf_partials(wts: RBFWeights, v: torch.Tensor, fixed: FixedFeatures) -> RBFPartials:
@@ -168,7 +175,7 @@ def rbf_partials(wts: RBFWeights, v: torch.Tensor, fixed: FixedFeatures) -> RBFP
     a = wts.w * psi.unsqueeze(1)  # (B, R, S)
     g = (2.0 * wts.inv_sigma2).unsqueeze(-1) * dv  # (B, S, n_in)
     h = 2.0 * d2 * wts.inv_sigma2 / wts.sigma * wts.dsigma
-    return RBFPartials(k=sum_last(a), psi=psi, a=a, g=g, h=h, d_in=-(a @ g))
+    return RBFPartials(k=_output(wts, psi), psi=psi, a=a, g=g, h=h, d_in=-(a @ g))
 
 
 def rbf_forward(layout: RBFLayout, c: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:

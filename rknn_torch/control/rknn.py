@@ -17,7 +17,7 @@ from torch import nn
 
 from .._checks import check_shape
 from ..autodiff import batched_jacobian, check_method
-from ..integrators import RK4, ButcherTableau, get_tableau, rk_advance
+from ..integrators import RK4, ButcherTableau, get_tableau, rk_advance, rk_combine
 from .rbf import FixedFeatures, RBFLayout, RBFWeights, rbf_eval, rbf_partials, theta_gradient
 
 
@@ -95,10 +95,7 @@ class RKNNController(nn.Module):
         parts = []
         L: list[list[torch.Tensor | None]] = []  # L[i][l] (B, R, R); None = 0
         for i in range(tab.stages):
-            ui = u0
-            for aij, qj in zip(tab.a[i], parts, strict=True):
-                if aij != 0.0:
-                    ui = ui + (self.T_c * aij) * qj.k
+            ui = rk_combine(u0, [qj.k for qj in parts], tab.a[i], self.T_c)  # control()'s stage input
             q = rbf_partials(wts, ui, fixed)
             row: list[torch.Tensor | None] = []
             for l in range(i):  # L_il = ∂N/∂u(u_i) · T_c Σ_j a_ij L_jl
@@ -119,8 +116,8 @@ class RKNNController(nn.Module):
                     term = tab.b[i] * L[i][l]
                     c_l = term if c_l is None else c_l + term
             coef.append(tc * c_l if c_l is not None else torch.zeros_like(eye))
-        incr = sum((bi * qi.k for bi, qi in zip(tab.b, parts, strict=True) if bi != 0.0))
-        return u0 + self.T_c * incr, theta_gradient(self.layout, coef, parts, wts, fixed)
+        u = rk_combine(u0, [qi.k for qi in parts], tab.b, self.T_c)  # bit-identical to control()
+        return u, theta_gradient(self.layout, coef, parts, wts, fixed)
 
     def forward(self, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """``u[n] (B, R)`` from weights ``Θ (B, Z)`` and features ``C[n] (B, N)``."""

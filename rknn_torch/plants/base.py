@@ -41,9 +41,11 @@ class HeldDynamics:
     and over the horizon: eqs. 25, 45–55).
 
     :meth:`Plant.hold` builds one per call of :meth:`RKModel.step
-    <rknn_torch.model.RKModel.step>`, ``rollout`` or ``rollout_sensitivity``, so a plant that
-    returns its own subclass computes its parameter-only terms once instead of at each of the
-    4·K stages (the built-in plants do: measured, the three-tank ``f`` drops from 20 to 8 ops at
+    <rknn_torch.model.RKModel.step>`, ``step_sensitivity``, ``rollout`` and
+    ``rollout_sensitivity``, and per :meth:`PlantSimulator.step
+    <rknn_torch.simulator.PlantSimulator.step>` (per substep where the true parameters vary in
+    time), so a plant that returns its own subclass computes its parameter-only terms once
+    instead of at each of the 4·K stages (the built-in plants do: measured, the three-tank ``f`` drops from 20 to 8 ops at
     B = 1, where per-op dispatch sets the cost). This default delegates to the plant's
     :meth:`~Plant.f` and :meth:`~Plant.f_jac`, so it is right for any plant.
     """
@@ -261,7 +263,8 @@ class Plant(nn.Module):
         cache = self.__dict__.setdefault("_const_cache", {})
         t = cache.get(key)
         if t is None:
-            t = cache[key] = torch.tensor(vals, dtype=like.dtype, device=like.device)
+            with torch.inference_mode(False):  # a normal tensor even if first asked for in inference mode
+                t = cache[key] = torch.tensor(vals, dtype=like.dtype, device=like.device)
         return t
 
     def u_bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
