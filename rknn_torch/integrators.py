@@ -131,17 +131,12 @@ def rk_combine(
     return out
 
 
-JacDynamics = Callable[
-    [torch.Tensor, torch.Tensor, torch.Tensor, str], tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]
-]
 HeldJacDynamics = Callable[[torch.Tensor, str], tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]]
 
 
-def rk_step_sensitivity(
-    f_jac: JacDynamics,
+def rk_advance_sensitivity(
+    f_jac: HeldJacDynamics,
     x: torch.Tensor,
-    u: torch.Tensor,
-    p: torch.Tensor,
     h: float,
     wrt: str,
     s: torch.Tensor | None = None,
@@ -160,31 +155,18 @@ def rk_step_sensitivity(
     For RK4 these are the paper's recursions: eqs. (32)–(36) for A = ∂x⁺/∂x (w = x, S = I),
     (40)–(44) for ∂x⁺/∂θ (w = θ, S = 0) and, chained over the horizon with u held, (50)–(55) for
     ∂x̂[n+k]/∂u[n] (w = u, S = the previous step's). No autograd: ``f_jac`` supplies the partials
-    (a plant's :meth:`~rknn_torch.plants.base.Plant.f_jac`).
+    with u and p held (:meth:`HeldDynamics.f_jac <rknn_torch.plants.base.HeldDynamics.f_jac>`,
+    from a plant's :meth:`~rknn_torch.plants.base.Plant.hold`).
 
     Args:
-        f_jac: ``(x, u, p, wrt) -> (f, ∂f/∂x, ∂f/∂wrt | None)``.
-        x: ``(B, n_x)``; u: ``(B, n_u)``; p: ``(B, n_p)``; h: the step size (a float).
+        f_jac: ``(x, wrt) -> (f, ∂f/∂x, ∂f/∂wrt | None)``.
+        x: ``(B, n_x)``; h: the step size (a float).
         wrt: ``"x"``, ``"u"`` or ``"p"``.
         s: ``∂x/∂w (B, n_x, m)`` at the start; ``None`` = the identity (w = x) or zero (w = u, p).
         index: for ``wrt="p"``, the columns of p (default: all).
     Returns:
         ``(x⁺ (B, n_x), S⁺ (B, n_x, m))``.
     """
-    return rk_advance_sensitivity(lambda z, w: f_jac(z, u, p, w), x, h, wrt, s, index, tableau)
-
-
-def rk_advance_sensitivity(
-    f_jac: HeldJacDynamics,
-    x: torch.Tensor,
-    h: float,
-    wrt: str,
-    s: torch.Tensor | None = None,
-    index: list[int] | None = None,
-    tableau: ButcherTableau = RK4,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`rk_step_sensitivity` for held dynamics, ``f_jac(x, wrt)`` (a
-    :meth:`HeldDynamics.f_jac <rknn_torch.plants.base.HeldDynamics.f_jac>`)."""
     h = float(h)
     eye_start = wrt == "x" and s is None  # S = I: the first stage's dk is f_x itself
     if eye_start:

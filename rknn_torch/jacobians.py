@@ -3,7 +3,7 @@
 Every function takes ``method``:
 
 - ``"analytic"`` (default): the paper's own recursions — the chain rule carried through the RK
-  stages alongside the states (:func:`~rknn_torch.integrators.rk_step_sensitivity`), with the
+  stages alongside the states (:func:`~rknn_torch.integrators.rk_advance_sensitivity`), with the
   plant's partials from :meth:`~rknn_torch.plants.base.Plant.f_jac` (hand-derived for the
   built-in plants, ``torch.func`` for a plant that brings none). No autograd graph, a handful of
   small batched matrix products per stage.

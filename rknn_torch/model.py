@@ -103,7 +103,7 @@ class RKModel(nn.Module):
 
         ``wrt="x"``: A = ∂x̂[n+1]/∂x̂[n] (eqs. 30–36); ``"p"``: ∂x̂[n+1]/∂θ for the columns
         ``index`` (eqs. 38–44); ``"u"``: ∂x̂[n+1]/∂u[n] given ``s = ∂x̂[n]/∂u`` (eqs. 50–55).
-        See :func:`~rknn_torch.integrators.rk_step_sensitivity`. Returns ``(x̂[n+1], S⁺)``.
+        See :func:`~rknn_torch.integrators.rk_advance_sensitivity`. Returns ``(x̂[n+1], S⁺)``.
         """
         return self._advance_sensitivity(self.plant.hold(u, p), x, wrt, s, index)
 

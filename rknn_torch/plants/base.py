@@ -87,7 +87,7 @@ class Plant(nn.Module):
 
     Derivatives: :meth:`f_jac` and :meth:`g_jac` default to ``torch.func`` (correct for any
     ``f``/``g``); a plant may override them with hand-written partials, which the RK
-    sensitivities (:func:`rknn_torch.integrators.rk_step_sensitivity`) then use at a fraction of
+    sensitivities (:func:`rknn_torch.integrators.rk_advance_sensitivity`) then use at a fraction of
     the cost. An override must agree with the default — ``tests/test_plants.py`` checks both
     plants against it and against finite differences.
     """
