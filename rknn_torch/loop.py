@@ -507,9 +507,9 @@ class ClosedLoop:
         that their mean is today's features C[n] (w = Θ0's, 0 by default: the restarted network
         holds u[n−1], so the control stays continuous), μ = μ0 and ν = 2. Counted as ``lm_resets``.
         Only steps on which the LM ran (``active``) count; others leave the count as it is. No host
-        sync on an accelerator: the restart is a ``where`` over the batch. On the CPU, where reading
-        a flag costs nothing, a step without any restart returns early (restarts are rare: 112 in
-        25.6 M environment-steps of the soak) and skips building the re-centred weights.
+        sync: the restart is a ``where`` over the batch, also on the CPU, where an early return
+        when nothing restarts would save ~1 % at B = 16384 but make the step's sync-freedom
+        untestable there (``tests/test_loop.py`` checks that a step reads no value back).
         """
         lm, st = self.cfg.controller.lm, self.lm_state
         if lm.stall_patience <= 0:
@@ -517,8 +517,6 @@ class ClosedLoop:
         run = torch.where(st.mu >= lm.mu_max, st.stall_run + 1, torch.zeros_like(st.stall_run))
         st.stall_run = torch.where(active, run, st.stall_run)
         restart = st.stall_run >= lm.stall_patience
-        if restart.device.type == "cpu" and not bool(restart.any()):
-            return theta
         lay = self.controller.layout
         R, S, N = lay.R, lay.S, lay.N
         rho0 = self.theta_init[:, R * S : R * S + S * N].view(-1, S, N)

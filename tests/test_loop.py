@@ -10,6 +10,7 @@ from __future__ import annotations
 import pytest
 import torch
 from scipy import stats
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from rknn_torch.config import LoopConfig
 from rknn_torch.control.rbf import SIGMA_MIN
@@ -236,3 +237,42 @@ def test_analytic_and_torch_func_derivatives_give_the_same_closed_loop(plant, ca
         err = float(((va - vb).abs() / scale).max())
         assert err < 1e-8, f"{plant}: {name} differs by {err:.1e} (relative to its range)"
     assert dataclasses.asdict(ModelConfig())["derivatives"] == "analytic", "analytic is the default"
+
+
+# ---- no host-device synchronisation in a step -----------------------------------------------
+# The aten ops that copy a value back to the host (what .item(), bool(tensor), nonzero and
+# boolean-mask indexing dispatch to): on a GPU each one stalls the loop until the queue drains.
+_SYNC_OPS = {"_local_scalar_dense", "nonzero", "masked_select", "equal", "is_nonzero", "unique", "_unique2"}
+
+
+class _SyncSpy(TorchDispatchMode):
+    def __init__(self) -> None:
+        super().__init__()
+        self.hits: list[str] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.overloadpacket.__name__ in _SYNC_OPS:
+            self.hits.append(str(func))
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("plant", sorted(NOISE_CASES))
+def test_a_step_reads_no_value_back_to_the_host(plant):
+    """Issue 7: no host-device syncs in the step, so device=cuda runs it without stalls. Checked
+    on the CPU through the dispatcher: a step (EKF, estimator, features, δu, LM with its stall
+    restart, guards, a NaN reading and an actuator fault, the true plant) dispatches none of the
+    ops that read a value back (the only one found, a CPU-only early return in the stall restart,
+    was removed for this)."""
+    case, ref = NOISE_CASES[plant]
+    faults = [
+        {"kind": "nan", "start": 2, "length": 2, "envs": (1,)},
+        {"kind": "stuck", "start": 3, "length": 2, "channel": 0},
+    ]
+    loop = ClosedLoop(plant, case, ref, LoopConfig(batch=3, seed=5, faults=faults))
+    r_grid = loop.reference_grid(8)
+    loop.step(r_grid, {})  # the first step has its own set-up
+    with _SyncSpy() as spy:
+        for _ in range(5):
+            loop.step(r_grid, {})
+    assert spy.hits == [], f"{plant}: a step read values back to the host: {sorted(set(spy.hits))}"
+    assert int(loop.meas_faults.sum()) > 0, "the NaN reading should have been seen (the test covers it)"
