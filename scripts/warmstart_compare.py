@@ -37,6 +37,7 @@ import rknn_torch.schema  # noqa: F401  (registers the run schema)
 from rknn_torch.checkpoint import load_controller
 from rknn_torch.loop import ClosedLoop, Trajectory, slice_trajectory
 from rknn_torch.metrics import compute_metrics
+from rknn_torch.plants.three_tank import lowest_levels
 from rknn_torch.runner import build_case, build_loop, loop_config
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -115,6 +116,19 @@ def measure(traj: Trajectory, plant, reference, case: dict) -> dict:
     return out
 
 
+def three_tank_ise_floor(traj: Trajectory, T_s: float) -> list[float]:
+    """The early ISE (first 10 % of the run) below which no controller can go on the three tanks:
+    the levels cannot fall faster than :func:`~rknn_torch.plants.three_tank.lowest_levels`
+    allows, so where the reference starts below them every sample's error is at least the gap.
+    Per output ``[y1, y2]``, m²·s (0 where the reference is not below the start)."""
+    T = traj.t.shape[0]
+    n = max(1, T // 10)
+    t = torch.arange(n, dtype=torch.float64) * T_s
+    floor = lowest_levels(traj.y[0, 0].double(), t)  # (n, 2): the lowest reachable levels
+    gap = torch.clamp(floor - traj.r[0, :n].double(), min=0.0)
+    return ((gap * gap).sum(0) * T_s).tolist()
+
+
 def fmt(v: float) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "–"
@@ -188,6 +202,15 @@ def main(argv: list[str] | None = None) -> int:
         steps = trajs[0].t.shape[0]
         cold, warm = (measure(t, plant, reference, plain["case"]) for t in trajs)
         rows.append({"name": name, "steps": steps, "cold": cold, "warm": warm, "wall": wall, "plant": plant})
+        if plant_name == "three_tank":
+            floor = three_tank_ise_floor(trajs[0], plant.T_s)
+            if floor[0] > 0:
+                notes.append(
+                    f"{name}: no controller gets the ISE 10 % of y1 below {floor[0]:.3g} (the levels cannot "
+                    f"fall faster than with both pumps off and tank 3 empty); the cold start's "
+                    f"{cold['early_ise'][0]:.3g} is {cold['early_ise'][0] / floor[0]:.2f}× that"
+                    + (", so no warm start can halve it" if cold["early_ise"][0] < 2 * floor[0] else "")
+                )
         print(f"{name}: {steps} steps in {wall:.0f} s", file=sys.stderr)
     legend = []
     for plant_name in sorted({r["plant"].name for r in rows}):

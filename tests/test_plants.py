@@ -560,3 +560,38 @@ def test_a_subclass_that_changes_g_or_f_does_not_inherit_the_parents_partials():
                 torch.testing.assert_close(
                     va, vb, rtol=1e-12, atol=1e-15, msg=f"{cls.__name__} {fn.__name__}"
                 )
+
+
+# ---- what any controller can reach (the bound behind issue 6's aims) --------------------------
+def test_lowest_levels_bound_the_true_plant_under_any_pumps_and_are_tight_with_tank_3_empty():
+    """``lowest_levels`` (an analytic solution of dh/dt = −k sqrt(h)) against the simulated true
+    plant (exact square roots, 10 RK4 substeps): from several states, with the pumps off, at full
+    flow or random, no level ever goes below it; from an empty tank 3 with the pumps off it is
+    within 5 % of the actual fall after 10 s."""
+    from rknn_torch.plants.three_tank import lowest_levels
+    from rknn_torch.simulator import PlantSimulator
+
+    pl = ThreeTank(flow_eps=0.0)
+    x0 = torch.tensor([[0.2, 0.15, 0.143], [0.3, 0.3, 0.0], [0.5, 0.4, 0.45], [0.2, 0.25, 0.01]], dtype=DT)
+    sim = PlantSimulator(pl, pl.nominal_params(4), substeps=10)
+    t = torch.arange(60, dtype=DT)
+    bounds = torch.stack([lowest_levels(x0[i, :2], t) for i in range(4)], dim=1)  # (T, B, 2)
+    gen = torch.Generator().manual_seed(9)
+    for pumps in ("off", "full", "random"):
+        x = x0.clone()
+        for n in range(60):
+            assert bool((x[:, :2] >= bounds[n] - 1e-12).all()), (
+                f"pumps {pumps}, t = {n} s: {x[:, :2]} < {bounds[n]}"
+            )
+            if pumps == "off":
+                u = torch.zeros(4, 2, dtype=DT)
+            elif pumps == "full":
+                u = torch.full((4, 2), 1e-4, dtype=DT)
+            else:
+                u = 1e-4 * torch.rand(4, 2, generator=gen, dtype=DT)
+            x = sim.step(x, u, float(n))
+            if pumps == "off" and n == 9:  # x is now the state at t = 10 s
+                fall, bound_fall = x0[1, 0] - x[1, 0], x0[1, 0] - bounds[10, 1, 0]
+                assert 0.95 * bound_fall <= fall <= bound_fall, (
+                    f"tank 1 fell {fall:.4f} m, bound {bound_fall:.4f} m"
+                )

@@ -346,3 +346,20 @@ def test_bad_pretraining_settings_fail_before_work(tmp_path):
     with pytest.raises(ConfigCompositionException):
         compose_cfg("pretrain", ["pretrain.bach=4"])
     assert not (tmp_path / "controller.pt").exists()
+
+
+def test_no_warm_start_can_halve_the_three_tank_staircase_early_ise():
+    """Issue 6's aim asks a warm start to halve the early ISE (first 10 %) of the nominal staircase.
+    The scenario starts with h1 = 0.2 m above r1 = 0.15 m, and no controller makes the level fall
+    faster than ``lowest_levels`` allows: the cold start's early ISE of y1 is within 2× of that
+    floor (measured 1.48×), so half of it is out of reach for any weights."""
+    from rknn_torch.bench import case_config
+    from rknn_torch.plants.three_tank import lowest_levels
+
+    loop, _, _ = build_loop(case_config("three_tank", "nominal"))  # tts_nominal_staircase, cold start
+    tr = loop.run(80)  # the first 10 % of its 800 steps
+    ise_cold = float(pt.early_metrics(tr, 1.0, ise_steps=80)["ise"][0, 0])
+    floor = lowest_levels(tr.y[0, 0], torch.arange(80, dtype=torch.float64))[:, 0]
+    ise_floor = float((torch.clamp(floor - tr.r[0, :, 0], min=0.0) ** 2).sum())  # T_s = 1 s
+    assert tr.r[0, 0, 0] < tr.y[0, 0, 0], "the scenario should start above its first set-point"
+    assert ise_floor <= ise_cold < 2 * ise_floor, f"cold {ise_cold:.4g}, floor {ise_floor:.4g}"

@@ -115,6 +115,24 @@ _N = ((-1.0, 0.0, -1.0, 0.0, 0.0), (0.0, 1.0, 0.0, -1.0, 0.0), (1.0, -1.0, 0.0, 
 _NDT = tuple(tuple(_N[i][k] * _D[j][k] for i in range(3) for j in range(3)) for k in range(5))
 
 
+def lowest_levels(h0: torch.Tensor, t: torch.Tensor, params: ThreeTankParams | None = None) -> torch.Tensor:
+    """The lowest levels tanks 1 and 2 can have at times ``t`` from ``h0 = (h1, h2)``, whatever
+    the pumps do — a bound on every controller, used to check what an aim can ask for.
+
+    In eq. (77) the outflow of tank 1 is q13 + q10 = c (az13 s(h1 − h3) + az10 s(h1)), c = Sn
+    sqrt(2g), with |s(d)| ≤ sqrt|d| (exact or smoothed), so with u1 ≥ 0 and h3 ≥ 0 it is at most
+    (az13 + az10) c sqrt(h1); likewise tank 2 loses at most (az32 + az20) c sqrt(h2) (q32 most
+    negative when h3 = 0). Hence dh/dt ≥ −k sqrt(h), k = (sum of its coefficients) c / A, whose
+    solution is (sqrt(h0) − k t / 2)², until empty. Args: ``h0 (2,)`` m; ``t (T,)`` s.
+    Returns ``(T, 2)`` m.
+    """
+    p = params or ThreeTankParams()
+    c = p.Sn * (2.0 * p.g) ** 0.5 / p.A
+    k = torch.tensor([p.az13 + p.az10, p.az32 + p.az20], dtype=h0.dtype) * c
+    root = torch.clamp(h0.sqrt() - 0.5 * k * t.unsqueeze(-1), min=0.0)
+    return root * root
+
+
 @register_plant
 class ThreeTank(Plant):
     name = "three_tank"
