@@ -45,9 +45,9 @@ class HeldDynamics:
     ``rollout_sensitivity``, and per :meth:`PlantSimulator.step
     <rknn_torch.simulator.PlantSimulator.step>` (per substep where the true parameters vary in
     time), so a plant that returns its own subclass computes its parameter-only terms once
-    instead of at each of the 4·K stages (the built-in plants do: measured, the three-tank ``f`` drops from 20 to 8 ops at
-    B = 1, where per-op dispatch sets the cost). This default delegates to the plant's
-    :meth:`~Plant.f` and :meth:`~Plant.f_jac`, so it is right for any plant.
+    instead of at each of the 4·K stages (the built-in plants do: measured, the three-tank ``f``
+    drops from 20 to 8 ops at B = 1, where per-op dispatch sets the cost). This default delegates
+    to the plant's :meth:`~Plant.f` and :meth:`~Plant.f_jac`, so it is right for any plant.
     """
 
     def __init__(self, plant: Plant, u: torch.Tensor, p: torch.Tensor) -> None:
