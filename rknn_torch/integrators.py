@@ -117,17 +117,23 @@ def rk_advance(
 
 
 def rk_combine(
-    x: torch.Tensor, ks: list[torch.Tensor], weights: tuple[float, ...], h: float | torch.Tensor
-) -> torch.Tensor:
+    x: torch.Tensor | None, ks: list[torch.Tensor], weights: tuple[float, ...], h: float | torch.Tensor
+) -> torch.Tensor | None:
     """``x + h Σ_j w_j k_j`` over the given slopes (a stage's input, or the step's output) — the
     one op sequence of every RK combination, so that a caller that repeats a step by hand (the
     controller's G pass) gets bit-identical values: one fused ``add(alpha=)`` per non-zero weight
-    when h is a number, ``x + (h w_j) k_j`` when it is a per-environment ``(B, 1)`` tensor."""
+    when h is a number, ``x + (h w_j) k_j`` when it is a per-environment ``(B, 1)`` tensor.
+
+    ``x = None`` stands for a zero start (a sensitivity that starts at S = 0): the first term is
+    then ``(h w_j) k_j`` itself, and the result stays None while every weight so far is 0."""
     scalar = not isinstance(h, torch.Tensor)
     out = x
     for w, k in zip(weights, ks, strict=True):
         if w != 0.0:
-            out = torch.add(out, k, alpha=h * w) if scalar else out + (h * w) * k
+            if out is None:
+                out = (h * w) * k
+            else:
+                out = torch.add(out, k, alpha=h * w) if scalar else out + (h * w) * k
     return out
 
 
@@ -174,11 +180,7 @@ def rk_advance_sensitivity(
     ks: list[torch.Tensor] = []
     dks: list[torch.Tensor] = []
     for i in range(tableau.stages):
-        xi, si = x, s
-        for aij, kj, dkj in zip(tableau.a[i], ks, dks, strict=True):
-            if aij != 0.0:
-                xi = torch.add(xi, kj, alpha=h * aij)
-                si = (h * aij) * dkj if si is None else torch.add(si, dkj, alpha=h * aij)
+        xi, si = rk_combine(x, ks, tableau.a[i], h), rk_combine(s, dks, tableau.a[i], h)
         f, fx, fw = f_jac(xi, wrt)
         if fw is not None and index is not None:
             fw = fw[:, :, index]
@@ -190,9 +192,4 @@ def rk_advance_sensitivity(
             dk = fx @ si if fw is None else torch.baddbmm(fw, fx, si)
         ks.append(f)
         dks.append(dk)
-    x_next, s_next = x, s
-    for bi, ki, dki in zip(tableau.b, ks, dks, strict=True):
-        if bi != 0.0:
-            x_next = torch.add(x_next, ki, alpha=h * bi)
-            s_next = (h * bi) * dki if s_next is None else torch.add(s_next, dki, alpha=h * bi)
-    return x_next, s_next
+    return rk_combine(x, ks, tableau.b, h), rk_combine(s, dks, tableau.b, h)
