@@ -100,8 +100,8 @@ class StepData:
         reference may use it); y_true: g(x[n]) ``(B, Q)``; y_meas: the reading y[n] ``(B, Q)``;
         x_hat: x̃[n] ``(B, n_x)`` (the true state when the loop runs no EKF); u_prev: u*[n−1]
         ``(B, R)``; reading_ok: ``(B,)`` bool, y[n] is finite (not missing); meas_used: ``(B,)``
-        bool, whether the EKF used y[n] (False: missing, non-finite or gated); r_s: r[n..n+K] scaled ``(B, K+1, Q)`` (held at r[n] unless
-        ``controller.preview``); r_grid: the whole physical reference grid ``(B, T, Q)``;
+        bool, whether the EKF used y[n] (False: missing, non-finite or gated); r_s: r[n..n+K]
+        scaled ``(B, K+1, Q)`` (held at r[n] unless ``controller.preview``); r_grid: the whole physical reference grid ``(B, T, Q)``;
         times: ms of ``ekf``, ``estimator`` and ``misc`` spent in :meth:`ClosedLoop.observe`.
     """
 
@@ -518,12 +518,10 @@ class ClosedLoop:
         st.stall_run = torch.where(active, run, st.stall_run)
         restart = st.stall_run >= lm.stall_patience
         lay = self.controller.layout
-        R, S, N = lay.R, lay.S, lay.N
-        rho0 = self.theta_init[:, R * S : R * S + S * N].view(-1, S, N)
+        w0, rho0, raw0 = lay.blocks(self.theta_init)
+        rho0 = rho0.reshape(-1, lay.S, lay.N)
         rho = rho0 - rho0.mean(1, keepdim=True) + c.unsqueeze(1)
-        fresh = torch.cat(
-            [self.theta_init[:, : R * S], rho.reshape(-1, S * N), self.theta_init[:, R * S + S * N :]], 1
-        )
+        fresh = torch.cat([w0, rho.reshape(-1, lay.S * lay.N), raw0], 1)
         st.mu = torch.where(restart, self.mu0, st.mu)
         st.nu = torch.where(restart, torch.full_like(st.nu, 2.0), st.nu)
         st.stall_run = torch.where(restart, torch.zeros_like(st.stall_run), st.stall_run)

@@ -58,13 +58,17 @@ class RBFLayout:
         """Number of weights, ``S (R + N + 1)``."""
         return self.S * (self.R + self.N + 1)
 
+    def blocks(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The three blocks of a flat ``Θ (…, Z)`` in the order (68), as views along the last
+        dimension: ``W`` flat ``(…, R·S)``, ``ρ`` flat ``(…, S·N)``, raw widths ``s (…, S)`` — the
+        one place that knows the offsets (also used on G = ∂u/∂Θ, which has Θ's layout)."""
+        S, R, N = self.S, self.R, self.N
+        return theta[..., : R * S], theta[..., R * S : R * S + S * N], theta[..., R * S + S * N :]
+
     def split(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Flat ``Θ (B, Z)`` → ``W (B, R, S)``, ``ρ (B, S, N)``, ``σ (B, S)``."""
-        S, R, N = self.S, self.R, self.N
-        w = theta[:, : R * S].reshape(-1, R, S)
-        rho = theta[:, R * S : R * S + S * N].reshape(-1, S, N)
-        sigma = sigma_from_raw(theta[:, R * S + S * N :])
-        return w, rho, sigma
+        w, rho, raw = self.blocks(theta)
+        return w.reshape(-1, self.R, self.S), rho.reshape(-1, self.S, self.N), sigma_from_raw(raw)
 
     def join(self, w: torch.Tensor, rho: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
         """``W (B, R, S)``, ``ρ (B, S, N)``, ``σ (B, S)`` → flat ``Θ (B, Z)``."""
@@ -88,11 +92,8 @@ class RBFWeights:
 
     @classmethod
     def from_theta(cls, layout: RBFLayout, theta: torch.Tensor) -> RBFWeights:
-        S, R, N = layout.S, layout.R, layout.N
-        raw = theta[:, R * S + S * N :]
-        w = theta[:, : R * S].reshape(-1, R, S)
-        rho = theta[:, R * S : R * S + S * N].reshape(-1, S, N)
-        sigma = sigma_from_raw(raw)
+        w, rho, sigma = layout.split(theta)
+        raw = layout.blocks(theta)[2]
         return cls(w, rho, sigma, 1.0 / (sigma * sigma), torch.sigmoid(raw))
 
 
@@ -205,14 +206,13 @@ def theta_gradient(
     in place (``out=``/``addcmul_``), so it is not itself differentiable by autograd; nothing
     differentiates G (the LM needs it only as a matrix).
     """
-    S, R, N = layout.S, layout.R, layout.N
     n = fixed.n_in
     B, Rp = coef[0].shape[0], coef[0].shape[1]
     out = torch.empty(B, Rp, layout.Z, dtype=coef[0].dtype, device=coef[0].device)
-    g_w = out[:, :, : R * S].view(B, Rp, R, S)
-    g_rho = out[:, :, R * S : R * S + S * N].view(B, Rp, S, N)
+    g_w, g_rho, g_s = layout.blocks(out)
+    g_w = g_w.view(B, Rp, layout.R, layout.S)
+    g_rho = g_rho.view(B, Rp, layout.S, layout.N)
     g_rho_v, g_rho_fixed = g_rho[..., :n], g_rho[..., n:]
-    g_s = out[:, :, R * S + S * N :]
     ca_sum = None
     for i, (c_l, q) in enumerate(zip(coef, parts, strict=True)):
         ca = c_l @ q.a  # (B, R', S)
