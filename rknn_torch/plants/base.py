@@ -47,7 +47,10 @@ class HeldDynamics:
     time), so a plant that returns its own subclass computes its parameter-only terms once
     instead of at each of the 4·K stages (the built-in plants do: measured, the three-tank ``f``
     drops from 20 to 8 ops at B = 1, where per-op dispatch sets the cost). This default delegates
-    to the plant's :meth:`~Plant.f` and :meth:`~Plant.f_jac`, so it is right for any plant.
+    to the plant's :meth:`~Plant.f` and :meth:`~Plant.f_jac`, so it is right for any plant. A plant
+    with its own subclass writes its ``f``/``f_jac`` through that class by name, not through
+    ``self.hold``: a subclass that changes ``f`` gets this delegating default back (see
+    ``__init_subclass__``), and its inherited ``f_jac`` must not call back into ``f`` through it.
     """
 
     def __init__(self, plant: Plant, u: torch.Tensor, p: torch.Tensor) -> None:
