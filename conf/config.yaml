@@ -30,4 +30,4 @@ hydra:
     chdir: false
   callbacks:
     sweep_summary:
-      _target_: rknn_torch.sweep.SweepSummaryCallback
+      _target_: rknn_torch.app.sweep.SweepSummaryCallback

@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rknn_torch.bench import (
+from benchlib import (
     BATCHES,
     CASES,
     DTYPES,

@@ -1,18 +1,22 @@
-"""Run every controller on the paper's scenarios and compare them (issue 9).
+"""Run every controller on any experiment and compare them.
 
-python scripts/compare.py                                   # all eight experiments, all controllers
+python scripts/compare.py                                   # the eight paper experiments, all controllers
 python scripts/compare.py --experiments tts_nominal_staircase vdv_noise_staircase --steps 300
-python scripts/compare.py --controllers rknn nmpc_rk pid --out outputs/compare/quick
+python scripts/compare.py --experiments cstr_nominal_staircase --controllers rknn nmpc_rk pid
+python scripts/compare.py --experiments my_runs/experiment/foo.yaml   # an experiment file anywhere
+python scripts/compare.py --override plant.operating_point=[0.85,410] --experiments vdv_nominal_staircase
 
-Controllers: ``rknn`` (the RK-NN closed loop, rknn_torch.loop.ClosedLoop), ``nmpc_rk`` (the RK-model
-NMPC: same model/EKF/estimator, Gauss–Newton on u), ``pid`` (tuned decentralised PID) and ``dompc``
-(perfect-model NMPC, do-mpc + IPOPT; only when the ``compare`` extra is installed). Every
-configuration comes from Hydra's compose of ``conf/`` (``experiment=<name>``, ``logger=none`` and
-the ``--override``s) and every metric from rknn_torch.metrics.compute_metrics, so the numbers are
-the ones ``scripts/run.py`` would report. Writes into ``--out``: ``comparison.md`` (the table),
-``comparison.json`` (all metrics), ``<experiment>.png`` (all controllers' outputs and inputs
-overlaid) and ``<experiment>__<controller>.pt`` (trajectory and metrics; ``--reuse`` skips the
-runs already there, so a comparison can be completed controller by controller).
+Controllers: ``rknn`` (the RK-NN controller), ``nmpc_rk`` (the RK-model NMPC: same model, EKF and
+estimator, Gauss–Newton on u), ``pid`` (decentralised PID, pairing and gains by the generic rule
+of rknn_torch.baselines.pid_rule) and ``dompc`` (perfect-model NMPC, do-mpc + IPOPT; only with the
+``compare`` extra — the script says when it skips it). Every configuration comes from Hydra's
+compose of ``conf/`` (``experiment=<name>``, ``logger=none`` and the ``--override``s; a result is
+labelled with the experiment and its overrides) and every metric from
+rknn_torch.sim.compute_metrics, so the numbers are the ones ``scripts/run.py`` would report.
+Writes into ``--out``: ``comparison.md`` (the table), ``comparison.json`` (all metrics),
+``<label>.png`` (all controllers' outputs and inputs overlaid) and ``<label>__<controller>.pt``
+(trajectory and metrics; ``--reuse`` skips the runs already there, so a comparison can be
+completed controller by controller).
 """
 
 from __future__ import annotations
@@ -20,7 +24,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
+import tempfile
 import time
 from dataclasses import fields
 from datetime import datetime
@@ -32,24 +38,33 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
-from rknn_torch.baselines import available_controllers, baseline_metrics, build_controller_loop  # noqa: E402
-from rknn_torch.baselines.factory import CONTROLLERS, compose_config, run_steps  # noqa: E402
+from rknn_torch.app.compose import compose_config, experiments, run_steps  # noqa: E402
+from rknn_torch.app.runner import build_simulation  # noqa: E402
+from rknn_torch.baselines import CONTROLLERS, available_controllers, baseline_metrics  # noqa: E402
 from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
-from rknn_torch.loop import Trajectory  # noqa: E402
-from rknn_torch.metrics import compute_metrics  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
+from rknn_torch.sim import Trajectory, compute_metrics  # noqa: E402
 
-EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("*.yaml"))
 COLORS = {"rknn": "C0", "nmpc_rk": "C1", "pid": "C2", "dompc": "C3"}
 LABELS = {"rknn": "RK-NN", "nmpc_rk": "RK NMPC", "pid": "PID", "dompc": "do-mpc (perfect model)"}
+PAPER = [
+    "tts_nominal_staircase",
+    "tts_nominal_sinusoid",
+    "tts_noise_staircase",
+    "tts_uncertain",
+    "vdv_nominal_staircase",
+    "vdv_nominal_sinusoid",
+    "vdv_noise_staircase",
+    "vdv_uncertain",
+]
 
 
 def run_one(controller: str, cfg: dict, steps: int, nmpc_iterations: int):
     """``(trajectory, plant, metrics)`` of one controller on one composed config."""
     settings = NMPCConfig(iterations=nmpc_iterations) if controller == "nmpc_rk" else None
-    loop, plant, reference = build_controller_loop(controller, cfg, settings)
+    sim, plant, reference = build_simulation(cfg, controller, settings)
     wall = time.perf_counter()
-    traj = loop.run(steps)
+    traj = sim.run(steps)
     wall = time.perf_counter() - wall
     t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
     stretches = reference.stretches(t_grid)
@@ -60,6 +75,33 @@ def run_one(controller: str, cfg: dict, steps: int, nmpc_iterations: int):
     m["wall_s"] = wall
     m["controller"] = controller
     return traj, plant, m
+
+
+def experiment_overrides(exp: str, extra_dir: Path) -> tuple[str, list[str]]:
+    """``(name, overrides)`` for an experiment name of conf/experiment or a path to an experiment
+    file anywhere (linked into ``extra_dir/experiment`` so Hydra finds it as a group option)."""
+    path = Path(exp)
+    if path.suffix in (".yaml", ".yml") or path.exists():
+        if not path.is_file():
+            raise SystemExit(f"error: experiment file {path} does not exist")
+        (extra_dir / "experiment").mkdir(parents=True, exist_ok=True)
+        (extra_dir / "experiment" / path.name).write_text(path.read_text())
+        return path.stem, [f"experiment={path.stem}"]
+    known = experiments()
+    if exp not in known:
+        raise SystemExit(
+            f"error: unknown experiment {exp!r}; known: {', '.join(known)} (or give a .yaml path)"
+        )
+    return exp, [f"experiment={exp}"]
+
+
+def label_of(name: str, overrides: list[str]) -> str:
+    """A result's label: the experiment, with the overrides that change what it runs."""
+    return " ".join([name, *overrides]) if overrides else name
+
+
+def file_stem(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.=-]+", "_", label).strip("_")
 
 
 def fmt(v: float, pct: bool = False) -> str:
@@ -126,10 +168,14 @@ def figure(exp: str, trajs: dict, plant, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(
-        description="Compare RK-NN, RK NMPC, PID and do-mpc on the paper's scenarios."
+    ap = argparse.ArgumentParser(description="Compare RK-NN, RK NMPC, PID and do-mpc on any experiment.")
+    ap.add_argument(
+        "--experiments",
+        nargs="+",
+        default=PAPER,
+        metavar="EXP",
+        help="names in conf/experiment or paths to experiment files (default: the eight paper experiments)",
     )
-    ap.add_argument("--experiments", nargs="+", default=EXPERIMENTS, choices=EXPERIMENTS, metavar="EXP")
     ap.add_argument("--controllers", nargs="+", default=None, choices=CONTROLLERS, metavar="CTRL")
     ap.add_argument("--steps", type=int, default=None, help="override the reference's length")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default outputs/compare/<date>)")
@@ -139,7 +185,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument(
         "--reuse",
         action="store_true",
-        help="reuse the (experiment, controller) runs already saved in --out (<exp>__<ctrl>.pt)",
+        help="reuse the (experiment, controller) runs already saved in --out (<label>__<ctrl>.pt)",
     )
     args = ap.parse_args(argv)
     if args.threads:
@@ -148,20 +194,27 @@ def main(argv: list[str] | None = None) -> dict:
     ctrls = args.controllers or list(avail)
     missing = [c for c in ctrls if c not in avail]
     if missing:
-        ap.error(f"controller(s) {missing} need the optional extra: pip install do-mpc casadi")
+        ap.error(f"controller(s) {missing} need the optional extra: pip install -e '.[compare]'")
+    skipped = [c for c in CONTROLLERS if c not in ctrls]
+    for c in skipped:
+        why = "not asked for" if c in avail else "needs the optional extra: pip install -e '.[compare]'"
+        print(f"skipping {c}: {why}")
     out = args.out or ROOT / "outputs" / "compare" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
     out.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, dict]] = {}
+    extra = Path(tempfile.mkdtemp(prefix="rknn_compare_conf_"))
     for exp in args.experiments:
-        overrides = [f"experiment={exp}", "logger=none", *args.override]
+        name, overrides = experiment_overrides(exp, extra)
+        label = label_of(name, args.override)
+        ov = [*overrides, "logger=none", *args.override]
         if args.steps is not None:
-            overrides.append(f"steps={args.steps}")
-        cfg = compose_config(overrides)
+            ov.append(f"steps={args.steps}")
+        cfg = compose_config(ov, extra_dir=extra)
         steps = run_steps(cfg)
         trajs, plant = {}, None
-        results[exp] = {}
+        results[label] = {}
         for ctrl in ctrls:
-            saved = out / f"{exp}__{ctrl}.pt"
+            saved = out / f"{file_stem(label)}__{ctrl}.pt"
             if args.reuse and saved.exists():  # a finished (experiment, controller) of this --out
                 d = torch.load(saved, weights_only=False)
                 traj, m = Trajectory(**d["traj"]), d["metrics"]
@@ -172,10 +225,10 @@ def main(argv: list[str] | None = None) -> dict:
                     {"traj": {f.name: getattr(traj, f.name) for f in fields(traj)}, "metrics": m}, saved
                 )
             trajs[ctrl] = traj
-            results[exp][ctrl] = m
+            results[label][ctrl] = m
             ise = ", ".join(f"{k} {v['ise']['mean']:.3g}" for k, v in m["outputs"].items())
-            print(f"{exp:24s} {ctrl:8s} {steps} steps in {m['wall_s']:.1f} s; ISE {ise}", flush=True)
-        figure(exp, trajs, plant, out / f"{exp}.png")
+            print(f"{label:24s} {ctrl:8s} {steps} steps in {m['wall_s']:.1f} s; ISE {ise}", flush=True)
+        figure(label, trajs, plant, out / f"{file_stem(label)}.png")
     md = table(results)
     cmd = "python scripts/compare.py " + " ".join(argv if argv is not None else sys.argv[1:])
     (out / "comparison.md").write_text(f"# Controller comparison\n\n`{cmd.strip()}`\n\n{md}")

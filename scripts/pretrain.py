@@ -1,5 +1,5 @@
 """Pretrain the RK-NN weights offline on the nominal RK model: a thin Hydra wrapper over
-rknn_torch.pretrain.pretrain.
+rknn_torch.app.pretrain.pretrain.
 
 python scripts/pretrain.py                              # three tanks, defaults of conf/pretrain.yaml
 python scripts/pretrain.py plant=van_de_vusse pretrain.batch=256
@@ -12,12 +12,12 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-import rknn_torch.pretrain  # noqa: F401  (registers the pretrain schema)
-import rknn_torch.schema  # noqa: F401  (registers the run schema the groups share)
-from rknn_torch.pretrain import pretrain
+import rknn_torch.app.schema  # noqa: F401  (registers the run schema the groups share)
+from rknn_torch.app.compose import CONFIG_PATH
+from rknn_torch.app.pretrain import pretrain
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="pretrain")
+@hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="pretrain")
 def main(cfg: DictConfig) -> None:
     pretrain(cfg, HydraConfig.get().runtime.output_dir)
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from rknn_torch.report import aims_table, report
+from rknn_torch.app.report import aims_table, report
 
 
 def main(argv: list[str] | None = None) -> None:

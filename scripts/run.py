@@ -1,4 +1,4 @@
-"""Run one configuration (or a sweep with -m): a thin Hydra wrapper over rknn_torch.runner.run.
+"""Run one configuration (or a sweep with -m): a thin Hydra wrapper over rknn_torch.app.runner.run.
 
 python scripts/run.py                                   # three tanks, nominal, staircase
 python scripts/run.py experiment=vdv_noise_staircase
@@ -11,12 +11,12 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-import rknn_torch.schema  # noqa: F401  (registers the structured-config schema)
-from rknn_torch.runner import run
-from rknn_torch.sweep import SweepSummaryCallback  # noqa: F401  (referenced from conf/config.yaml)
+import rknn_torch.app.schema  # noqa: F401  (registers the structured-config schema)
+from rknn_torch.app.compose import CONFIG_PATH
+from rknn_torch.app.runner import run
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name="config")
 def main(cfg: DictConfig) -> float:
     metrics = run(cfg, HydraConfig.get().runtime.output_dir)
     # The return value is what Hydra's sweepers optimise: the worst output's ISE.

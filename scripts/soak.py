@@ -19,9 +19,9 @@ from pathlib import Path
 
 import torch
 
-from rknn_torch.config import LoopConfig
-from rknn_torch.loop import ClosedLoop
+from rknn_torch.control import RKNNController
 from rknn_torch.scenarios import Case
+from rknn_torch.sim import Simulation
 
 
 def soak(
@@ -40,8 +40,9 @@ def soak(
         r1 = torch.where(hi, torch.full_like(t, 0.25), torch.full_like(t, 0.2))
         return torch.stack([r1, torch.full_like(t, 0.15)], dim=1)
 
-    cfg = LoopConfig(batch=batch)
-    loop = ClosedLoop("three_tank", Case(name="noise", noise_std=(0.05, 0.05)), reference, cfg)
+    case = Case(name="noise", noise_std=(0.05, 0.05))
+    ctrl = RKNNController("three_tank", batch=batch, noise_std=case.noise_std)
+    loop = Simulation(ctrl, case, reference)
     rows, ok, first_rms = [], True, None
     t0 = time.perf_counter()
     while loop.n < steps:
@@ -51,7 +52,7 @@ def soak(
         rms = float(((tr.r - tr.y)[:, half:] ** 2).mean().sqrt())
         first_rms = first_rms or rms
         err_env = ((tr.r - tr.y)[:, half:] ** 2).mean(dim=(1, 2)).sqrt()  # (B,)
-        flat = loop.theta.abs()
+        flat = ctrl.theta.abs()
         worst = int(flat.amax(1).argmax())
         row = {
             "step": loop.n,
@@ -61,11 +62,11 @@ def soak(
             "worst_rms_error": float(err_env.max()),
             "finite": bool(
                 torch.isfinite(tr.u).all()
-                and torch.isfinite(loop.theta).all()
-                and torch.isfinite(loop.ekf.P).all()
+                and torch.isfinite(ctrl.theta).all()
+                and torch.isfinite(ctrl.observer.ekf.P).all()
             ),
-            "max_abs_theta": float(loop.theta.abs().max()),
-            "max_trace_P": float(torch.diagonal(loop.ekf.P, dim1=1, dim2=2).sum(-1).max()),
+            "max_abs_theta": float(ctrl.theta.abs().max()),
+            "max_trace_P": float(torch.diagonal(ctrl.observer.ekf.P, dim1=1, dim2=2).sum(-1).max()),
             "rms_error": rms,
             "rms_ratio_to_first": rms / first_rms,
             "nonfinite_steps": int(loop.counters()["nonfinite_steps"].sum()),

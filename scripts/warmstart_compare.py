@@ -8,7 +8,7 @@ python scripts/warmstart_compare.py 'vdv_*:steps=1500' --out outputs/warmstart.m
 Every experiment runs once with two environments side by side: the cold start (the weights a
 plain run draws, environment id 0) and the warm start (the checkpoint's weights), both with
 environment id 0 — the same measurement noise — and every other setting of the experiment.
-``--separate`` runs them instead as two ordinary runs through ``rknn_torch.runner.build_loop``
+``--separate`` runs them instead as two ordinary runs through ``rknn_torch.app.runner.build_simulation``
 (the ``controller.init`` path itself; twice the time, the same numbers up to rounding).
 
 Metrics (physical units): early ISE = Σ (r − y)² T_s over the first 10 % of the run; early δu
@@ -32,13 +32,14 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-import rknn_torch.pretrain as pt
-import rknn_torch.schema  # noqa: F401  (registers the run schema)
+import rknn_torch.app.pretrain as pt
+import rknn_torch.app.schema  # noqa: F401  (registers the run schema)
+from rknn_torch.app.runner import build_case, build_simulation, rknn_config
 from rknn_torch.checkpoint import load_controller
-from rknn_torch.loop import ClosedLoop, Trajectory, slice_trajectory
-from rknn_torch.metrics import compute_metrics
+from rknn_torch.control import RKNNController
 from rknn_torch.plants.three_tank import lowest_levels
-from rknn_torch.runner import build_case, build_loop, loop_config
+from rknn_torch.sim import Simulation, Trajectory, slice_trajectory
+from rknn_torch.sim.metrics import compute_metrics
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 ZERO = 1e-12  # |value| below this (any unit here) counts as zero to round-off
@@ -71,25 +72,28 @@ def run_pair(plain: dict, checkpoint: str, separate: bool) -> tuple[list[Traject
     if separate:
         trajs = []
         for init in (None, checkpoint):
-            loop, plant, reference = build_loop(
+            loop, plant, reference = build_simulation(
                 {**plain, "controller": {**plain["controller"], "init": init}}
             )
             trajs.append(loop.run(steps))
         return trajs, plant, reference, time.perf_counter() - t0
-    cold_loop, plant, reference = build_loop({**plain, "batch": 1})  # validates; draws the cold Θ
-    cold = cold_loop.theta
-    feats = cold_loop.features.names
-    warm = load_controller(checkpoint, plant.name, feats, cold_loop.cfg.controller.neurons, 1)["theta"]
-    lc = loop_config({**plain, "batch": 2})
-    loop = ClosedLoop(
+    cold_ctrl = build_simulation({**plain, "batch": 1})[0].controller  # validates; draws the cold Θ
+    cold = cold_ctrl.theta
+    feats = cold_ctrl.features.names
+    warm = load_controller(checkpoint, plant.name, feats, cold_ctrl.config.controller.neurons, 1)["theta"]
+    case = build_case(plain["case"])
+    ctrl = RKNNController(
         plant,
-        build_case(plain["case"]),
-        reference,
-        lc,
+        rknn_config(plain),
+        batch=2,
+        noise_std=tuple(case.noise_std),
+        estimate=tuple(case.estimate),
         theta0=torch.cat([cold, warm.to(cold)]),
+        seed=int(plain["seed"]),
         env_ids=torch.zeros(2, dtype=torch.long),
     )
-    traj = loop.run(steps)
+    sim = Simulation(ctrl, case, reference, seed=int(plain["seed"]), env_ids=torch.zeros(2, dtype=torch.long))
+    traj = sim.run(steps)
     return [slice_trajectory(traj, 0), slice_trajectory(traj, 1)], plant, reference, time.perf_counter() - t0
 
 

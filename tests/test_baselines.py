@@ -1,4 +1,4 @@
-"""Baseline controllers in the RK-NN harness (issue 9): RK-model NMPC, PID, do-mpc reference.
+"""Baseline controllers through the controller protocol and the harness: RK-model NMPC, PID, do-mpc.
 
 Each tolerance is stated beside the error measured when it was set (2-core machine, float64).
 Runs are short: the RK NMPC costs ~10 ms per step (three Gauss–Newton iterations, each a
@@ -9,25 +9,24 @@ The do-mpc tests need the optional extra (``pip install do-mpc casadi``) and are
 from __future__ import annotations
 
 import json
-import math
 
 import pytest
 import torch
 
+from rknn_torch.app.compose import compose_config
+from rknn_torch.app.runner import build_simulation
 from rknn_torch.baselines import (
     NMPCConfig,
-    NMPCLoop,
+    NMPCController,
     PIDConfig,
-    PIDLoop,
+    PIDController,
     available_controllers,
     baseline_metrics,
-    build_controller_loop,
 )
-from rknn_torch.baselines.factory import compose_config
-from rknn_torch.config import LoopConfig
+from rknn_torch.control import Controller, RKNNController, StepInfo
 from rknn_torch.control.objective import PredictionProblem, correction
-from rknn_torch.metrics import compute_metrics
 from rknn_torch.scenarios import Case, Constant, Staircase
+from rknn_torch.sim import Simulation, compute_metrics
 
 DT = torch.float64
 #: (plant, reference, initial steady state's outputs) of the constant-reference tracking tests
@@ -73,7 +72,7 @@ def tail_error(tr, n_tail: int) -> list[float]:
 )
 def test_rk_nmpc_tracks_a_constant_reference(plant, steps, tol):
     r, y0 = TRACKING[plant]
-    loop = NMPCLoop(plant, Case(), Constant(r), LoopConfig(), settings=NMPCConfig(iterations=3))
+    loop = Simulation(NMPCController(plant, settings=NMPCConfig(iterations=3)), Case(), Constant(r))
     tr = loop.run(steps)
     assert_sane(tr, loop.plant)
     start = (tr.y[0, 0] - torch.tensor(r, dtype=DT)).abs()
@@ -89,18 +88,18 @@ def test_rk_nmpc_tracks_a_constant_reference(plant, steps, tol):
 def test_rk_nmpc_one_iteration_is_the_correction_of_eqs_10_to_13_from_the_applied_control():
     # with one iteration, u*[n] = clip(u*[n−1] + δu(u*[n−1])) with δu of eq. (13) on the RK-NN's own
     # objective (same K, λ, κ), the Δu rows against the applied u*[n−1]
-    cfg = LoopConfig()
-    loop = NMPCLoop("three_tank", Case(), Constant((0.22, 0.17)), cfg, settings=NMPCConfig(iterations=1))
+    ctrl = NMPCController("three_tank", settings=NMPCConfig(iterations=1))
+    loop = Simulation(ctrl, Case(), Constant((0.22, 0.17)))
     loop.run(3)
-    u_prev = loop.u_prev.clone()
+    u_prev = ctrl.u_prev.clone()
     r_grid = loop.reference_grid(loop.n + 1)
-    K = cfg.controller.horizon
+    cc = ctrl.config.controller
     rec = loop.step(r_grid, {})
     x_hat = rec["x_hat"]
-    r_s = loop.plant.scale_y(r_grid[:, loop.n - 1 : loop.n]).expand(-1, K, -1)
-    problem = PredictionProblem(loop.model, x_hat, loop.p_hat, r_s, u_prev, loop.sqrt_lam, loop.sqrt_bound)
+    r_s = loop.plant.scale_y(r_grid[:, loop.n - 1 : loop.n]).expand(-1, cc.horizon, -1)
+    problem = PredictionProblem(ctrl.model, x_hat, ctrl.p_hat, r_s, u_prev, ctrl.sqrt_lam, ctrl.sqrt_bound)
     e, jm = problem.residual_and_jacobian(u_prev)
-    expected = torch.clamp(u_prev + correction(e, jm, cfg.controller.correction_reg), 0.0, 1.0)
+    expected = torch.clamp(u_prev + correction(e, jm, cc.correction_reg), 0.0, 1.0)
     got = loop.plant.scale_u(rec["u"])
     assert torch.allclose(got, expected, atol=1e-12, rtol=0), f"expected u* = {expected}, got {got}"
     span = torch.tensor(loop.plant.u_max, dtype=DT) - torch.tensor(loop.plant.u_min, dtype=DT)
@@ -113,13 +112,8 @@ def test_rk_nmpc_more_iterations_lower_the_objective_of_the_step():
     # same state, same data: the objective at the final u after 3 iterations ≤ after 1 (monotone on)
     F = {}
     for it in (1, 3):
-        loop = NMPCLoop(
-            "van_de_vusse",
-            Case(),
-            Constant((1.0, 407.25)),
-            LoopConfig(),
-            settings=NMPCConfig(iterations=it, monotone=True),
-        )
+        ctrl = NMPCController("van_de_vusse", settings=NMPCConfig(iterations=it, monotone=True))
+        loop = Simulation(ctrl, Case(), Constant((1.0, 407.25)))
         F[it] = float(loop.run(1).F[0, 0])
     assert F[3] <= F[1] + 1e-12, f"expected F(3 iterations) ≤ F(1 iteration), got {F}"
 
@@ -140,7 +134,7 @@ def test_rk_nmpc_more_iterations_lower_the_objective_of_the_step():
 )
 def test_pid_tracks_a_constant_reference(plant, steps, tol):
     r, _ = TRACKING[plant]
-    loop = PIDLoop(plant, Case(), Constant(r), LoopConfig())
+    loop = Simulation(PIDController(plant), Case(), Constant(r))
     tr = loop.run(steps)
     assert_sane(tr, loop.plant)
     err = tail_error(tr, 50)
@@ -155,7 +149,7 @@ def test_pid_anti_windup_no_overshoot_once_the_reference_becomes_reachable():
     ref = Staircase(times=(0.0, 100.0), levels=((0.6, 0.35), (0.15,)))
     runs = {}
     for aw in (True, False):
-        loop = PIDLoop("three_tank", Case(), ref, LoopConfig(), settings=PIDConfig(anti_windup=aw))
+        loop = Simulation(PIDController("three_tank", PIDConfig(anti_windup=aw)), Case(), ref)
         runs[aw] = loop.run(300)
     tr = runs[True]
     assert_sane(tr, loop.plant)
@@ -181,51 +175,80 @@ def test_pid_anti_windup_no_overshoot_once_the_reference_becomes_reachable():
     )
 
 
-def test_a_baseline_overrides_only_the_control_law_and_gets_the_loops_guard():
-    """The harness (issue 9): a baseline defines ``control`` alone; ``observe``/``apply``/``step``
-    are the RK-NN loop's, so its non-finite guard and counters hold for every controller."""
-    from rknn_torch.baselines import BaselineLoop
-    from rknn_torch.loop import ClosedLoop, ControlOutput
+class Hold:
+    """A controller written against the protocol alone (no base class): it holds u[n−1]; environment 1
+    answers NaN at step 3."""
 
-    for name in ("observe", "apply", "step", "run"):
-        assert getattr(BaselineLoop, name) is getattr(ClosedLoop, name), f"BaselineLoop redefines {name}"
+    needs_state = False
+    estimated = ()
 
-    class Hold(BaselineLoop):  # holds u*[n−1]; environment 1 answers NaN at step 3
-        def control(self, d):
-            u = self.u_prev.clone()
-            if d.n == 3:
-                u[1] = float("nan")
-            return ControlOutput(u=u, u_nn=u, du=torch.zeros_like(u))
+    def __init__(self, plant, batch: int) -> None:
+        from rknn_torch.plants import make_plant
 
-    loop = Hold("three_tank", Case(), Constant((0.2, 0.15)), LoopConfig(batch=2))
+        self.plant, self.batch, self.info = make_plant(plant), batch, None
+
+    def reset(self, x0=None, u0=None) -> None:
+        self.u, self.n = u0.clone(), 0
+
+    def step(self, y, r, *, u_applied=None, state=None):
+        u = self.u.clone()
+        if self.n == 3:
+            u[1] = float("nan")
+        self.n += 1
+        self.info = StepInfo(u=u, u_nn=u, du=torch.zeros_like(u))
+        return u
+
+    def counters(self):
+        return {}
+
+    def state_dict(self):
+        return {"u": self.u.clone(), "n": self.n}
+
+    def load_state_dict(self, state):
+        self.u, self.n = state["u"].clone(), state["n"]
+
+
+def test_every_controller_implements_the_protocol_and_none_subclasses_the_harness():
+    ctrls = [RKNNController("three_tank"), NMPCController("three_tank"), PIDController("three_tank")]
+    for c in ctrls:
+        assert isinstance(c, Controller), f"{type(c).__name__} should implement the Controller protocol"
+        assert not isinstance(c, Simulation)
+    assert isinstance(Hold("three_tank", 1), Controller), "a plain class with the protocol's methods is one"
+
+
+def test_the_harness_guards_any_controller_against_a_non_finite_input():
+    """A controller the package does not know goes through the same harness: its NaN input is
+    replaced by the last applied one, counted, and F/μ without an objective are recorded as NaN."""
+    loop = Simulation(Hold("three_tank", 2), Case(), Constant((0.2, 0.15)))
     tr = loop.run(6)
     assert torch.isfinite(tr.u).all(), "the guard replaced the NaN control"
     torch.testing.assert_close(tr.u[1, 3], tr.u[1, 2], rtol=0, atol=0)  # held u*[n−1]
     assert loop.counters()["nonfinite_steps"].tolist() == [0, 1]
     assert torch.isnan(tr.F).all() and torch.isnan(tr.mu).all(), "no objective, no damping: NaN"
+    assert tr.theta.shape == (2, 6, 0) and torch.isnan(tr.x_hat).all(), "no weights, no estimate"
 
 
 def test_pid_rejects_bad_settings():
     with pytest.raises(ValueError, match="pid.source"):
-        PIDLoop("three_tank", Case(), Constant((0.2, 0.15)), LoopConfig(), settings=PIDConfig(source="raw"))
+        PIDController("three_tank", PIDConfig(source="raw"))
     with pytest.raises(ValueError, match=r"pid.kp: expected 2 values"):
-        PIDLoop("three_tank", Case(), Constant((0.2, 0.15)), LoopConfig(), settings=PIDConfig(kp=(1.0,)))
+        PIDController("three_tank", PIDConfig(kp=(1.0,)))
 
 
 # ---- harness: factory, metrics, compare.py --------------------------------------------------------
 def test_every_controller_builds_from_a_composed_config_and_reports_comparable_metrics():
     cfg = compose_config(["experiment=tts_noise_staircase", "logger=none", "steps=4"])
     for name in [c for c in available_controllers() if c != "dompc"]:
-        loop, plant, ref = build_controller_loop(name, cfg)
+        loop, plant, ref = build_simulation(cfg, name)
         tr = loop.run(4)
         m = compute_metrics(tr, plant, ref.stretches(tr.t))
         if name != "rknn":
             baseline_metrics(m)
-            assert all(math.isnan(v["du_share_late"]["mean"]) for v in m["inputs"].values())
+            assert all("du_share_late" not in v for v in m["inputs"].values()), "no δu share for a baseline"
         assert set(m["outputs"]) == {"y1", "y2"} and set(m["loop_ms"]) >= {"total", "ekf", "prediction"}
         assert m["bound_violations"]["worst"] == 0
     with pytest.raises(ValueError, match="unknown controller"):
-        build_controller_loop("lqr", cfg)
+        build_simulation(cfg, "lqr")
 
 
 def test_compare_script_writes_the_table_and_a_figure_per_scenario(tmp_path):
@@ -306,7 +329,7 @@ def test_dompc_casadi_rhs_equals_the_plant_equations(plant_name):
 def test_dompc_model_and_ours_give_the_same_open_loop_trajectory(plant_name, atol):
     dompc = _dompc()
     from rknn_torch.plants import make_plant
-    from rknn_torch.simulator import PlantSimulator
+    from rknn_torch.sim.simulator import PlantSimulator
 
     plant = make_plant(plant_name)
     truth = make_plant(plant_name, **({"flow_eps": 0.0} if plant_name == "three_tank" else {}))
@@ -341,7 +364,7 @@ def test_dompc_model_and_ours_give_the_same_open_loop_trajectory(plant_name, ato
 def test_dompc_perfect_model_nmpc_tracks_a_constant_reference(plant, steps, tol):
     dompc = _dompc()
     r, _ = TRACKING[plant]
-    loop = dompc.DoMPCLoop(plant, Case(), Constant(r), LoopConfig())
+    loop = Simulation(dompc.DoMPCController(plant), Case(), Constant(r))
     tr = loop.run(steps)
     assert_sane(tr, loop.plant)
     err = tail_error(tr, 5)

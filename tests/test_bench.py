@@ -11,11 +11,10 @@ import importlib.util
 import json
 from pathlib import Path
 
+import benchlib as bench
 import pytest
 
-import rknn_torch.runner as runner
-from rknn_torch import bench
-from rknn_torch.loop import OPERATIONS
+from rknn_torch.control import OPERATIONS
 
 ROOT = Path(__file__).resolve().parents[1]
 POINT_KEYS = {
@@ -93,7 +92,7 @@ def test_smoke_mode_writes_markdown_and_json_with_the_documented_keys(smoke):
 def test_table3_operations_are_the_loops_operations_plus_total():
     keys = [k for k, _ in bench.TABLE3_ROWS]
     assert keys[-1] == "total" and set(keys[:-1]) == set(OPERATIONS), (
-        f"Table 3 rows {keys} should be rknn_torch.loop.OPERATIONS {OPERATIONS} + total"
+        f"Table 3 rows {keys} should be rknn_torch.control.OPERATIONS {OPERATIONS} + total"
     )
     for plant, cases in bench.PAPER_TABLE3_MS.items():
         for case, row in cases.items():
@@ -145,7 +144,7 @@ def test_measure_point_records_oom_and_errors_instead_of_raising(monkeypatch, ba
     def fail(cfg):
         raise RuntimeError(message)
 
-    monkeypatch.setattr(runner, "build_loop", fail)
+    monkeypatch.setattr(bench, "build_simulation", fail)
     res = bench.measure_point(_spec(base_cfg, 2))
     assert res["status"] == status
     assert res["step_s"] == [] and "median_step_s" not in res
@@ -183,4 +182,4 @@ def test_options_reject_unknown_values():
     with pytest.raises(ValueError, match="isolate"):
         bench.BenchOptions(isolate="threads").validate()
     with pytest.raises(ValueError, match="plant"):
-        bench.BenchOptions(plants=["cstr"]).validate()
+        bench.BenchOptions(plants=["nope"]).validate()

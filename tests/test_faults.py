@@ -10,20 +10,19 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import closed_loop
 
 import rknn_torch.control.objective as objective_mod
-from rknn_torch.config import LoopConfig
-from rknn_torch.faults import Fault, FaultSchedule
-from rknn_torch.loop import ClosedLoop
+from rknn_torch.config import ControllerConfig, EKFConfig, LMConfig, RKNNConfig
 from rknn_torch.scenarios import Case, Constant, Staircase
+from rknn_torch.sim.faults import Fault, FaultSchedule
 
 R = (0.2, 0.15)
 
 
 def run_with(faults, steps=160, case=None, reference=None, batch=1):
     case = case or Case()
-    cfg = LoopConfig(faults=list(faults), batch=batch)
-    loop = ClosedLoop("three_tank", case, reference or Constant(R), cfg)
+    loop = closed_loop("three_tank", case, reference or Constant(R), faults=list(faults), batch=batch)
     tr = loop.run(steps)
     assert torch.isfinite(tr.u).all() and torch.isfinite(tr.theta).all(), "nothing non-finite reaches u or Θ"
     lo = torch.tensor(loop.plant.u_min, dtype=tr.u.dtype)
@@ -72,9 +71,9 @@ def test_an_outlier_spike_is_gated_by_the_innovation_test():
 def test_without_the_gate_the_same_spike_disturbs_the_loop():
     """The gate matters: with it off, the spike moves the estimate and the plant (so the test above can fail)."""
     noise = Case(name="noise", noise_std=(0.005, 0.005))
-    cfg = LoopConfig(faults=[Fault("spike", start=80, length=1, channel=0, value=0.5)])
-    cfg.ekf.gate = None
-    tr = ClosedLoop("three_tank", noise, Constant(R), cfg).run(160)
+    faults = [Fault("spike", start=80, length=1, channel=0, value=0.5)]
+    cfg = RKNNConfig(ekf=EKFConfig(gate=None))
+    tr = closed_loop("three_tank", noise, Constant(R), cfg, faults=faults).run(160)
     _, ref = run_with([], case=noise)
     assert float((tr.y - ref.y).abs().max()) > 1e-3
 
@@ -96,7 +95,8 @@ def test_an_actuator_fault_does_not_wind_the_controller_up(kind, value):
     assert torch.allclose(applied, torch.full_like(applied, expected)), "the fault holds the input"
     assert float(err(tr)[60:100].max()) > 5e-3, "the fault moves the level"
     # the network's own integrator state is clamped to the bounds (no wind-up) ...
-    assert float(loop.u_net.min()) >= 0.0 and float(loop.u_net.max()) <= 1.0
+    u_net = loop.controller.u_net
+    assert float(u_net.min()) >= 0.0 and float(u_net.max()) <= 1.0
     # ... and tracking recovers: measured 3e-6 m (stuck) and 6e-6 m (saturated) at 100 samples after
     assert float(err(tr)[200:].max()) < 1e-4, "back within 0.1 mm 100 samples after the fault"
 
@@ -123,16 +123,16 @@ def test_a_non_finite_residual_rejects_the_lm_step_and_keeps_the_weights(monkeyp
 
     monkeypatch.setattr(objective_mod.PredictionProblem, "residual", poisoned)
     monkeypatch.setattr(objective_mod.PredictionProblem, "residual_and_jacobian", poisoned_rj)
-    cfg = LoopConfig(batch=2)
-    loop = ClosedLoop("three_tank", Case(), Constant((0.25, 0.2)), cfg)
+    loop = closed_loop("three_tank", Case(), Constant((0.25, 0.2)), batch=2)
     tr40 = loop.run(40)
-    theta_before = loop.theta.clone()
+    theta_before = loop.controller.theta.clone()
     state["n"] = 40
     tr = loop.run(1)
     state["n"] = 41
-    assert torch.equal(loop.theta[1], theta_before[1]), "the poisoned environment keeps its weights"
-    assert not torch.equal(loop.theta[0], theta_before[0]), "the healthy one still adapts"
-    assert torch.isfinite(tr.u).all() and torch.isfinite(loop.theta).all()
+    theta = loop.controller.theta
+    assert torch.equal(theta[1], theta_before[1]), "the poisoned environment keeps its weights"
+    assert not torch.equal(theta[0], theta_before[0]), "the healthy one still adapts"
+    assert torch.isfinite(tr.u).all() and torch.isfinite(theta).all()
     assert int(loop.counters()["nonfinite_steps"][1]) >= 1, "the event is counted"
     tr_after = loop.run(60)
     assert torch.isfinite(tr_after.u).all()
@@ -160,23 +160,19 @@ def test_a_stalled_network_is_restarted_at_todays_features_and_counted():
     """Numerical fault found by the soak: a network whose features lie far from every centre has
     ∂u/∂Θ ≈ 0, every LM step is rejected and μ sits at mu_max for good. After
     ``lm.stall_patience`` steps there the environment restarts from Θ0 re-centred at C[n]."""
-    from dataclasses import replace
-
-    from rknn_torch.config import ControllerConfig
-    from rknn_torch.control.lm import LMConfig
-
     lm = LMConfig(stall_patience=20)
-    cfg = LoopConfig(batch=2, controller=ControllerConfig(lm=lm))
-    loop = ClosedLoop("three_tank", Case(), Constant((0.25, 0.2)), cfg)
+    cfg = RKNNConfig(controller=ControllerConfig(lm=lm))
+    loop = closed_loop("three_tank", Case(), Constant((0.25, 0.2)), cfg, batch=2)
+    ctrl = loop.controller
     loop.run(30)
-    lay = loop.controller.layout
+    lay = ctrl.network.layout
     R, S, N = lay.R, lay.S, lay.N
     # kill environment 1's network: centres 1e3 away (ψ = 0), non-zero output weights
-    theta = loop.theta.clone()
+    theta = ctrl.theta.clone()
     theta[1, R * S : R * S + S * N] += 1e3
     theta[1, : R * S] = 0.7
-    loop.theta = theta
-    before = loop.theta[0].clone()
+    ctrl.theta = theta
+    before = ctrl.theta[0].clone()
     tr = loop.run(lm.stall_patience + 40)
     counters = loop.counters()
     assert counters["lm_resets"].tolist() == [0, 1], "exactly one restart, of the stalled environment"
@@ -185,16 +181,16 @@ def test_a_stalled_network_is_restarted_at_todays_features_and_counted():
     assert bool((mu[k : k + lm.stall_patience - 1] >= lm.mu_max).all()), "stalled: μ pinned at mu_max"
     assert float(mu[k + lm.stall_patience - 1]) == lm.mu0, "restarted on the patience-th step, μ = μ0"
     assert float(mu[-1]) < lm.mu_max, "after the restart μ left mu_max again"
-    rho = loop.theta[1, R * S : R * S + S * N].view(S, N)
+    rho = ctrl.theta[1, R * S : R * S + S * N].view(S, N)
     assert float(rho.abs().max()) < 10.0, "the centres are back where the features are"
-    assert not torch.equal(loop.theta[0], before) and int(counters["lm_resets"][0]) == 0
+    assert not torch.equal(ctrl.theta[0], before) and int(counters["lm_resets"][0]) == 0
     assert torch.isfinite(tr.u).all() and float((tr.y[:, -20:] - tr.r[:, -20:]).abs().max()) < 5e-3
     # off switch
-    off = ClosedLoop(
+    off = closed_loop(
         "three_tank",
         Case(),
         Constant((0.25, 0.2)),
-        replace(cfg, controller=ControllerConfig(lm=LMConfig(stall_patience=0))),
+        RKNNConfig(controller=ControllerConfig(lm=LMConfig(stall_patience=0))),
     )
     off.run(2)
     assert int(off.counters()["lm_resets"].sum()) == 0

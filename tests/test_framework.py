@@ -21,11 +21,11 @@ from hydra.errors import ConfigCompositionException
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams import plugin_data_pb2
 
-import rknn_torch.runner as runner
-import rknn_torch.schema  # noqa: F401  (registers the structured-config schema)
+import rknn_torch.app.runner as runner
+import rknn_torch.app.schema  # noqa: F401  (registers the structured-config schema)
+from rknn_torch.app.report import aims_table, report
+from rknn_torch.app.runner import ConfigError, build_simulation, run
 from rknn_torch.checkpoint import load_controller
-from rknn_torch.report import aims_table, report
-from rknn_torch.runner import ConfigError, build_loop, run
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -68,7 +68,7 @@ def no_simulation(monkeypatch):
     def _refuse(*args, **kwargs):
         raise AssertionError("the closed loop was built: the error should have come before any work")
 
-    monkeypatch.setattr(runner, "ClosedLoop", _refuse)
+    monkeypatch.setattr(runner, "Simulation", _refuse)
 
 
 @pytest.fixture(scope="module")
@@ -356,17 +356,17 @@ def test_a_warm_start_loads_the_saved_weights(experiment_runs, tmp_path):
         ["experiment=tts_nominal_staircase", "steps=2", "logger=none", f"controller.init={ck}"]
     )
 
-    loop, _, _ = build_loop(plain(warm_cfg))
-    torch.testing.assert_close(loop.theta, saved.to(loop.theta.dtype), rtol=0, atol=0)
-    cold, _, _ = build_loop(plain(cold_cfg))
-    assert not torch.equal(cold.theta, loop.theta), "the previous run should have adapted Θ"
+    warm = build_simulation(plain(warm_cfg))[0].controller
+    torch.testing.assert_close(warm.theta, saved.to(warm.theta.dtype), rtol=0, atol=0)
+    cold = build_simulation(plain(cold_cfg))[0].controller
+    assert not torch.equal(cold.theta, warm.theta), "the previous run should have adapted Θ"
 
     run(warm_cfg, tmp_path / "warm", quiet=True)
     run(cold_cfg, tmp_path / "cold", quiet=True)
     u_warm = torch.load(tmp_path / "warm" / "trajectory.pt", weights_only=False)["traj"]["u_nn"][0, 0]
     u_cold = torch.load(tmp_path / "cold" / "trajectory.pt", weights_only=False)["traj"]["u_nn"][0, 0]
     assert not torch.allclose(u_warm, u_cold), f"first u_nn should differ: warm {u_warm}, cold {u_cold}"
-    assert load_controller(tmp_path / "warm" / "controller.pt", "three_tank", loop.features.names, 2)["plant"]
+    assert load_controller(tmp_path / "warm" / "controller.pt", "three_tank", warm.features.names, 2)["plant"]
 
 
 def test_a_checkpoint_of_the_other_plant_is_refused(experiment_runs, tmp_path, no_simulation):

@@ -14,10 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from rknn_torch.control.features import PAPER_FEATURES
 from rknn_torch.control.lm import LMConfig, LMState, lm_direction, lm_update
+from rknn_torch.control.network import RKNNNetwork
 from rknn_torch.control.objective import PredictionProblem, correction, objective
-from rknn_torch.control.rknn import RKNNController
 from rknn_torch.model import RKModel
 from rknn_torch.plants import make_plant
 
@@ -38,8 +37,8 @@ def make_case(plant_name: str, batch: int = 3, seed: int = 0, ref_offset: float 
     """
     plant = make_plant(plant_name)
     g = torch.Generator().manual_seed(seed)
-    n_feat = 2 + len(PAPER_FEATURES[plant_name])
-    ctrl = RKNNController(n_u=2, n_features=n_feat, neurons=2, T_c=1.0)
+    n_feat = 2 + len(plant.controller_features())
+    ctrl = RKNNNetwork(n_u=2, n_features=n_feat, neurons=2, T_c=1.0)
     x0, u0 = plant.steady_state(batch, DT)
     x = x0 * (1.0 + 0.002 * torch.randn(batch, 3, generator=g, dtype=DT))
     u_prev = plant.scale_u(u0)

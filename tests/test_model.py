@@ -16,7 +16,7 @@ from scipy.integrate import solve_ivp
 from rknn_torch.integrators import rk_step
 from rknn_torch.model import RKModel, expand_params
 from rknn_torch.plants import ThreeTank, VanDeVusse
-from rknn_torch.simulator import PlantSimulator
+from rknn_torch.sim.simulator import PlantSimulator
 
 DT = torch.float64
 

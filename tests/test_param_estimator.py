@@ -22,7 +22,7 @@ from rknn_torch.estimation import RKEKF, RKParameterEstimator
 from rknn_torch.model import RKModel
 from rknn_torch.plants import ThreeTank, VanDeVusse
 from rknn_torch.plants.base import Plant, Signal
-from rknn_torch.simulator import PlantSimulator
+from rknn_torch.sim.simulator import PlantSimulator
 
 DT = torch.float64
 

@@ -409,18 +409,23 @@ def test_van_de_vusse_nonpositive_or_tiny_temperature_gives_finite_f_and_gradien
 
 # ---- hand-derived partials (Plant.f_jac) ----------------------------------------------------
 def _jac_points(name: str, n: int = 6):
-    """Random operating points; the three tanks include h1 = h3 (inside the flow smoothing) and
-    the reactor a temperature below the guard T_floor (where ∂rates/∂T = 0)."""
+    """Random points of any plant, with its own dimensions: states within ±30 % of the documented
+    steady state, inputs anywhere inside their bounds, parameters within ±10 % of nominal. The
+    built-ins add the points where their partials are special: the three tanks h1 = h3 (inside
+    the flow smoothing), the reactor a temperature below the guard T_floor (∂rates/∂T = 0)."""
     plant = make_plant(name)
     rng = np.random.default_rng(70)
+    x0 = np.asarray(plant.x0, dtype=float)
+    x = x0 * (1.0 + 0.3 * rng.uniform(-1.0, 1.0, size=(n, plant.n_x)))
+    lo, hi = np.asarray(plant.u_min, dtype=float), np.asarray(plant.u_max, dtype=float)
+    u = lo + (hi - lo) * rng.uniform(0.0, 1.0, size=(n, plant.n_u))
     if name == "three_tank":
         x = rng.uniform(0.02, 0.6, size=(n, 3))
         x[0, 2] = x[0, 0]
-        u = rng.uniform(0.0, 1e-4, size=(n, 2))
-    else:
+    elif name == "van_de_vusse":
         x = np.stack([rng.uniform(0.5, 3.0, n), rng.uniform(0.3, 1.5, n), rng.uniform(380.0, 430.0, n)], 1)
         x[0, 2] = 150.0
-        u = np.stack([rng.uniform(1.0, 100.0, n), rng.uniform(-1000.0, 0.0, n)], axis=1)
+        u[:, 0] = rng.uniform(1.0, 100.0, n)
     p = plant.nominal_params(n).numpy() * rng.uniform(0.9, 1.1, size=(n, plant.n_p))
     return plant, *(torch.from_numpy(v) for v in (x, u, p))
 
@@ -569,7 +574,7 @@ def test_lowest_levels_bound_the_true_plant_under_any_pumps_and_are_tight_with_t
     flow or random, no level ever goes below it; from an empty tank 3 with the pumps off it is
     within 5 % of the actual fall after 10 s."""
     from rknn_torch.plants.three_tank import lowest_levels
-    from rknn_torch.simulator import PlantSimulator
+    from rknn_torch.sim.simulator import PlantSimulator
 
     pl = ThreeTank(flow_eps=0.0)
     x0 = torch.tensor([[0.2, 0.15, 0.143], [0.3, 0.3, 0.0], [0.5, 0.4, 0.45], [0.2, 0.25, 0.01]], dtype=DT)

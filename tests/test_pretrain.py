@@ -1,4 +1,4 @@
-"""Offline pretraining (rknn_torch.pretrain) and the warm start it feeds (controller.init).
+"""Offline pretraining (rknn_torch.app.pretrain) and the warm start it feeds (controller.init).
 
 The pretraining runs here are small (B ≤ 16, ≤ 150 steps, one intra-op thread): the point is the
 plumbing — checkpoint round trip and refusals, the nominal-model truth, the recorded samples, the
@@ -14,20 +14,19 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import closed_loop
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-import rknn_torch.pretrain as pt
-import rknn_torch.schema  # noqa: F401  (registers the run schema)
+import rknn_torch.app.pretrain as pt
+import rknn_torch.app.schema  # noqa: F401  (registers the run schema)
+from rknn_torch.app.runner import ConfigError, build_case, build_simulation, rknn_config
 from rknn_torch.checkpoint import FORMAT_VERSION, load_controller, save_controller
-from rknn_torch.control.features import PAPER_FEATURES
+from rknn_torch.control import RKNNNetwork
 from rknn_torch.control.objective import objective
-from rknn_torch.control.rknn import RKNNController
-from rknn_torch.loop import ClosedLoop
-from rknn_torch.plants import make_plant
-from rknn_torch.runner import ConfigError, build_case, build_loop, loop_config
+from rknn_torch.plants import ThreeTank, VanDeVusse, make_plant
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -78,8 +77,8 @@ def small_checkpoint(tmp_path_factory) -> Path:
 
 # ---- checkpoint round trip and refusals ----------------------------------------------------------
 def test_checkpoint_round_trip_gives_bitwise_identical_control(tmp_path):
-    names = PAPER_FEATURES["three_tank"]
-    ctl = RKNNController(2, 2 + len(names), neurons=2, T_c=1.0)
+    names = ThreeTank.features
+    ctl = RKNNNetwork(2, 2 + len(names), neurons=2, T_c=1.0)
     g = torch.Generator().manual_seed(0)
     theta = torch.randn(3, ctl.Z, generator=g, dtype=torch.float64)
     c = torch.rand(3, 2 + len(names), generator=g, dtype=torch.float64)
@@ -99,7 +98,7 @@ def test_checkpoint_round_trip_gives_bitwise_identical_control(tmp_path):
 def test_a_pretrained_checkpoint_holds_the_documented_fields(small_checkpoint):
     ck = torch.load(small_checkpoint, map_location="cpu", weights_only=False)
     assert ck["format_version"] == FORMAT_VERSION
-    assert ck["plant"] == "three_tank" and ck["features"] == list(PAPER_FEATURES["three_tank"])
+    assert ck["plant"] == "three_tank" and ck["features"] == list(ThreeTank.features)
     assert (ck["n_u"], ck["neurons"], ck["T_c"]) == (2, 2, 1.0)
     assert ck["theta"].shape == (1, ck["Z"]) and ck["Z"] == 2 * (2 + 2 + 8 + 1)
     assert ck["config"]["pretrain"]["batch"] == 16 and ck["config"]["plant"]["name"] == "three_tank"
@@ -109,15 +108,15 @@ def test_a_pretrained_checkpoint_holds_the_documented_fields(small_checkpoint):
 @pytest.mark.parametrize(
     ("plant", "features", "neurons", "says"),
     [
-        ("van_de_vusse", PAPER_FEATURES["three_tank"], 2, "plant 'three_tank' ≠ 'van_de_vusse'"),
+        ("van_de_vusse", ThreeTank.features, 2, "plant 'three_tank' ≠ 'van_de_vusse'"),
         ("three_tank", ("y1", "y2", "e1", "e2"), 2, "features ["),
-        ("three_tank", PAPER_FEATURES["three_tank"], 3, "neurons 2 ≠ 3"),
+        ("three_tank", ThreeTank.features, 3, "neurons 2 ≠ 3"),
     ],
 )
 def test_a_checkpoint_that_does_not_fit_is_refused_naming_the_difference(
     tmp_path, plant, features, neurons, says
 ):
-    names = PAPER_FEATURES["three_tank"]
+    names = ThreeTank.features
     path = save_controller(tmp_path / "ck.pt", torch.zeros(1, 26), "three_tank", names, 2, 2, 1.0)
     with pytest.raises(ValueError, match="does not fit this run") as err:
         load_controller(path, plant, tuple(features), neurons, batch=1)
@@ -128,10 +127,10 @@ def test_a_checkpoint_that_does_not_fit_is_refused_naming_the_difference(
 
 
 def test_every_difference_is_named_at_once(tmp_path):
-    names = PAPER_FEATURES["three_tank"]
+    names = ThreeTank.features
     path = save_controller(tmp_path / "ck.pt", torch.zeros(1, 26), "three_tank", names, 2, 2, 1.0)
     with pytest.raises(ValueError) as err:
-        load_controller(path, "van_de_vusse", PAPER_FEATURES["van_de_vusse"], 4)
+        load_controller(path, "van_de_vusse", VanDeVusse.features, 4)
     msg = str(err.value)
     assert "plant 'three_tank' ≠ 'van_de_vusse'" in msg and "features" in msg and "neurons 2 ≠ 4" in msg
 
@@ -147,15 +146,15 @@ def test_every_difference_is_named_at_once(tmp_path):
 def test_a_run_refuses_a_pretrained_checkpoint_of_another_layout(small_checkpoint, overrides, says):
     cfg = compose_cfg("config", ["logger=none", "steps=2", f"controller.init={small_checkpoint}", *overrides])
     with pytest.raises(ValueError, match=r"controller\.init: checkpoint .* does not fit this run") as err:
-        build_loop(plain(cfg))
+        build_simulation(plain(cfg))
     assert says in str(err.value)
 
 
 def test_the_default_stays_the_cold_start():
     cfg = plain(compose_cfg("config", ["logger=none"]))
     assert cfg["controller"]["init"] is None
-    loop, plant, _ = build_loop(cfg)
-    w = loop.theta[:, : plant.n_u * loop.cfg.controller.neurons]
+    loop, plant, _ = build_simulation(cfg)
+    w = loop.controller.theta[:, : plant.n_u * loop.controller.config.controller.neurons]
     assert torch.equal(w, torch.zeros_like(w)), "cold start: W = 0"
 
 
@@ -163,17 +162,18 @@ def test_the_default_stays_the_cold_start():
 def test_a_short_pretraining_lowers_the_early_error_and_the_early_du_share(small_checkpoint):
     # the warm run through the controller.init path; cold and warm side by side in one loop
     # (environment id 0 for both: the same run, B = 2 instead of two runs)
-    warm_loop, plant, reference = build_loop(
+    warm_loop, plant, reference = build_simulation(
         plain(compose_cfg("config", [*SHORT_RUN, f"controller.init={small_checkpoint}"]))
     )
-    cold_loop, _, _ = build_loop(plain(compose_cfg("config", SHORT_RUN)))
-    lc = loop_config({**plain(compose_cfg("config", SHORT_RUN)), "batch": 2})
-    loop = ClosedLoop(
+    cold_loop, _, _ = build_simulation(plain(compose_cfg("config", SHORT_RUN)))
+    short = plain(compose_cfg("config", SHORT_RUN))
+    loop = closed_loop(
         plant,
-        build_case(plain(compose_cfg("config", SHORT_RUN))["case"]),
+        build_case(short["case"]),
         reference,
-        lc,
-        theta0=torch.cat([cold_loop.theta, warm_loop.theta]),
+        rknn_config(short),
+        batch=2,
+        theta0=torch.cat([cold_loop.controller.theta, warm_loop.controller.theta]),
         env_ids=torch.zeros(2, dtype=torch.long),
     )
     em = pt.early_metrics(loop.run(80), plant.T_s)  # ISE over the first 8 steps, δu share over 50
@@ -199,13 +199,14 @@ def _tiny_loop(plant_name: str, batch: int = 3, steps: int = 20):
 def test_the_pretraining_truth_is_one_step_of_the_nominal_rk_model():
     loop, scen, _ = _tiny_loop("three_tank")
     pl = loop.plant
-    assert loop.sim.plant is loop.model.plant and loop.sim.plant.flow_eps == pl.flow_eps > 0
+    model = loop.controller.model
+    assert loop.sim.plant is model.plant and loop.sim.plant.flow_eps == pl.flow_eps > 0
     x, u = scen.x0, pl.unscale_u(scen.u0 + 0.05)
     p = pl.nominal_params(3)
-    assert torch.equal(loop.sim.step(x, u, 0.0), loop.model.step(x, u, p))
+    assert torch.equal(loop.sim.step(x, u, 0.0), model.step(x, u, p))
     # … unlike a run's truth: the exact flows, 10 substeps
-    run_loop, _, _ = build_loop(plain(compose_cfg("config", ["logger=none", "batch=3"])))
-    assert not torch.equal(run_loop.sim.step(x, u, 0.0), loop.model.step(x, u, p))
+    run_loop, _, _ = build_simulation(plain(compose_cfg("config", ["logger=none", "batch=3"])))
+    assert not torch.equal(run_loop.sim.step(x, u, 0.0), model.step(x, u, p))
 
 
 def test_initial_states_are_steady_and_references_lie_in_the_feasible_operating_range():
@@ -220,7 +221,7 @@ def test_initial_states_are_steady_and_references_lie_in_the_feasible_operating_
         r = scen.reference
         lo_t, hi_t = torch.tensor(lo, dtype=r.dtype), torch.tensor(hi, dtype=r.dtype)
         assert ((r >= lo_t - 1e-12) & (r <= hi_t + 1e-12)).all(), f"{name}: reference outside the range"
-        assert torch.equal(loop.x, scen.x0) and torch.equal(loop.ekf.x, scen.x0)
+        assert torch.equal(loop.x, scen.x0) and torch.equal(loop.controller.x_hat, scen.x0)
 
 
 def test_the_operating_range_is_the_scenario_hull_widened_by_the_margin():
@@ -238,12 +239,12 @@ def test_the_recorded_samples_are_the_features_the_loop_used():
     assert len(samples) == 45 and samples.c.shape == (45, 8) and samples.r.shape == (45, 5, 2)
     c = samples.c.reshape(3, 15, -1)
     for n in range(15):  # u⁺[n] = f_NN(Θ⁺[n], C[n]): the recorded C reproduces the loop's output
-        u_plus = loop.controller.control(traj.theta[:, n], c[:, n])
+        u_plus = loop.controller.network.control(traj.theta[:, n], c[:, n])
         torch.testing.assert_close(u_plus, loop.plant.scale_u(traj.u_nn[:, n]), rtol=1e-10, atol=1e-12)
     # the sample's objective at u⁻ = f_NN(Θ⁻[n], C[n]), Θ⁻[n] = Θ after step n − 1, is the loop's F[n]
     for n in (1, 7, 14):
-        prob, c_n = samples.problem(loop, torch.arange(3) * 15 + n)
-        f = objective(prob.residual(loop.controller.control(traj.theta[:, n - 1], c_n)))
+        prob, c_n = samples.problem(loop.controller, torch.arange(3) * 15 + n)
+        f = objective(prob.residual(loop.controller.network.control(traj.theta[:, n - 1], c_n)))
         torch.testing.assert_close(f, traj.F[:, n], rtol=1e-10, atol=1e-14)
 
 
@@ -251,8 +252,8 @@ def test_the_recorded_samples_are_the_features_the_loop_used():
 def test_the_cold_candidate_is_a_default_runs_own_cold_start_bit_for_bit():
     for name in ("three_tank", "van_de_vusse"):
         loop, _, _ = _tiny_loop(name)
-        run_loop, _, _ = build_loop(plain(compose_cfg("config", [f"plant={name}", "logger=none"])))
-        assert torch.equal(pt.run_cold_start(loop), run_loop.theta), name
+        run_loop, _, _ = build_simulation(plain(compose_cfg("config", [f"plant={name}", "logger=none"])))
+        assert torch.equal(pt.run_cold_start(loop.controller), run_loop.controller.theta), name
 
 
 def test_selection_never_buys_a_lower_du_share_with_a_larger_early_ise():
@@ -268,7 +269,7 @@ def test_selection_never_buys_a_lower_du_share_with_a_larger_early_ise():
 
 
 def test_scaling_the_output_weights_keeps_centres_and_widths():
-    ctl = RKNNController(2, 8, neurons=2)
+    ctl = RKNNNetwork(2, 8, neurons=2)
     theta = torch.randn(1, ctl.Z, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     half = pt.scale_output_weights(theta, ctl.layout, 0.5)
     w, rho, sig = ctl.layout.split(theta)
@@ -296,7 +297,7 @@ TINY = [
 def test_pretrain_through_compose_writes_the_checkpoint_summary_and_event_files(tmp_path):
     path = pt.pretrain(compose_cfg("pretrain", TINY), tmp_path, quiet=True)
     assert path == tmp_path / "controller.pt" and path.is_file()
-    ck = load_controller(path, "van_de_vusse", PAPER_FEATURES["van_de_vusse"], 2, batch=5)
+    ck = load_controller(path, "van_de_vusse", VanDeVusse.features, 2, batch=5)
     assert ck["theta"].shape == (5, 2 * (2 + 2 + 6 + 1))
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert len(summary["rounds"]) == 2
@@ -309,8 +310,8 @@ def test_pretrain_through_compose_writes_the_checkpoint_summary_and_event_files(
     chosen = next(c for c in val["candidates"] if c["candidate"] == val["chosen"])
     assert chosen["eligible"] and all(r <= 1.0 for r in chosen["ise_ratio"])
     if val["chosen"] == "cold":  # the cold start of a default run, bit for bit
-        run_loop, _, _ = build_loop(plain(compose_cfg("config", ["plant=van_de_vusse", "logger=none"])))
-        assert torch.equal(ck["theta"][:1], run_loop.theta)
+        run_loop, _, _ = build_simulation(plain(compose_cfg("config", ["plant=van_de_vusse", "logger=none"])))
+        assert torch.equal(ck["theta"][:1], run_loop.controller.theta)
     events = list((tmp_path / "tb").glob("events.out.tfevents.*"))
     assert events, "no TensorBoard event file under tb/"
     acc = EventAccumulator(str(tmp_path / "tb"))
@@ -353,10 +354,11 @@ def test_no_warm_start_can_halve_the_three_tank_staircase_early_ise():
     The scenario starts with h1 = 0.2 m above r1 = 0.15 m, and no controller makes the level fall
     faster than ``lowest_levels`` allows: the cold start's early ISE of y1 is within 2× of that
     floor (measured 1.48×), so half of it is out of reach for any weights."""
-    from rknn_torch.bench import case_config
+    from benchlib import case_config
+
     from rknn_torch.plants.three_tank import lowest_levels
 
-    loop, _, _ = build_loop(case_config("three_tank", "nominal"))  # tts_nominal_staircase, cold start
+    loop, _, _ = build_simulation(case_config("three_tank", "nominal"))  # tts_nominal_staircase, cold start
     tr = loop.run(80)  # the first 10 % of its 800 steps
     ise_cold = float(pt.early_metrics(tr, 1.0, ise_steps=80)["ise"][0, 0])
     floor = lowest_levels(tr.y[0, 0], torch.arange(80, dtype=torch.float64))[:, 0]

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 import torch
 
-from rknn_torch.control.features import PAPER_FEATURES, FeatureSpec
+from rknn_torch.control.features import FeatureSpec
+from rknn_torch.control.network import RKNNNetwork
 from rknn_torch.control.objective import PredictionProblem
 from rknn_torch.control.rbf import SIGMA_MIN, RBFLayout, rbf_forward, sigma_from_raw
-from rknn_torch.control.rknn import RKNNController
 from rknn_torch.jacobians import batched_jacobian
 from rknn_torch.model import RKModel
-from rknn_torch.plants import ThreeTank
+from rknn_torch.plants import PLANTS, ThreeTank, VanDeVusse
 
 DT = torch.float64
 
@@ -123,7 +123,7 @@ def test_rbf_forward_passes_gradcheck_wrt_features_and_theta():
 
 
 def test_rknn_control_law_passes_gradcheck_wrt_theta_and_features():
-    ctrl = RKNNController(n_u=2, n_features=6, neurons=3, T_c=0.7)
+    ctrl = RKNNNetwork(n_u=2, n_features=6, neurons=3, T_c=0.7)
     theta = random_theta(ctrl.layout, 2, seed=2).requires_grad_(True)
     c = random_features(2, 6, seed=3).requires_grad_(True)
     assert torch.autograd.gradcheck(ctrl.control, (theta, c)), (
@@ -152,7 +152,7 @@ def three_tank_problem(batch: int, horizon: int = 5, seed: int = 0) -> Predictio
 
 def test_residual_composed_with_controller_passes_gradcheck_wrt_theta_three_tanks():
     problem = three_tank_problem(batch=2)
-    ctrl = RKNNController(n_u=2, n_features=10, neurons=2, T_c=1.0)
+    ctrl = RKNNNetwork(n_u=2, n_features=10, neurons=2, T_c=1.0)
     c = torch.cat([problem.u_prev, random_features(2, 8, seed=4)], dim=1)
     theta = random_theta(ctrl.layout, 2, seed=5, w_scale=0.2).requires_grad_(True)
     assert torch.autograd.gradcheck(lambda th: problem.residual(ctrl.control(th, c)), (theta,)), (
@@ -161,7 +161,7 @@ def test_residual_composed_with_controller_passes_gradcheck_wrt_theta_three_tank
 
 
 # ---- ∂u/∂Θ against the paper's recursions ---------------------------------------------------
-def du_dtheta(ctrl: RKNNController, theta: torch.Tensor, c: torch.Tensor, method: str):
+def du_dtheta(ctrl: RKNNNetwork, theta: torch.Tensor, c: torch.Tensor, method: str):
     """``(G, u)`` by torch.func (``"autograd"``) or by the controller's own recursion (``"analytic"``)."""
     if method == "autograd":
         return batched_jacobian(lambda th: ctrl.control(th, c), theta)
@@ -173,7 +173,7 @@ def du_dtheta(ctrl: RKNNController, theta: torch.Tensor, c: torch.Tensor, method
 @pytest.mark.parametrize(("R", "N", "S", "T_c"), [(2, 10, 2, 1.0), (2, 8, 3, 0.5), (1, 4, 2, 1.3)])
 def test_du_dtheta_equals_paper_recursions_72_to_76_with_cross_terms(R, N, S, T_c, method):
     B = 3
-    ctrl = RKNNController(n_u=R, n_features=N, neurons=S, T_c=T_c)
+    ctrl = RKNNNetwork(n_u=R, n_features=N, neurons=S, T_c=T_c)
     theta = random_theta(ctrl.layout, B, seed=10 + N)
     c = random_features(B, N, seed=20 + N)
     g, u = du_dtheta(ctrl, theta, c, method)
@@ -197,7 +197,7 @@ def test_analytic_du_dtheta_equals_torch_func_for_every_scheme_and_per_environme
     # of control_jacobian against reverse-mode autograd of the plain control law
     B = 4
     t_c = torch.tensor([[0.3], [1.0], [1.7], [2.5]], dtype=DT)
-    ctrl = RKNNController(n_u=2, n_features=10, neurons=3, T_c=t_c, tableau=tableau)
+    ctrl = RKNNNetwork(n_u=2, n_features=10, neurons=3, T_c=t_c, tableau=tableau)
     theta = random_theta(ctrl.layout, B, seed=60, w_scale=0.5)
     c = random_features(B, 10, seed=61)
     g_ref, u_ref = du_dtheta(ctrl, theta, c, "autograd")
@@ -216,7 +216,7 @@ def test_u_from_the_g_pass_is_bit_identical_to_the_control_law(tableau, per_env_
     B = 4
     t_c = torch.tensor([[0.3], [1.0], [1.7], [2.5]], dtype=DT) if per_env_tc else 1.3
     for R, N, S in ((2, 10, 2), (1, 4, 3), (3, 4, 5)):
-        ctrl = RKNNController(n_u=R, n_features=N, neurons=S, T_c=t_c, tableau=tableau)
+        ctrl = RKNNNetwork(n_u=R, n_features=N, neurons=S, T_c=t_c, tableau=tableau)
         theta = random_theta(ctrl.layout, B, seed=62, w_scale=0.5)
         c = random_features(B, N, seed=63)
         u_g, _ = ctrl.control_jacobian(theta, c)
@@ -252,7 +252,7 @@ def test_paper_eq73_diagonal_form_misses_cross_terms_when_two_inputs():
     differs from the diagonal-only recursion by far more than rounding. For R = 1 the two forms
     coincide (there is no r' ≠ r).
     """
-    ctrl = RKNNController(n_u=2, n_features=10, neurons=2, T_c=1.0)
+    ctrl = RKNNNetwork(n_u=2, n_features=10, neurons=2, T_c=1.0)
     theta = random_theta(ctrl.layout, 1, seed=30, w_scale=1.0)
     c = random_features(1, 10, seed=31)
     g, _ = batched_jacobian(lambda th: ctrl.control(th, c), theta)
@@ -267,7 +267,7 @@ def test_paper_eq73_diagonal_form_misses_cross_terms_when_two_inputs():
         f"but it matched to {err_diag:.2e}"
     )
 
-    ctrl1 = RKNNController(n_u=1, n_features=5, neurons=2, T_c=1.0)
+    ctrl1 = RKNNNetwork(n_u=1, n_features=5, neurons=2, T_c=1.0)
     theta1 = random_theta(ctrl1.layout, 1, seed=32, w_scale=1.0)
     c1 = random_features(1, 5, seed=33)
     g1, _ = batched_jacobian(lambda th: ctrl1.control(th, c1), theta1)
@@ -293,7 +293,7 @@ def test_theta_layout_is_w_row_major_then_rho_row_major_then_raw_widths():
 # ---- σ stays positive -----------------------------------------------------------------------
 @pytest.mark.parametrize("s", [-1e3, -50.0, 0.0, 1e3])
 def test_sigma_stays_positive_and_outputs_finite_for_any_raw_width(s):
-    ctrl = RKNNController(n_u=2, n_features=6, neurons=2, T_c=1.0)
+    ctrl = RKNNNetwork(n_u=2, n_features=6, neurons=2, T_c=1.0)
     theta = random_theta(ctrl.layout, 2, seed=40)
     theta[:, -2:] = s
     sigma = sigma_from_raw(theta[:, -2:])
@@ -320,12 +320,12 @@ def test_join_then_split_recovers_weights_and_widths():
 # ---- features C[n] --------------------------------------------------------------------------
 @pytest.mark.parametrize(("plant", "n_expected"), [("three_tank", 10), ("van_de_vusse", 8)])
 def test_paper_feature_lists_give_n_features_of_section_5(plant, n_expected):
-    spec = FeatureSpec(PAPER_FEATURES[plant], n_y=2, n_u=2)
+    spec = FeatureSpec(PLANTS[plant].features, n_y=2, n_u=2)
     assert spec.n_features == n_expected, f"expected N = {n_expected} for {plant} (section 5)"
 
 
 def test_features_put_u_prev_first_and_match_hand_computed_errors():
-    spec = FeatureSpec(PAPER_FEATURES["three_tank"], n_y=2, n_u=2)
+    spec = FeatureSpec(ThreeTank.features, n_y=2, n_u=2)
     u_prev = torch.tensor([[0.3, 0.7]], dtype=DT)
     y = torch.tensor([[0.1, -0.2]], dtype=DT)
     r = torch.tensor([[0.5, 0.4]], dtype=DT)
@@ -340,7 +340,7 @@ def test_features_put_u_prev_first_and_match_hand_computed_errors():
         c[0].numpy(), expected, rtol=0, atol=1e-15, err_msg="C[n] = [u[n−1]; y1 y2 de1 e1 d2e1 de2 e2 d2e2]"
     )
 
-    spec_v = FeatureSpec(PAPER_FEATURES["van_de_vusse"], n_y=2, n_u=2)
+    spec_v = FeatureSpec(VanDeVusse.features, n_y=2, n_u=2)
     cv = spec_v.build(u_prev, y, r, e_hist)
     np.testing.assert_allclose(
         cv[0].numpy(),

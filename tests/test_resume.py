@@ -19,9 +19,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-import rknn_torch.loop as loop_mod
-import rknn_torch.schema  # noqa: F401
-from rknn_torch.runner import load_checkpoint, run
+import rknn_torch.app.schema  # noqa: F401
+import rknn_torch.sim.harness as harness_mod
+from rknn_torch.app.runner import load_checkpoint, run
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
@@ -53,19 +53,19 @@ def uninterrupted(tmp_path_factory):
 
 def test_a_run_interrupted_in_process_resumes_to_the_same_trajectory(uninterrupted, tmp_path, monkeypatch):
     full_dir, full_metrics = uninterrupted
-    original = loop_mod.ClosedLoop.step
+    original = harness_mod.Simulation.step
 
     def interrupt_at_32(self, *a, **k):
         if self.n == 32:
             raise KeyboardInterrupt
         return original(self, *a, **k)
 
-    monkeypatch.setattr(loop_mod.ClosedLoop, "step", interrupt_at_32)
+    monkeypatch.setattr(harness_mod.Simulation, "step", interrupt_at_32)
     with pytest.raises(KeyboardInterrupt):
         run(compose_cfg(BASE), tmp_path, quiet=True)
     assert load_checkpoint(tmp_path)["state"]["n"] == 30, "the last checkpoint is at step 30"
     assert not (tmp_path / "metrics.json").exists()
-    monkeypatch.setattr(loop_mod.ClosedLoop, "step", original)
+    monkeypatch.setattr(harness_mod.Simulation, "step", original)
     resumed = run(compose_cfg([f"resume={tmp_path}"]), tmp_path / "unused", quiet=True)
     a, b = _traj(full_dir), _traj(tmp_path)
     for f in FIELDS:
@@ -128,18 +128,18 @@ def test_resume_of_a_directory_without_checkpoint_is_refused(tmp_path):
 
 
 def test_a_checkpoint_with_a_wrong_shape_is_refused(uninterrupted, tmp_path):
-    from rknn_torch.runner import build_loop
+    from rknn_torch.app.runner import build_simulation
 
     ck = load_checkpoint(uninterrupted[0])
-    loop, _, _ = build_loop(ck["config"])
+    sim, _, _ = build_simulation(ck["config"])
     bad = ck["state"]
-    bad["loop"]["theta"] = bad["loop"]["theta"][:, :3]
-    with pytest.raises(ValueError, match="loop.theta expected shape"):
-        loop.load_state_dict(bad)
+    bad["controller"]["theta"] = bad["controller"]["theta"][:, :3]
+    with pytest.raises(ValueError, match="controller.theta expected shape"):
+        sim.load_state_dict(bad)
 
 
 def test_a_checkpoint_of_an_older_format_is_refused_naming_both_versions(uninterrupted, tmp_path):
-    from rknn_torch.runner import CHECKPOINT_VERSION
+    from rknn_torch.app.runner import CHECKPOINT_VERSION
 
     ck = load_checkpoint(uninterrupted[0])
     ck["format_version"] = CHECKPOINT_VERSION - 1

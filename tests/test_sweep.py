@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from rknn_torch.report import find_runs
-from rknn_torch.sweep import SweepSummaryCallback
+from rknn_torch.app.report import find_runs
+from rknn_torch.app.sweep import SweepSummaryCallback
 
 ROOT = Path(__file__).resolve().parents[1]
 JOBS = {  # job number → (horizon, case), in the basic launcher's order

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-import rknn_torch.schema  # noqa: F401  (registers the schema)
-from rknn_torch.runner import ConfigError, grid_points, run
+import rknn_torch.app.schema  # noqa: F401  (registers the schema)
+from rknn_torch.app.runner import ConfigError, grid_points, run
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 BASE = ["steps=12", "logger=none", "case=noise", "seed=4"]

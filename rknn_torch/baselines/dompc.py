@@ -12,7 +12,7 @@ What "perfect" means here (decisions):
   T_s), so no RK4-at-T_s model error either. The three-tank flows use the smoothed signed root
   d·(d² + ε²)^(−1/4) with ε = ``flow_eps`` = 1e-4 m (IPOPT needs finite derivatives; relative
   error ≈ ε²/(4d²) = 2.5e-7 at d = 0.1 m), the truth the exact root.
-- **State**: the true state x[n] (no EKF, no estimator: ``uses_ekf = False``), so the noise
+- **State**: the true state x[n] (no EKF, no estimator: ``needs_state = True``), so the noise
   cases do not reach it at all — it shows what a controller could do with perfect information.
 - **Objective**: the RK-NN's, made a real MPC: Σ_{k=1..N} ‖(y[n+k] − r)/y_scale‖² with r = r[n]
   held over the horizon (``controller.preview=false``; the reference grid r[n+k] with
@@ -28,7 +28,6 @@ environment (B is 1 in the comparison; each takes ~1.3 s to build and compile).
 
 from __future__ import annotations
 
-import math
 import time
 import warnings
 from dataclasses import dataclass
@@ -48,10 +47,11 @@ try:
 except AttributeError:  # CasADi < 3.8: legacy behaviour is the only one
     pass
 
-from ..config import LoopConfig
+from collections.abc import Callable, Sequence
+
+from ..config import RKNNConfig
+from ..control.base import ControllerBase, LawOutput, StepContext, reference_window
 from ..plants import Plant
-from ..scenarios.cases import Case
-from .base import BaselineLoop, ControlOutput, StepData
 
 
 @dataclass
@@ -73,49 +73,26 @@ class DoMPCConfig:
 
 
 def casadi_rhs(plant: Plant, x, u, p, flow_eps: float = 1e-4):
-    """``dx/dt`` of ``plant`` as a CasADi expression (a transcription of ``plant.f``).
-
-    ``x, u, p``: CasADi vectors of length n_x, n_u, n_p (physical units, the plant's order).
-    """
-    if plant.name == "three_tank":
-
-        def sroot(d):
-            if flow_eps > 0:
-                return d * (d * d + flow_eps**2) ** (-0.25)
-            return ca.sign(d) * ca.sqrt(ca.fabs(d))
-
-        h1, h2, h3 = x[0], x[1], x[2]
-        az13, az32, az10, az20, az30, area, sn, grav = (p[i] for i in range(8))
-        c = sn * ca.sqrt(2.0 * grav)
-        q13 = az13 * c * sroot(h1 - h3)
-        q32 = az32 * c * sroot(h3 - h2)
-        q10 = az10 * c * sroot(h1)
-        q20 = az20 * c * sroot(h2)
-        q30 = az30 * c * sroot(h3)
-        return ca.vertcat((u[0] - q13 - q10) / area, (u[1] + q32 - q20) / area, (q13 - q32 - q30) / area)
-    if plant.name == "van_de_vusse":
-        ca_, cb, temp = x[0], x[1], x[2]
-        k10, k20, k30, e1, e2, e3, dh1, dh2, dh3, ca0, t0, rho, cp = (p[i] for i in range(13))
-        dil, heat = u[0], u[1]
-        t_safe = ca.fmax(temp, plant.T_floor)
-        r1 = k10 * ca.exp(-e1 / t_safe) * ca_
-        r2 = k20 * ca.exp(-e2 / t_safe) * cb
-        r3 = k30 * ca.exp(-e3 / t_safe) * ca_ * ca_
-        rcp = rho * cp
-        return ca.vertcat(
-            dil * (ca0 - ca_) - r1 - r3,
-            -dil * cb + r1 - r2,
-            (r1 * (-dh1) + r2 * (-dh2) + r3 * (-dh3)) / rcp + dil * (t0 - temp) + heat / rcp,
+    """``dx/dt`` of ``plant`` as a CasADi expression: the plant's own ``casadi_rhs`` (a line-by-line
+    transcription of its ``f``). ``x, u, p``: CasADi vectors of length n_x, n_u, n_p (physical units,
+    the plant's order); ``flow_eps``: the three tanks' smoothing of the signed root (IPOPT needs
+    finite derivatives), passed to plants that take it."""
+    rhs = getattr(plant, "casadi_rhs", None)
+    if rhs is None:
+        raise ValueError(
+            f"dompc: plant {plant.name!r} has no CasADi model; give its class a method "
+            "casadi_rhs(self, x, u, p, ca) returning f as a CasADi expression (see ThreeTank.casadi_rhs)"
         )
-    raise ValueError(f"dompc: no CasADi model of plant {plant.name!r} (known: three_tank, van_de_vusse)")
+    if hasattr(plant, "flow_eps"):
+        return rhs(x, u, p, ca, flow_eps=flow_eps)
+    return rhs(x, u, p, ca)
 
 
 def output_index(plant: Plant) -> list[int]:
-    """The states that are the outputs (both paper plants measure states directly)."""
-    idx = {"three_tank": [0, 1], "van_de_vusse": [1, 2]}
-    if plant.name not in idx:
-        raise ValueError(f"dompc: unknown output map for plant {plant.name!r}")
-    return idx[plant.name]
+    """The states that are the outputs (``plant.output_states``: do-mpc's objective is on states)."""
+    if plant.output_states is None:
+        raise ValueError(f"dompc: plant {plant.name!r} has no output_states (y must select states)")
+    return list(plant.output_states)
 
 
 def make_model(plant: Plant, flow_eps: float = 1e-4):
@@ -133,35 +110,53 @@ def make_model(plant: Plant, flow_eps: float = 1e-4):
     return model
 
 
-class DoMPCLoop(BaselineLoop):
-    """The perfect-model do-mpc NMPC closed loop (see the module docstring)."""
+class DoMPCController(ControllerBase):
+    """The perfect-model do-mpc NMPC (see the module docstring). Reads the true state
+    (``needs_state``) and knows the true parameters.
+
+    Args:
+        plant: the plant; config: ``controller.lam`` and ``controller.preview`` are used.
+        settings: :class:`DoMPCConfig`.
+        true_params: the true parameters, ``(B, n_p)`` or a law ``t -> (B, n_p)``; default nominal.
+        batch, x0, u0, dtype, device: as :class:`~rknn_torch.control.base.ControllerBase`.
+    """
 
     name = "dompc"
-    uses_ekf = False
+    needs_state = True
 
     def __init__(
         self,
         plant: str | Plant,
-        case: Case,
-        reference,
-        cfg: LoopConfig,
+        config: RKNNConfig | None = None,
         settings: DoMPCConfig | None = None,
-        env_ids: torch.Tensor | None = None,
+        *,
+        true_params: torch.Tensor | Callable[[float], torch.Tensor] | None = None,
+        batch: int = 1,
+        x0: torch.Tensor | Sequence[float] | None = None,
+        u0: torch.Tensor | Sequence[float] | None = None,
+        dtype: str | torch.dtype = "float64",
+        device: str | torch.device = "cpu",
     ) -> None:
-        super().__init__(plant, case, reference, cfg, env_ids=env_ids)
+        super().__init__(plant, config, batch=batch, x0=x0, u0=u0, observe=False, dtype=dtype, device=device)
         self.settings = s = settings or DoMPCConfig()
         s.validate()
         pl = self.plant
-        self._true = case.true_params(pl, self.batch, torch.float64, "cpu")
-        lam = cfg.controller.lam if cfg.controller.lam is not None else [1e-2] * pl.n_u
-        self._lam = [float(v) for v in lam]
+        self._true = true_params if true_params is not None else pl.nominal_params(self.batch, torch.float64)
+        self._lam = self.config.controller.lam_values(pl.n_u)
         self._tvp_now: list[np.ndarray] = []  # per environment: (N+1, n_p + n_y) for the horizon
         self._env = 0
-        self.solver_failures = torch.zeros(self.batch, dtype=torch.long)
         self.mpcs = [self._build() for _ in range(self.batch)]
+        self.reset()
+
+    @property
+    def lookahead(self) -> int:
+        return self.settings.n_horizon
+
+    def _reset_law(self) -> None:
+        self.solver_failures = torch.zeros(self.batch, dtype=torch.long)
 
     def counters(self) -> dict[str, torch.Tensor]:
-        """:meth:`ClosedLoop.counters` + ``solver_failures`` (IPOPT solves not reporting success)."""
+        """:meth:`ControllerBase.counters` + ``solver_failures`` (IPOPT solves not reporting success)."""
         out = super().counters()
         out["solver_failures"] = self.solver_failures.clone()
         return out
@@ -219,36 +214,36 @@ class DoMPCLoop(BaselineLoop):
 
         mpc.set_tvp_fun(tvp_fun)
         mpc.setup()
-        x0, u0 = pl.steady_state(1, torch.float64)
-        mpc.x0 = x0[0].numpy()
-        mpc.u0 = u0[0].numpy()
+        mpc.x0 = self.x_ref[0].to(torch.float64).cpu().numpy()
+        mpc.u0 = self.u_ref[0].to(torch.float64).cpu().numpy()
         mpc.set_initial_guess()
         return mpc
 
     def _params_at(self, t: float) -> torch.Tensor:
         return (self._true(t) if callable(self._true) else self._true).to(torch.float64)
 
-    def control(self, d: StepData) -> ControlOutput:
+    def _law(self, ctx: StepContext) -> LawOutput:
         t0 = time.perf_counter()
         pl, s = self.plant, self.settings
         N = s.n_horizon
-        preview = self.cfg.controller.preview
+        t_now = self.n * pl.T_s
         # the true parameters over the horizon (perfect model) and the reference
-        ps = [self._params_at(d.t + k * pl.T_s) for k in range(N + 1)]
-        rg = d.r_grid.to(torch.float64).cpu()
-        T = rg.shape[1]
+        ps = [self._params_at(t_now + k * pl.T_s) for k in range(N + 1)]
+        rg = reference_window(ctx.r, self.n, pl.T_s, self.batch, pl.n_y, N + 1, self.x_ref)
+        rg = rg.to(torch.float64).cpu()
+        preview = self.config.controller.preview
         self._tvp_now = []
         for b in range(self.batch):
             rows = []
             for k in range(N + 1):
-                r = rg[b, min(d.n + k, T - 1)] if preview else rg[b, d.n]
+                r = rg[b, k] if preview else rg[b, 0]
                 rows.append(np.concatenate([ps[k][b].numpy(), r.numpy()]))
             self._tvp_now.append(np.stack(rows))
         us = []
-        x = d.x_true.to(torch.float64).cpu().numpy()
+        x = ctx.x_hat.to(torch.float64).cpu().numpy()
         for b, mpc in enumerate(self.mpcs):
             self._env = b
-            if s.reset_every and d.n > 0 and d.n % s.reset_every == 0:
+            if s.reset_every and self.n > 0 and self.n % s.reset_every == 0:
                 mpc.reset_history()
             u = mpc.make_step(x[b].reshape(-1, 1)).reshape(-1)
             us.append(u)
@@ -256,9 +251,8 @@ class DoMPCLoop(BaselineLoop):
                 self.solver_failures[b] += 1
         u_phys = torch.tensor(np.stack(us), dtype=self.dtype, device=self.device)
         u_s = torch.clamp(pl.scale_u(u_phys), 0.0, 1.0)
-        F = torch.full((self.batch,), math.nan, dtype=self.dtype, device=self.device)
         ms = (time.perf_counter() - t0) * 1e3
-        return ControlOutput(u=u_s, u_nn=u_s, du=u_s - self.u_prev, F=F, times={"prediction": ms})
+        return LawOutput(u=u_s, u_nn=u_s, du=u_s - self.u_prev, times={"prediction": ms})
 
 
 def simulate(plant: Plant, x0, u_seq, params=None, flow_eps: float = 1e-4, t0: float = 0.0) -> np.ndarray:
@@ -266,7 +260,7 @@ def simulate(plant: Plant, x0, u_seq, params=None, flow_eps: float = 1e-4, t0: f
 
     ``x0 (n_x,)``, ``u_seq (T, n_u)`` physical, held over each T_s; ``params``: ``(n_p,)`` or a
     callable ``t -> (n_p,)`` (default nominal). Returns the states ``(T + 1, n_x)`` from x0 on —
-    what the tests compare with :class:`rknn_torch.simulator.PlantSimulator`.
+    what the tests compare with :class:`rknn_torch.sim.simulator.PlantSimulator`.
     """
     model = make_model(plant, flow_eps)
     sim = do_mpc.simulator.Simulator(model)

@@ -1,7 +1,7 @@
 """RK-model NMPC: Iplikci's mechanism (the paper's reference [39]) without the network.
 
 Same RK model, RK-EKF, RK estimator, horizon K, λ and bound penalty κ as the RK-NN loop (all
-from ``cfg.controller``), and the same objective (eq. 2, :class:`PredictionProblem`: K-step
+from ``config.controller``), and the same objective (eq. 2, :class:`PredictionProblem`: K-step
 prediction with u held, √λ(u − u[n−1]) rows, √κ bound rows). The control is found by the
 second-order (Gauss–Newton) step on u alone, eqs. (7)–(13), iterated ``iterations`` times per
 sampling step from u*[n−1]:
@@ -25,20 +25,20 @@ Timing: the whole iteration (prediction, J_m, solve) under ``prediction``.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
-from ..config import LoopConfig
+from ..config import RKNNConfig
+from ..control.base import ControllerBase, LawOutput, StepContext
 from ..control.objective import PredictionProblem, correction, objective
 from ..plants import Plant
-from ..scenarios.cases import Case
-from .base import BaselineLoop, ControlOutput, StepData
 
 
 @dataclass
 class NMPCConfig:
-    """Settings of the RK-model NMPC (the objective's K, λ, κ come from ``cfg.controller``)."""
+    """Settings of the RK-model NMPC (the objective's K, λ, κ come from ``config.controller``)."""
 
     iterations: int = 3  # Gauss–Newton steps on u per sampling step
     monotone: bool = False  # reject candidates that do not lower F (backtracking by halving)
@@ -51,39 +51,66 @@ class NMPCConfig:
             raise ValueError(f"nmpc_rk.reg: must be ≥ 0, got {self.reg}")
 
 
-class NMPCLoop(BaselineLoop):
-    """The RK-model NMPC closed loop (see the module docstring)."""
+class NMPCController(ControllerBase):
+    """The RK-model NMPC (see the module docstring): the RK-NN controller's observer, model and
+    objective, the control found by Gauss–Newton on u alone.
+
+    Args: ``plant``, ``config`` (controller K, λ, κ, preview, correction_reg; EKF, estimator, model)
+    and the keywords of :class:`~rknn_torch.control.base.ControllerBase`; ``settings`` the NMPC's
+    own (:class:`NMPCConfig`).
+    """
 
     name = "nmpc_rk"
 
     def __init__(
         self,
         plant: str | Plant,
-        case: Case,
-        reference,
-        cfg: LoopConfig,
+        config: RKNNConfig | None = None,
         settings: NMPCConfig | None = None,
-        env_ids: torch.Tensor | None = None,
+        *,
+        batch: int = 1,
+        x0: torch.Tensor | Sequence[float] | None = None,
+        u0: torch.Tensor | Sequence[float] | None = None,
+        noise_std: Sequence[float] | None = None,
+        estimate: Sequence[str] = (),
+        dtype: str | torch.dtype = "float64",
+        device: str | torch.device = "cpu",
     ) -> None:
-        super().__init__(plant, case, reference, cfg, env_ids=env_ids)
+        super().__init__(
+            plant,
+            config,
+            batch=batch,
+            x0=x0,
+            u0=u0,
+            noise_std=noise_std,
+            estimate=estimate,
+            dtype=dtype,
+            device=device,
+        )
         self.settings = settings or NMPCConfig()
         self.settings.validate()
+        cc = self.config.controller
         reg = self.settings.reg
-        self.reg = float(cfg.controller.correction_reg if reg is None else reg)
+        self.reg = float(cc.correction_reg if reg is None else reg)
+        self.sqrt_lam = torch.tensor(
+            cc.lam_values(self.plant.n_u), dtype=self.dtype, device=self.device
+        ).sqrt()
+        self.sqrt_bound = cc.bound_penalty**0.5
+        self.reset()
 
-    def control(self, d: StepData) -> ControlOutput:
+    def _law(self, ctx: StepContext) -> LawOutput:
         t0 = time.perf_counter()
         s = self.settings
         u0 = self.u_prev
         problem = PredictionProblem(
             self.model,
-            d.x_hat,
-            self.p_hat,
-            d.r_s[:, 1:],
+            ctx.x_hat,
+            self.observer.p_hat,
+            ctx.r_s[:, 1:],
             u0,
             self.sqrt_lam,
             self.sqrt_bound,
-            self.cfg.model.derivatives,
+            self.config.model.derivatives,
         )
         u = u0.clone()
         alpha = torch.ones(u.shape[0], 1, dtype=u.dtype, device=u.device)
@@ -101,4 +128,4 @@ class NMPCLoop(BaselineLoop):
             F = torch.where(accept, F_c, F_u)
             alpha = torch.where(accept.unsqueeze(-1), torch.ones_like(alpha), 0.5 * alpha)
         ms = (time.perf_counter() - t0) * 1e3
-        return ControlOutput(u=u, u_nn=u, du=u - u0, F=F, times={"prediction": ms})
+        return LawOutput(u=torch.clamp(u, 0.0, 1.0), u_nn=u, du=u - u0, F=F, times={"prediction": ms})

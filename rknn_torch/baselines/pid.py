@@ -39,14 +39,14 @@ costs beside it.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
-from ..config import LoopConfig
+from ..config import RKNNConfig
+from ..control.base import ControllerBase, LawOutput, StepContext
 from ..plants import Plant
-from ..scenarios.cases import Case
-from .base import BaselineLoop, ControlOutput, StepData
 
 PAIRING: dict[str, tuple[int, ...]] = {"three_tank": (0, 1), "van_de_vusse": (0, 1)}
 """``PAIRING[plant][q]`` = the input index that controls output q (see the module docstring)."""
@@ -90,11 +90,15 @@ class PIDConfig:
             raise ValueError(f"pid.source: must be 'filtered' or 'measured', got {self.source!r}")
 
 
-class PIDLoop(BaselineLoop):
-    """The decentralised PID closed loop (see the module docstring).
+class PIDController(ControllerBase):
+    """The decentralised PID (see the module docstring).
 
-    Recorded: ``u_nn`` = v[n], the PID's unclipped output; ``du`` = Δu[n], the increment of the
-    step; ``F`` = NaN (no objective). Timing under ``control_law``.
+    Args: ``plant``; ``settings`` (:class:`PIDConfig`: gains, source, anti-windup); ``config`` the
+    EKF, estimator and model of the filtered source (``controller`` settings are not used); the
+    keywords of :class:`~rknn_torch.control.base.ControllerBase`.
+
+    Reported: ``u_nn`` = v[n], the PID's unclipped output; ``du`` = Δu[n], the increment of the
+    step; no objective. Timing under ``control_law``.
     """
 
     name = "pid"
@@ -102,17 +106,32 @@ class PIDLoop(BaselineLoop):
     def __init__(
         self,
         plant: str | Plant,
-        case: Case,
-        reference,
-        cfg: LoopConfig,
         settings: PIDConfig | None = None,
-        env_ids: torch.Tensor | None = None,
+        config: RKNNConfig | None = None,
+        *,
+        batch: int = 1,
+        x0: torch.Tensor | Sequence[float] | None = None,
+        u0: torch.Tensor | Sequence[float] | None = None,
+        noise_std: Sequence[float] | None = None,
+        estimate: Sequence[str] = (),
+        dtype: str | torch.dtype = "float64",
+        device: str | torch.device = "cpu",
     ) -> None:
         s = settings or PIDConfig()
         s.validate()
-        self.uses_ekf = s.source == "filtered"
-        super().__init__(plant, case, reference, cfg, env_ids=env_ids)
         self.settings = s
+        super().__init__(
+            plant,
+            config,
+            batch=batch,
+            x0=x0,
+            u0=u0,
+            noise_std=noise_std,
+            estimate=estimate,
+            observe=s.source == "filtered",
+            dtype=dtype,
+            device=device,
+        )
         pl, B, dt, dev = self.plant, self.batch, self.dtype, self.device
         if pl.name not in PAIRING:
             raise ValueError(f"pid: no pairing for plant {pl.name!r}; known: {sorted(PAIRING)}")
@@ -133,17 +152,21 @@ class PIDLoop(BaselineLoop):
         self.kp, self.ki, self.kd = gain("kp"), gain("ki"), gain("kd")
         self.pair = list(PAIRING[pl.name])
         self.sign = torch.tensor(SIGNS[pl.name], dtype=dt, device=dev)
+        self.reset()
+
+    _STATE = (*ControllerBase._STATE, "e_prev", "y_hist", "base")
+
+    def _reset_law(self) -> None:
         self.e_prev = None
         self.y_hist = None  # (y[n−1], y[n−2]) scaled
         self.base = self.u_prev.clone()  # b[n−1], scaled
 
-    def control(self, d: StepData) -> ControlOutput:
+    def _law(self, ctx: StepContext) -> LawOutput:
         t0 = time.perf_counter()
         pl = self.plant
-        u_prev_phys = pl.unscale_u(self.u_prev)
-        y = pl.g(d.x_hat, u_prev_phys) if self.settings.source == "filtered" else d.y_meas
+        y = pl.g(ctx.x_hat, ctx.u_prev_phys) if self.settings.source == "filtered" else ctx.y
         y_s = pl.scale_y(y)
-        e = d.r_s[:, 0] - y_s
+        e = ctx.r_s[:, 0] - y_s
         if self.e_prev is None:  # first step: no history, the differences start at 0
             self.e_prev = e
             self.y_hist = (y_s, y_s)
@@ -158,6 +181,5 @@ class PIDLoop(BaselineLoop):
         self.base = torch.where(torch.isfinite(self.base), self.base, self.u_prev)
         self.e_prev = e
         self.y_hist = (y_s, y1)
-        F = torch.full((u.shape[0],), float("nan"), dtype=u.dtype, device=u.device)
         ms = (time.perf_counter() - t0) * 1e3
-        return ControlOutput(u=u, u_nn=v, du=dv, F=F, times={"control_law": ms})
+        return LawOutput(u=u, u_nn=v, du=dv, times={"control_law": ms})

@@ -9,10 +9,13 @@ output q (1-based, as in the paper):
     ``de{q}``  e_q[n] − e_q[n−1]                       its first difference
     ``d2e{q}`` e_q[n] − 2 e_q[n−1] + e_q[n−2]          its second difference
 
-The paper's lists (section 5):
+The paper's lists (section 5), held by each plant class (``Plant.features``):
 
     three tanks (10 features):  u1 u2 | y1 y2 de1 e1 d2e1 de2 e2 d2e2
     Van de Vusse (8 features):  u1 u2 | y1 y2 de1 d2e1 de2 d2e2
+
+A plant without a list gets the three-tank pattern for each of its outputs
+(:meth:`Plant.controller_features <rknn_torch.plants.base.Plant.controller_features>`).
 
 u[n−1] always comes first (the RK-NN integrates it, eq. 62–63) and is not listed. Every
 feature is in the controller's scaled coordinates (see ``Plant.scale_y``/``scale_u``).
@@ -28,11 +31,6 @@ import re
 from dataclasses import dataclass
 
 import torch
-
-PAPER_FEATURES: dict[str, tuple[str, ...]] = {
-    "three_tank": ("y1", "y2", "de1", "e1", "d2e1", "de2", "e2", "d2e2"),
-    "van_de_vusse": ("y1", "y2", "de1", "d2e1", "de2", "d2e2"),
-}
 
 _PATTERN = re.compile(r"^(y|r|e|de|d2e)([1-9][0-9]*)$")
 

@@ -39,42 +39,11 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..config import LMConfig
 from ..jacobians import batched_jacobian
 from ..ops import finite_rows
+from .network import RKNNNetwork
 from .objective import PredictionProblem, objective
-from .rknn import RKNNController
-
-
-@dataclass
-class LMConfig:
-    """Hyperparameters of the LM adaptation (defaults chosen by the sweep in the README)."""
-
-    mu0: float = 1e-2
-    mu_min: float = 1e-8
-    mu_max: float = 1e8
-    iterations: int = 1
-    accept_ratio: float = 1e-4
-    epsilon: float = 0.0
-    jacobian: str = "structured"  # or "full"
-    damping: str = "relative"  # μ·trace(JᵀJ)/Z ("relative") or μ ("absolute")
-    max_step: float = 1.0  # cap on ‖ΔΘ‖, scaled units (0 = none); see the module docstring
-    damping_floor: float = 1e-6  # relative damping: μ·(trace(JᵀJ)/Z + damping_floor)
-    # re-initialise an environment's network after μ has sat at mu_max for this many steps (0 = never)
-    stall_patience: int = 200
-
-    def __post_init__(self) -> None:
-        if self.damping not in ("relative", "absolute"):
-            raise ValueError(f"damping must be 'relative' or 'absolute', got {self.damping!r}")
-        if self.max_step < 0:
-            raise ValueError(f"max_step must be ≥ 0, got {self.max_step}")
-        if self.jacobian not in ("structured", "full"):
-            raise ValueError(f"jacobian must be 'structured' or 'full', got {self.jacobian!r}")
-        if self.iterations < 1:
-            raise ValueError(f"iterations must be ≥ 1, got {self.iterations}")
-        if self.stall_patience < 0:
-            raise ValueError(f"stall_patience must be ≥ 0, got {self.stall_patience}")
-        if not 0 < self.mu_min <= self.mu0 <= self.mu_max:
-            raise ValueError("need 0 < mu_min ≤ mu0 ≤ mu_max")
 
 
 @dataclass
@@ -102,7 +71,7 @@ class LMState:
 
 
 def lm_direction(
-    controller: RKNNController,
+    network: RKNNNetwork,
     problem: PredictionProblem,
     theta: torch.Tensor,
     c: torch.Tensor,
@@ -125,7 +94,7 @@ def lm_direction(
     Z = theta.shape[-1]
     if jacobian == "structured":
         if g is None:
-            _, g = controller.control_jacobian(theta, c, problem.derivatives)  # (B, R, Z)
+            _, g = network.control_jacobian(theta, c, problem.derivatives)  # (B, R, Z)
         m = jm.transpose(1, 2) @ jm  # (B, R, R)
         R = m.shape[-1]
         eye = torch.eye(R, dtype=m.dtype, device=m.device)
@@ -137,7 +106,7 @@ def lm_direction(
         dtheta = _cap(dtheta, max_step)
         e_lin = e + (jm @ (g @ dtheta.unsqueeze(-1))).squeeze(-1)
         return dtheta, e_lin
-    j, _ = batched_jacobian(lambda th: problem.residual(controller.control(th, c)), theta)
+    j, _ = batched_jacobian(lambda th: problem.residual(network.control(th, c)), theta)
     eye = torch.eye(Z, dtype=j.dtype, device=j.device)
     jtj = j.transpose(1, 2) @ j
     lam = mu * _scale(torch.diagonal(jtj, dim1=1, dim2=2).sum(-1), Z, damping, damping_floor)
@@ -177,7 +146,7 @@ class LMResult:
 
 
 def lm_update(
-    controller: RKNNController,
+    network: RKNNNetwork,
     problem: PredictionProblem,
     theta: torch.Tensor,
     c: torch.Tensor,
@@ -198,11 +167,11 @@ def lm_update(
     ``u, e, jm`` — u⁻ = f_NN(Θ⁻, C) with its ê and J_m — may be passed in when the caller has
     them already (the loop computes them for δu); otherwise they are computed here. So may
     ``g`` = ∂u/∂Θ at Θ⁻ (used by the first iteration of the structured path; the loop gets u⁻
-    and G from one :meth:`~rknn_torch.control.rknn.RKNNController.control_jacobian` pass).
+    and G from one :meth:`~rknn_torch.control.network.RKNNNetwork.control_jacobian` pass).
     ``state`` (μ, ν, counters) is updated in place. Returns Θ⁺ and u⁺ = f_NN(Θ⁺, C).
     """
     if u is None:
-        u = controller.control(theta, c)
+        u = network.control(theta, c)
     if e is None or jm is None:
         e, jm = problem.residual_and_jacobian(u)
     f_old = objective(e)
@@ -215,7 +184,7 @@ def lm_update(
             e, jm = problem.residual_and_jacobian(u)
             f_old = objective(e)
         dtheta, e_lin = lm_direction(
-            controller,
+            network,
             problem,
             theta,
             c,
@@ -229,7 +198,7 @@ def lm_update(
             g if it == 0 else None,
         )
         theta_new = theta + dtheta
-        u_new = controller.control(theta_new, c)
+        u_new = network.control(theta_new, c)
         f_new = objective(problem.residual(u_new))
         predicted = f_old - objective(e_lin)
         ratio = (f_old - f_new) / torch.clamp(predicted, min=torch.finfo(f_old.dtype).tiny)

@@ -152,7 +152,7 @@ def rbf_eval(wts: RBFWeights, v: torch.Tensor, fixed: FixedFeatures) -> torch.Te
 def _output(wts: RBFWeights, psi: torch.Tensor) -> torch.Tensor:
     """``K_r = Σ_s w_rs ψ_s (B, R)``: one op sequence for :func:`rbf_eval` and
     :func:`rbf_partials` (bit-identical K, so u from the controller's G pass equals u from
-    :meth:`~rknn_torch.control.rknn.RKNNController.control`)."""
+    :meth:`~rknn_torch.control.network.RKNNNetwork.control`)."""
     return (wts.w @ psi.unsqueeze(-1)).squeeze(-1)
 
 
@@ -202,7 +202,7 @@ def theta_gradient(
         [Σ_l C_l ∂K(l)/∂s]_{r,s}   = Σ_l (C_l a_l)[r,s] h_l[s]
 
     in Θ's layout (68). The controller's G = ∂u/∂Θ is of this form (see
-    :meth:`~rknn_torch.control.rknn.RKNNController.control_jacobian`). The result is written
+    :meth:`~rknn_torch.control.network.RKNNNetwork.control_jacobian`). The result is written
     in place (``out=``/``addcmul_``), so it is not itself differentiable by autograd; nothing
     differentiates G (the LM needs it only as a matrix).
     """

@@ -8,7 +8,7 @@ parameters may be estimated and within which physical bounds, and the scales the
 controller uses to work in O(1) coordinates.
 
 The simulated "real" plant and the RK model are the same class with different parameters
-and integration settings (see :mod:`rknn_torch.model` and :mod:`rknn_torch.simulator`).
+and integration settings (see :mod:`rknn_torch.model` and :mod:`rknn_torch.sim.simulator`).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ class HeldDynamics:
     :meth:`Plant.hold` builds one per call of :meth:`RKModel.step
     <rknn_torch.model.RKModel.step>`, ``step_sensitivity``, ``rollout`` and
     ``rollout_sensitivity``, and per :meth:`PlantSimulator.step
-    <rknn_torch.simulator.PlantSimulator.step>` (per substep where the true parameters vary in
+    <rknn_torch.sim.simulator.PlantSimulator.step>` (per substep where the true parameters vary in
     time), so a plant that returns its own subclass computes its parameter-only terms once
     instead of at each of the 4·K stages (the built-in plants do: measured, the three-tank ``f``
     drops from 20 to 8 ops at B = 1, where per-op dispatch sets the cost). This default delegates
@@ -87,6 +87,16 @@ class Plant(nn.Module):
         output_states:   indices of the measured states when ``g`` is the selection
                          ``y = x[:, output_states]`` (then ``H = ∂g/∂x`` is a constant and
                          :meth:`g_jac` needs no autograd); ``None`` for any other ``g``.
+        features:        the RK-NN controller's feature list Ω[n] for this plant
+                         (:mod:`rknn_torch.control.features`); ``None`` → :meth:`controller_features`'
+                         generic list.
+        operating_range: per output, the physical ``(lo, hi)`` set-point range in which a steady
+                         state with every input inside its bounds exists (random operating points
+                         and staircases of the stress study and of pretraining are drawn in it);
+                         ``None`` → ±1 ``y_scale`` around ``y_offset``.
+
+    Optional: ``casadi_rhs(x, u, p, ca)`` — ``f`` as a CasADi expression (``ca`` the casadi
+    module), which the do-mpc reference (:mod:`rknn_torch.baselines.dompc`) needs.
 
     Derivatives: :meth:`f_jac` and :meth:`g_jac` default to ``torch.func`` (correct for any
     ``f``/``g``); a plant may override them with hand-written partials, which the RK
@@ -114,6 +124,8 @@ class Plant(nn.Module):
     x0: ClassVar[tuple[float, ...]]
     u0: ClassVar[tuple[float, ...]]
     output_states: ClassVar[tuple[int, ...] | None] = None
+    features: ClassVar[tuple[str, ...] | None] = None
+    operating_range: ClassVar[tuple[tuple[float, float], ...] | None] = None
 
     def __init_subclass__(cls, **kwargs) -> None:
         """A subclass that redefines ``f`` (or ``g``) without its own ``f_jac`` (or
@@ -149,6 +161,21 @@ class Plant(nn.Module):
     @property
     def param_names(self) -> tuple[str, ...]:
         return tuple(s.name for s in self.params)
+
+    def controller_features(self) -> tuple[str, ...]:
+        """The RK-NN feature list Ω[n]: :attr:`features`, or for a plant without one the
+        three-tank pattern for every output, ``y1 … yQ`` then ``de_q e_q d2e_q`` per output (the
+        error, its first and second difference: the PID-like information the paper's lists hold)."""
+        if self.features is not None:
+            return tuple(self.features)
+        q = range(1, self.n_y + 1)
+        return tuple(f"y{i}" for i in q) + tuple(f for i in q for f in (f"de{i}", f"e{i}", f"d2e{i}"))
+
+    def output_range(self) -> tuple[tuple[float, float], ...]:
+        """:attr:`operating_range`, or ±1 ``y_scale`` around ``y_offset`` for a plant without one."""
+        if self.operating_range is not None:
+            return tuple((float(lo), float(hi)) for lo, hi in self.operating_range)
+        return tuple((o - s, o + s) for o, s in zip(self.y_offset, self.y_scale, strict=True))
 
     # ---- the model -------------------------------------------------------------------------
     def f(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:

@@ -169,6 +169,7 @@ class ThreeTank(Plant):
     x0 = (0.2, 0.15, 0.14299910804198854)
     u0 = (5.324744548906206e-05, 3.420923132183096e-05)
     output_states = (0, 1)
+    features = ("y1", "y2", "de1", "e1", "d2e1", "de2", "e2", "d2e2")  # the paper's Ω[n] (section 5)
 
     def __init__(self, flow_eps: float = 1e-4) -> None:
         super().__init__()
@@ -200,6 +201,27 @@ class ThreeTank(Plant):
     def _incidence(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(D, N)`` as tensors of ``like``'s dtype and device (cached by :meth:`Plant.as_tensor`)."""
         return self.as_tensor(_D, like), self.as_tensor(_N, like)
+
+    def casadi_rhs(self, x, u, p, ca, flow_eps: float | None = None):
+        """Eq. (77) as a CasADi expression (``x, u, p`` CasADi vectors in the order of the class;
+        ``ca`` the casadi module) — for the do-mpc reference. ``flow_eps`` defaults to the
+        plant's own; 0 gives the exact signed root."""
+        eps = self.flow_eps if flow_eps is None else flow_eps
+
+        def sroot(d):
+            if eps > 0:
+                return d * (d * d + eps**2) ** (-0.25)
+            return ca.sign(d) * ca.sqrt(ca.fabs(d))
+
+        h1, h2, h3 = x[0], x[1], x[2]
+        az13, az32, az10, az20, az30, area, sn, grav = (p[i] for i in range(8))
+        c = sn * ca.sqrt(2.0 * grav)
+        q13 = az13 * c * sroot(h1 - h3)
+        q32 = az32 * c * sroot(h3 - h2)
+        q10 = az10 * c * sroot(h1)
+        q20 = az20 * c * sroot(h2)
+        q30 = az30 * c * sroot(h3)
+        return ca.vertcat((u[0] - q13 - q10) / area, (u[1] + q32 - q20) / area, (q13 - q32 - q30) / area)
 
     def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Measured levels ``(h1, h2)``: ``(B, 2)``."""

@@ -135,6 +135,7 @@ class VanDeVusse(Plant):
     u0 = (22.72793544935542, -507.8067540928104)
 
     output_states = (1, 2)
+    features = ("y1", "y2", "de1", "d2e1", "de2", "d2e2")  # the paper's Ω[n] (section 5)
 
     T_floor = 200.0  # K, see the module docstring
 
@@ -159,6 +160,23 @@ class VanDeVusse(Plant):
     def hold(self, u: torch.Tensor, p: torch.Tensor) -> HeldVanDeVusse:
         """The dynamics with u and p held, their parameter terms computed once (:class:`HeldVanDeVusse`)."""
         return HeldVanDeVusse(self, u, p)
+
+    def casadi_rhs(self, x, u, p, ca):
+        """Eq. (81) as a CasADi expression (``x, u, p`` CasADi vectors in the order of the class;
+        ``ca`` the casadi module) — for the do-mpc reference; the same T guard as :meth:`f`."""
+        ca_, cb, temp = x[0], x[1], x[2]
+        k10, k20, k30, e1, e2, e3, dh1, dh2, dh3, ca0, t0, rho, cp = (p[i] for i in range(13))
+        dil, heat = u[0], u[1]
+        t_safe = ca.fmax(temp, self.T_floor)
+        r1 = k10 * ca.exp(-e1 / t_safe) * ca_
+        r2 = k20 * ca.exp(-e2 / t_safe) * cb
+        r3 = k30 * ca.exp(-e3 / t_safe) * ca_ * ca_
+        rcp = rho * cp
+        return ca.vertcat(
+            dil * (ca0 - ca_) - r1 - r3,
+            -dil * cb + r1 - r2,
+            (r1 * (-dh1) + r2 * (-dh2) + r3 * (-dh3)) / rcp + dil * (t0 - temp) + heat / rcp,
+        )
 
     def g(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Measured ``(C_B, T)``: ``(B, 2)``."""

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from torch.utils.tensorboard import SummaryWriter
 
-from .metrics import flatten_metrics
+from ..sim.metrics import flatten_metrics
 
 SCALAR_GROUPS = (
     "output",

@@ -23,20 +23,24 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from .checkpoint import load_controller, save_controller
-from .config import ControllerConfig, EKFConfig, EstimatorConfig, LoopConfig, ModelConfig, SimConfig
-from .control.features import PAPER_FEATURES, FeatureSpec
-from .control.lm import LMConfig
-from .jacobians import METHODS
-from .loop import GRID_KEYS, OPERATIONS, ClosedLoop, Trajectory, slice_trajectory
-from .metrics import compute_metrics, flatten_metrics
-from .plants import PLANTS, Plant, make_plant
-from .scenarios.cases import Case, SinusoidalLaw
-from .scenarios.references import make_reference
-
-
-class ConfigError(ValueError):
-    """A configuration value out of range; the message names the key and the constraint."""
+from ..checkpoint import save_controller
+from ..config import (
+    ConfigError,
+    ControllerConfig,
+    EKFConfig,
+    EstimatorConfig,
+    LMConfig,
+    ModelConfig,
+    RKNNConfig,
+    SimConfig,
+    require,
+)
+from ..control import GRID_KEYS, OPERATIONS, Controller
+from ..plants import PLANTS, Plant, make_plant
+from ..scenarios.cases import Case, ParameterLaw
+from ..scenarios.references import make_reference
+from ..sim import Simulation, Trajectory, compute_metrics, flatten_metrics, slice_trajectory
+from ..sim.trajectory import RECORDED
 
 
 def _plain(cfg: Any) -> dict:
@@ -45,11 +49,6 @@ def _plain(cfg: Any) -> dict:
     if is_dataclass(cfg):
         return asdict(cfg)
     return dict(cfg)
-
-
-def _require(ok: bool, key: str, constraint: str, value: Any) -> None:
-    if not ok:
-        raise ConfigError(f"{key}: must be {constraint}, got {value!r}")
 
 
 def check_keys(cfg: dict, schema: type | None = None, prefix: str = "") -> None:
@@ -73,164 +72,26 @@ def check_keys(cfg: dict, schema: type | None = None, prefix: str = "") -> None:
             check_keys(value, sub, full + ".")
 
 
-def validate(cfg: dict) -> None:
-    """Check every key and range constraint before any work starts (raises :class:`ConfigError`)."""
-    check_keys(cfg)
-    pname = cfg["plant"]["name"]
-    _require(pname in PLANTS, "plant.name", f"one of {sorted(PLANTS)}", pname)
-    plant = make_plant(pname)
-    c = cfg["controller"]
-    _require(c["horizon"] >= 1, "controller.horizon", "≥ 1 (K)", c["horizon"])
-    _require(c["neurons"] >= 1, "controller.neurons", "≥ 1 (S)", c["neurons"])
-    _require(c["sigma0"] > 1e-3, "controller.sigma0", "> σ_min = 1e-3 (σ₀ > 0)", c["sigma0"])
-    _require(c["T_c"] > 0, "controller.T_c", "> 0", c["T_c"])
-    _require(c["center_scale"] >= 0, "controller.center_scale", "≥ 0", c["center_scale"])
-    _require(c["bound_penalty"] >= 0, "controller.bound_penalty", "≥ 0", c["bound_penalty"])
-    _require(c["correction_reg"] >= 0, "controller.correction_reg", "≥ 0", c["correction_reg"])
-    _require(
-        c["feature_source"] in ("filtered", "measured"),
-        "controller.feature_source",
-        "'filtered' or 'measured'",
-        c["feature_source"],
+def rknn_config(cfg: dict) -> RKNNConfig:
+    """The controller's settings (controller, EKF, estimator, model) of a plain run config."""
+    c = dict(cfg["controller"])
+    c["lm"] = LMConfig(**c["lm"])
+    return RKNNConfig(
+        controller=ControllerConfig(**c),
+        ekf=EKFConfig(**cfg["ekf"]),
+        estimator=EstimatorConfig(**cfg["estimator"]),
+        model=ModelConfig(**cfg["model"]),
     )
-    _require(
-        c["correction_order"] in ("paper", "post"),
-        "controller.correction_order",
-        "'paper' or 'post'",
-        c["correction_order"],
-    )
-    if c["lam"] is not None:
-        _require(
-            len(c["lam"]) == plant.n_u and all(v >= 0 for v in c["lam"]),
-            "controller.lam",
-            f"{plant.n_u} values ≥ 0 (one per input)",
-            c["lam"],
-        )
-    if c["features"] is not None:
-        try:
-            FeatureSpec(tuple(c["features"]), plant.n_y, plant.n_u)
-        except ValueError as err:
-            raise ConfigError(f"controller.features: {err}") from None
-    lm = c["lm"]
-    _require(lm["mu_min"] > 0, "controller.lm.mu_min", "> 0", lm["mu_min"])
-    _require(
-        lm["mu_min"] <= lm["mu_max"],
-        "controller.lm.mu_min",
-        f"≤ controller.lm.mu_max = {lm['mu_max']} (lower bound above upper)",
-        lm["mu_min"],
-    )
-    _require(
-        lm["mu_min"] <= lm["mu0"] <= lm["mu_max"],
-        "controller.lm.mu0",
-        f"within [mu_min, mu_max] = [{lm['mu_min']}, {lm['mu_max']}]",
-        lm["mu0"],
-    )
-    _require(lm["iterations"] >= 1, "controller.lm.iterations", "≥ 1", lm["iterations"])
-    _require(lm["epsilon"] >= 0, "controller.lm.epsilon", "≥ 0", lm["epsilon"])
-    _require(lm["max_step"] >= 0, "controller.lm.max_step", "≥ 0 (0 = no cap)", lm["max_step"])
-    _require(
-        lm["stall_patience"] >= 0, "controller.lm.stall_patience", "≥ 0 (0 = never)", lm["stall_patience"]
-    )
-    _require(
-        lm["jacobian"] in ("structured", "full"),
-        "controller.lm.jacobian",
-        "'structured' or 'full'",
-        lm["jacobian"],
-    )
-    _require(
-        cfg["model"]["derivatives"] in METHODS,
-        "model.derivatives",
-        " or ".join(repr(m) for m in METHODS),
-        cfg["model"]["derivatives"],
-    )
-    case = cfg["case"]
-    ns = case["noise_std"]
-    _require(all(s >= 0 for s in ns), "case.noise_std", "≥ 0 (no negative noise)", ns)
-    _require(len(ns) in (0, plant.n_y), "case.noise_std", f"empty or {plant.n_y} values", ns)
-    for name in case["param_laws"]:
-        _require(
-            name in plant.param_names, f"case.param_laws.{name}", f"one of {list(plant.param_names)}", name
-        )
-    est = cfg["estimator"]["params"] if cfg["estimator"]["params"] is not None else case["estimate"]
-    for name in est:
-        _require(
-            name in plant.estimable,
-            "estimator.params" if cfg["estimator"]["params"] is not None else "case.estimate",
-            f"an estimable parameter of {pname} {list(plant.estimable)} (unknown parameter name)",
-            name,
-        )
-    g = cfg["estimator"]["gain"]
-    _require(0 < g <= 1, "estimator.gain", "in (0, 1]", g)
-    ref = cfg["reference"]
-    _require(
-        ref["kind"] in ("staircase", "sinusoid", "constant"),
-        "reference.kind",
-        "staircase|sinusoid|constant",
-        ref["kind"],
-    )
-    steps = cfg["steps"] if cfg["steps"] is not None else ref["steps"]
-    _require(steps >= 1, "steps", "≥ 1", steps)
-    _require(cfg["batch"] >= 1, "batch", "≥ 1", cfg["batch"])
-    from .faults import Fault
-
-    for i, f in enumerate(cfg.get("faults") or []):
-        try:
-            Fault(**f)
-        except (TypeError, ValueError) as err:
-            raise ConfigError(f"faults[{i}]: {err}") from None
-    _require(cfg.get("checkpoint_every", 0) >= 0, "checkpoint_every", "≥ 0", cfg.get("checkpoint_every"))
-    grid = active_grid(cfg)
-    for k, vals in grid.items():
-        _require(
-            k in GRID_KEYS, f"grid.{k}", f"one of {list(GRID_KEYS)} (a per-environment hyperparameter)", k
-        )
-        _require(len(vals) >= 1, f"grid.{k}", "a non-empty list", vals)
-        if k in ("sigma0",):
-            _require(all(v > 1e-3 for v in vals), f"grid.{k}", "> σ_min = 1e-3", vals)
-        elif k in ("T_c", "mu0"):
-            _require(all(v > 0 for v in vals), f"grid.{k}", "> 0", vals)
-        else:
-            _require(all(v >= 0 for v in vals), f"grid.{k}", "≥ 0", vals)
-    if grid:
-        _require(
-            cfg["batch"] == 1,
-            "batch",
-            "1 when a grid is given (one environment per grid point)",
-            cfg["batch"],
-        )
-    _require(cfg["logger"]["log_every"] >= 1, "logger.log_every", "≥ 1", cfg["logger"]["log_every"])
-    _require(cfg["dtype"] in ("float64", "float32"), "dtype", "'float64' or 'float32'", cfg["dtype"])
-    _require(cfg["sim"]["substeps"] >= 1, "sim.substeps", "≥ 1", cfg["sim"]["substeps"])
-    _require(cfg["model"]["substeps"] >= 1, "model.substeps", "≥ 1", cfg["model"]["substeps"])
-    from .integrators import TABLEAUX
-
-    _require(
-        cfg["model"]["tableau"] in TABLEAUX,
-        "model.tableau",
-        f"one of {sorted(TABLEAUX)}",
-        cfg["model"]["tableau"],
-    )
-    for key in ("q_std", "r_std", "p0_std", "x0_error"):
-        v = cfg["ekf"][key]
-        if v is None:
-            continue
-        n = plant.n_y if key == "r_std" else plant.n_x
-        _require(len(v) == n, f"ekf.{key}", f"{n} values", v)
-        if key != "x0_error":
-            _require(all(s >= 0 for s in v), f"ekf.{key}", "≥ 0", v)
-
-
-def build_reference(ref: dict):
-    kind = ref["kind"]
-    if kind == "staircase":
-        return make_reference(kind, times=ref["times"], levels=ref["levels"])
-    if kind == "sinusoid":
-        return make_reference(kind, offset=ref["offset"], amplitude=ref["amplitude"], period=ref["period"])
-    return make_reference(kind, value=ref["value"])
 
 
 def build_case(case: dict) -> Case:
-    laws = {n: SinusoidalLaw(**law) for n, law in case["param_laws"].items()}
+    """The :class:`~rknn_torch.scenarios.Case` of a plain ``case`` section."""
+    laws = {}
+    for n, law in case["param_laws"].items():
+        try:
+            laws[n] = ParameterLaw(**law)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"case.param_laws.{n}: {err}") from None
     return Case(
         name=case["name"],
         noise_std=tuple(case["noise_std"]),
@@ -239,21 +100,99 @@ def build_case(case: dict) -> Case:
     )
 
 
-def loop_config(cfg: dict) -> LoopConfig:
-    c = dict(cfg["controller"])
-    c["lm"] = LMConfig(**c["lm"])
-    return LoopConfig(
-        controller=ControllerConfig(**c),
-        ekf=EKFConfig(**cfg["ekf"]),
-        estimator=EstimatorConfig(**cfg["estimator"]),
-        sim=SimConfig(**cfg["sim"]),
-        model=ModelConfig(**cfg["model"]),
-        faults=[dict(f) for f in cfg.get("faults") or []],
-        seed=int(cfg["seed"]),
-        batch=int(cfg["batch"]),
-        dtype=cfg["dtype"],
-        device=cfg["device"],
+def build_reference(ref: dict):
+    """The reference object of a plain ``reference`` section; :class:`ConfigError` naming the key."""
+    kind = ref["kind"]
+    require(
+        kind in ("staircase", "sinusoid", "constant"), "reference.kind", "staircase|sinusoid|constant", kind
     )
+    try:
+        if kind == "staircase":
+            return make_reference(kind, times=ref["times"], levels=ref["levels"])
+        if kind == "sinusoid":
+            return make_reference(
+                kind, offset=ref["offset"], amplitude=ref["amplitude"], period=ref["period"]
+            )
+        return make_reference(kind, value=ref["value"])
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"reference: {err}") from None
+
+
+def operating_point(cfg: dict, plant: Plant) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """``plant.operating_point`` solved to a steady state ``(x0 (n_x,), u0 (n_u,))`` (physical), or
+    ``(None, None)`` for the plant's documented one; :class:`ConfigError` when there is none."""
+    op = cfg["plant"].get("operating_point")
+    if op is None:
+        return None, None
+    from ..plants.steady import operating_point as solve
+
+    require(len(op) == plant.n_y, "plant.operating_point", f"{plant.n_y} values (one per output)", op)
+    try:
+        x, u = solve(plant, torch.tensor([float(v) for v in op], dtype=torch.float64))
+    except ValueError as err:
+        raise ConfigError(f"plant.operating_point: {err}") from None
+    return x[0], u[0]
+
+
+def validate(cfg: dict) -> None:
+    """Check every key and range constraint before any work starts (raises :class:`ConfigError`)."""
+    check_keys(cfg)
+    pname = cfg["plant"]["name"]
+    require(pname in PLANTS, "plant.name", f"one of {sorted(PLANTS)}", pname)
+    plant = make_plant(pname)
+    rknn_config(cfg).validate(plant)
+    SimConfig(**cfg["sim"]).validate()
+    case = cfg["case"]
+    ns = case["noise_std"]
+    require(all(s >= 0 for s in ns), "case.noise_std", "≥ 0 (no negative noise)", ns)
+    require(len(ns) in (0, plant.n_y), "case.noise_std", f"empty or {plant.n_y} values", ns)
+    for name in case["param_laws"]:
+        require(
+            name in plant.param_names, f"case.param_laws.{name}", f"one of {list(plant.param_names)}", name
+        )
+    build_case(case)
+    if cfg["estimator"]["params"] is None:
+        for name in case["estimate"]:
+            require(
+                name in plant.estimable,
+                "case.estimate",
+                f"an estimable parameter of {pname} {list(plant.estimable)} (unknown parameter name)",
+                name,
+            )
+    build_reference(cfg["reference"])
+    steps = cfg["steps"] if cfg["steps"] is not None else cfg["reference"]["steps"]
+    require(steps >= 1, "steps", "≥ 1", steps)
+    require(cfg["batch"] >= 1, "batch", "≥ 1", cfg["batch"])
+    from ..sim.faults import Fault
+
+    for i, f in enumerate(cfg.get("faults") or []):
+        try:
+            Fault(**f)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"faults[{i}]: {err}") from None
+    require(cfg.get("checkpoint_every", 0) >= 0, "checkpoint_every", "≥ 0", cfg.get("checkpoint_every"))
+    grid = active_grid(cfg)
+    for k, vals in grid.items():
+        require(
+            k in GRID_KEYS, f"grid.{k}", f"one of {list(GRID_KEYS)} (a per-environment hyperparameter)", k
+        )
+        require(len(vals) >= 1, f"grid.{k}", "a non-empty list", vals)
+        if k in ("sigma0",):
+            require(all(v > 1e-3 for v in vals), f"grid.{k}", "> σ_min = 1e-3", vals)
+        elif k in ("T_c", "mu0"):
+            require(all(v > 0 for v in vals), f"grid.{k}", "> 0", vals)
+        else:
+            require(all(v >= 0 for v in vals), f"grid.{k}", "≥ 0", vals)
+    if grid:
+        require(
+            cfg["batch"] == 1,
+            "batch",
+            "1 when a grid is given (one environment per grid point)",
+            cfg["batch"],
+        )
+    require(cfg["logger"]["log_every"] >= 1, "logger.log_every", "≥ 1", cfg["logger"]["log_every"])
+    require(cfg["dtype"] in ("float64", "float32"), "dtype", "'float64' or 'float32'", cfg["dtype"])
+    operating_point(cfg, plant)
 
 
 def active_grid(cfg: dict) -> dict[str, list[float]]:
@@ -269,55 +208,46 @@ def grid_points(grid: dict[str, list[float]]) -> list[dict[str, float]]:
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(grid[k] for k in keys))]
 
 
-def build_loop(cfg: dict) -> tuple[ClosedLoop, Plant, Any]:
-    """Validate and build the closed loop of a plain (resolved) config dict.
+def batch_and_envs(cfg: dict) -> tuple[int, torch.Tensor | None, dict[str, torch.Tensor] | None]:
+    """``(B, env_ids, per_env)``: with ``cfg["grid"]`` one environment per grid point, every one with
+    environment id 0 (so each sees exactly the noise a separate run with the same seed sees)."""
+    grid = active_grid(cfg)
+    if not grid:
+        return int(cfg["batch"]), None, None
+    points = grid_points(grid)
+    per_env = {k: torch.tensor([p[k] for p in points], dtype=torch.float64) for k in grid}
+    return len(points), torch.zeros(len(points), dtype=torch.long), per_env
 
-    With ``cfg["grid"]`` the loop runs one environment per grid point, every one with
-    environment id 0 (so each sees exactly the noise a separate run with the same seed sees).
-    """
+
+def build_simulation(
+    cfg: dict, controller: str = "rknn", settings: Any = None
+) -> tuple[Simulation, Plant, Any]:
+    """Validate a plain (resolved) run config and build ``(simulation, plant, reference)`` with the
+    named controller (:func:`rknn_torch.app.factory.build_controller`)."""
+    from .factory import build_controller
+
     validate(cfg)
     plant = make_plant(cfg["plant"]["name"])
     reference = build_reference(cfg["reference"])
-    lc = loop_config(cfg)
-    grid = active_grid(cfg)
-    per_env, env_ids = None, None
-    if grid:
-        points = grid_points(grid)
-        lc.batch = len(points)
-        per_env = {k: torch.tensor([p[k] for p in points], dtype=torch.float64) for k in grid}
-        env_ids = torch.zeros(lc.batch, dtype=torch.long)
-    theta0 = None
-    if cfg["controller"]["init"]:
-        feats = tuple(cfg["controller"]["features"] or PAPER_FEATURES[plant.name])
-        ck = load_controller(cfg["controller"]["init"], plant.name, feats, lc.controller.neurons, lc.batch)
-        theta0 = ck["theta"]
-    loop = ClosedLoop(
-        plant, build_case(cfg["case"]), reference, lc, theta0=theta0, env_ids=env_ids, per_env=per_env
+    case = build_case(cfg["case"])
+    x0, u0 = operating_point(cfg, plant)
+    _, env_ids, _ = batch_and_envs(cfg)
+    ctrl: Controller = build_controller(controller, cfg, plant, settings=settings, x0=x0, u0=u0)
+    sim = Simulation(
+        ctrl,
+        case,
+        reference,
+        sim=SimConfig(**cfg["sim"]),
+        faults=[dict(f) for f in cfg.get("faults") or []],
+        seed=int(cfg["seed"]),
+        env_ids=env_ids,
     )
-    return loop, plant, reference
+    return sim, plant, reference
 
 
 def trajectory_payload(traj: Trajectory, plant: Plant) -> dict:
     """What a run saves for report.py: the trajectory tensors and the plant's signal metadata."""
-    data = {
-        k: getattr(traj, k)
-        for k in (
-            "t",
-            "y",
-            "y_meas",
-            "r",
-            "u",
-            "u_nn",
-            "du",
-            "theta_hat",
-            "theta_true",
-            "F",
-            "mu",
-            "theta",
-            "x",
-            "x_hat",
-        )
-    }
+    data = {k: getattr(traj, k) for k in ("t", *RECORDED)}
     data["times_ms"] = traj.times_ms
     data["counters"] = traj.counters
     meta = {
@@ -341,18 +271,17 @@ def _check_writable(out_dir: Path) -> None:
         raise PermissionError(f"output directory {out_dir} is not writable: {err}") from None
 
 
-CHECKPOINT_VERSION = 2
-"""2: the loop state holds the stall-restart state (``theta_init``, ``lm_state.stall_run``/``resets``)
-and the config ``model.derivatives``/``controller.lm.stall_patience``; version-1 checkpoints
-(before them) cannot be resumed exactly and are refused."""
+CHECKPOINT_VERSION = 3
+"""3: the state is the simulation's (true plant, last input and reading) with the controller's
+own inside it (observer, weights, LM); older checkpoints cannot be resumed exactly and are refused."""
 
 
-def save_checkpoint(path: Path, plain: dict, loop: ClosedLoop, traj: Trajectory, wall: float) -> None:
-    """Write the whole loop state and the trajectory so far, atomically (a kill leaves the old one)."""
+def save_checkpoint(path: Path, plain: dict, sim: Simulation, traj: Trajectory, wall: float) -> None:
+    """Write the whole simulation state and the trajectory so far, atomically (a kill leaves the old one)."""
     data = {
         "format_version": CHECKPOINT_VERSION,
         "config": plain,
-        "state": loop.state_dict(),
+        "state": sim.state_dict(),
         "traj": {f.name: getattr(traj, f.name) for f in dataclasses.fields(Trajectory)},
         "wall_s": wall,
     }
@@ -374,7 +303,7 @@ def load_checkpoint(run_dir: str | Path) -> dict:
     if ck["format_version"] != CHECKPOINT_VERSION:
         raise ValueError(
             f"resume: {path} has format version {ck['format_version']}, this rknn-torch writes and "
-            f"resumes version {CHECKPOINT_VERSION} (the loop state changed); rerun it from the start"
+            f"resumes version {CHECKPOINT_VERSION} (the saved state changed); rerun it from the start"
         )
     return ck
 
@@ -399,13 +328,13 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
     _check_writable(out_dir)
     if plain.get("threads"):
         torch.set_num_threads(int(plain["threads"]))
-    loop, plant, reference = build_loop(plain)
+    sim, plant, reference = build_simulation(plain)
     steps = int(plain["steps"] if plain["steps"] is not None else plain["reference"]["steps"])
     if ck is not None:
-        loop.load_state_dict(ck["state"])
+        sim.load_state_dict(ck["state"])
         prior = Trajectory(**ck["traj"])
         if not quiet:
-            print(f"resuming {plain['name']} at step {loop.n} of {steps} in {out_dir}")
+            print(f"resuming {plain['name']} at step {sim.n} of {steps} in {out_dir}")
     log = plain["logger"]
     every = int(plain.get("checkpoint_every") or 0)
 
@@ -415,18 +344,16 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
             from tqdm import tqdm
 
             # disable=None: no bar when stdout is not a terminal (CI logs, job launchers)
-            bar = tqdm(
-                total=steps, initial=loop.n, desc=plain["name"], unit="step", leave=False, disable=None
-            )
+            bar = tqdm(total=steps, initial=sim.n, desc=plain["name"], unit="step", leave=False, disable=None)
         except ImportError:  # pragma: no cover - tqdm is a dependency
             bar = None
     wall = time.perf_counter()
 
-    def on_checkpoint(lp: ClosedLoop, tr: Trajectory) -> None:
-        save_checkpoint(out_dir / "checkpoint.pt", plain, lp, tr, wall0 + time.perf_counter() - wall)
+    def on_checkpoint(s: Simulation, tr: Trajectory) -> None:
+        save_checkpoint(out_dir / "checkpoint.pt", plain, s, tr, wall0 + time.perf_counter() - wall)
 
-    traj = loop.run(
-        max(0, steps - loop.n),
+    traj = sim.run(
+        max(0, steps - sim.n),
         progress=(lambda n: bar.update(1)) if bar is not None else None,
         prior=prior,
         checkpoint_every=every,
@@ -436,7 +363,7 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
     if bar is not None:
         bar.close()
     if every:
-        save_checkpoint(out_dir / "checkpoint.pt", plain, loop, traj, wall)
+        save_checkpoint(out_dir / "checkpoint.pt", plain, sim, traj, wall)
 
     t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
     stretches = reference.stretches(t_grid)
@@ -458,14 +385,15 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
 
     payload = trajectory_payload(traj, plant)
     torch.save(payload, out_dir / "trajectory.pt")
+    ctrl = sim.controller
     save_controller(
         out_dir / "controller.pt",
-        loop.theta,
+        ctrl.theta,
         plant.name,
-        loop.features.names,
+        ctrl.features.names,
         plant.n_u,
-        loop.cfg.controller.neurons,
-        loop.cfg.controller.T_c,
+        ctrl.config.controller.neurons,
+        ctrl.config.controller.T_c,
         config=plain,
     )
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=True))
@@ -473,7 +401,7 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
 
     figs = {}
     if log["figures"]:
-        from .figures import close_all, make_figures
+        from ..figures import close_all, make_figures
 
         figs = make_figures(payload["traj"], payload["meta"], out_dir / "figures")
     if log["tensorboard"]:
@@ -514,4 +442,4 @@ def summary(metrics: dict, out_dir: Path) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["OPERATIONS", "ConfigError", "build_loop", "run", "summary", "validate", "flatten_metrics"]
+__all__ = ["OPERATIONS", "ConfigError", "build_simulation", "run", "summary", "validate"]

@@ -1,4 +1,4 @@
-"""Run metrics, computed from a :class:`~rknn_torch.loop.Trajectory` (schema in the README).
+"""Run metrics, computed from a :class:`~rknn_torch.sim.Trajectory` (schema in the README).
 
 Per output q (physical units), each as ``{"mean": …, "worst": …}`` over the B environments:
 
@@ -24,8 +24,9 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from .loop import OPERATIONS, Trajectory
-from .plants.base import Plant
+from ..control.protocol import OPERATIONS
+from ..plants.base import Plant
+from .trajectory import Trajectory
 
 
 def _agg(v: torch.Tensor) -> dict[str, float]:

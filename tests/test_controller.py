@@ -1,20 +1,21 @@
-"""The closed loop (paper section 4.3): tracking, batch independence, reproducibility, noise streams.
+"""The RK-NN controller in closed loop (paper section 4.3): tracking, batch independence,
+reproducibility, noise streams, sync-freedom.
 
-The loop costs ~30–40 ms per step at B = 1 on the 2-core machine, so the runs here are short:
-200 steps of the three tanks (T_s = 1 s), 150 of Van de Vusse (T_s = 0.01 h), 25 for the
-batch-independence checks. Tolerances are stated beside the errors measured when they were set.
+The runs are short — 200 steps of the three tanks (T_s = 1 s), 150 of Van de Vusse (T_s = 0.01 h),
+25 for the batch-independence checks — so the file stays fast. Tolerances are stated beside the
+errors measured when they were set.
 """
 
 from __future__ import annotations
 
 import pytest
 import torch
+from helpers import closed_loop
 from scipy import stats
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from rknn_torch.config import LoopConfig
+from rknn_torch.config import ModelConfig, RKNNConfig
 from rknn_torch.control.rbf import SIGMA_MIN
-from rknn_torch.loop import ClosedLoop
 from rknn_torch.noise import counter_normal
 from rknn_torch.scenarios import Case, Constant, SinusoidalLaw, Staircase
 
@@ -39,7 +40,7 @@ def assert_sane(tr, plant) -> None:
 # ---- tracking -------------------------------------------------------------------------------
 def test_three_tank_closed_loop_tracks_a_constant_reference_off_the_initial_steady_state():
     # start at the steady state h = (0.2, 0.15, 0.143) m; reference (0.25, 0.2) m: a 5 cm step
-    loop = ClosedLoop("three_tank", Case(), Constant((0.25, 0.2)), LoopConfig())
+    loop = closed_loop("three_tank", Case(), Constant((0.25, 0.2)))
     tr = loop.run(200)
     assert_sane(tr, loop.plant)
     err = (tr.y[0] - tr.r[0]).abs()
@@ -52,11 +53,11 @@ def test_three_tank_closed_loop_tracks_a_constant_reference_off_the_initial_stea
 def test_three_tank_closed_loop_follows_a_staircase_reference():
     # r1: 0.25 m, then 0.22 m from t = 100 s; r2 = 0.2 m throughout
     ref = Staircase(times=(0.0, 100.0), levels=((0.25, 0.22), (0.2,)))
-    loop = ClosedLoop("three_tank", Case(), ref, LoopConfig())
+    loop = closed_loop("three_tank", Case(), ref)
     tr = loop.run(200)
     assert_sane(tr, loop.plant)
     err = (tr.y[0] - tr.r[0]).abs()
-    K = loop.cfg.controller.horizon
+    K = loop.controller.config.controller.horizon
     # with controller.preview = True the prediction sees the switch K steps early; judging the first
     # stretch only up to 100 − K keeps the test valid for either setting (default: preview off).
     # measured: steps 70–94 max (9.5e-6, 1.9e-5) m; steps 170–199 max (1.9e-6, 2.6e-6) m; tolerance 1e-4 m
@@ -69,7 +70,7 @@ def test_three_tank_closed_loop_follows_a_staircase_reference():
 
 def test_van_de_vusse_closed_loop_tracks_a_constant_reference_off_the_initial_steady_state():
     # start at C_B = 0.95 mol/l, T = 407.25 K; reference C_B = 1.0 mol/l, T = 407.25 K
-    loop = ClosedLoop("van_de_vusse", Case(), Constant((1.0, 407.25)), LoopConfig())
+    loop = closed_loop("van_de_vusse", Case(), Constant((1.0, 407.25)))
     tr = loop.run(150)
     assert_sane(tr, loop.plant)
     err = (tr.y[0] - tr.r[0]).abs()
@@ -89,9 +90,9 @@ def test_van_de_vusse_network_stays_alive_after_the_transient():
     (‖J_m‖ ≈ 50–340 in scaled units); by step 7 both widths hit σ_min, ∂u/∂Θ ≡ 0 and the network
     was dead. The relative damping (μ·trace(JᵀJ)/Z, ``LMConfig.damping``) fixed it.
     """
-    loop = ClosedLoop("van_de_vusse", Case(), Constant((1.0, 407.25)), LoopConfig())
+    loop = closed_loop("van_de_vusse", Case(), Constant((1.0, 407.25)))
     tr = loop.run(30)
-    _, _, sigma = loop.controller.layout.split(tr.theta[0, -1:])
+    _, _, sigma = loop.controller.network.layout.split(tr.theta[0, -1:])
     assert float(sigma.min()) > 10 * SIGMA_MIN, f"expected RBF widths well above σ_min, got {sigma.tolist()}"
     rejected = tr.counters["lm_rejected"].item()
     assert rejected < 15, f"expected most LM steps accepted, {rejected} of 30 rejected"
@@ -117,18 +118,21 @@ NOISE_CASES = {
 @pytest.mark.parametrize("plant", sorted(NOISE_CASES))
 def test_environment_i_of_a_batch_equals_a_single_run_with_env_id_i(plant):
     """Environment i's trajectory must not depend on B: its noise (counter-based, by env id) and its
-    initial weights Θ0 (drawn per env id since f6c5e5b; the controller commit d78ccad drew Θ0 from one
-    torch.Generator over the whole batch, so env i's Θ0 changed with B) are functions of its id.
-    Measured: identical to the last bit."""
+    initial weights Θ0 (drawn per env id, not from one generator over the whole batch) are
+    functions of its id. Measured: identical to the last bit."""
     case, ref = NOISE_CASES[plant]
     steps = 25
-    batch = ClosedLoop(plant, case, ref, LoopConfig(batch=3, seed=11))
-    theta0 = batch.theta.clone()
+    batch = closed_loop(plant, case, ref, batch=3, seed=11)
+    theta0 = batch.controller.theta.clone()
     tr3 = batch.run(steps)
     for i in range(3):
-        single = ClosedLoop(plant, case, ref, LoopConfig(batch=1, seed=11), env_ids=torch.tensor([i]))
+        single = closed_loop(plant, case, ref, batch=1, seed=11, env_ids=torch.tensor([i]))
         torch.testing.assert_close(
-            single.theta[0], theta0[i], rtol=0, atol=1e-12, msg=f"env {i}: Θ0 should not depend on B"
+            single.controller.theta[0],
+            theta0[i],
+            rtol=0,
+            atol=1e-12,
+            msg=f"env {i}: Θ0 should not depend on B",
         )
         tr1 = single.run(steps)
         for name in FIELDS:
@@ -148,7 +152,7 @@ def test_same_seed_gives_the_same_run_and_another_seed_a_different_one():
     case, ref = NOISE_CASES["three_tank"]
 
     def run(seed: int):
-        return ClosedLoop("three_tank", case, ref, LoopConfig(batch=2, seed=seed)).run(15)
+        return closed_loop("three_tank", case, ref, batch=2, seed=seed).run(15)
 
     a, b, c = run(3), run(3), run(4)
     for name in FIELDS:
@@ -222,12 +226,10 @@ def test_analytic_and_torch_func_derivatives_give_the_same_closed_loop(plant, ca
     so it is compared over its first 20 steps; the three tanks stay within 1e-8 over 60."""
     import dataclasses
 
-    from rknn_torch.config import ModelConfig
-
     out = {}
     for method in ("analytic", "autograd"):
-        cfg = LoopConfig(batch=2, model=ModelConfig(derivatives=method))
-        out[method] = ClosedLoop(plant, case, Constant(ref), cfg).run(steps)
+        cfg = RKNNConfig(model=ModelConfig(derivatives=method))
+        out[method] = closed_loop(plant, case, Constant(ref), cfg, batch=2).run(steps)
     a, b = out["analytic"], out["autograd"]
     for name in ("u", "y", "x_hat", "theta", "theta_hat", "du"):
         va, vb = getattr(a, name), getattr(b, name)
@@ -258,21 +260,22 @@ class _SyncSpy(TorchDispatchMode):
 
 @pytest.mark.parametrize("plant", sorted(NOISE_CASES))
 def test_a_step_reads_no_value_back_to_the_host(plant):
-    """Issue 7: no host-device syncs in the step, so device=cuda runs it without stalls. Checked
-    on the CPU through the dispatcher: a step (EKF, estimator, features, δu, LM with its stall
-    restart, guards, a NaN reading and an actuator fault, the true plant) dispatches none of the
-    ops that read a value back (the only one found, a CPU-only early return in the stall restart,
-    was removed for this)."""
+    """No host-device syncs in a step, so device=cuda runs it without stalls. Checked on the CPU
+    through the dispatcher: a step (EKF, estimator, features, δu, LM with its stall restart,
+    guards, a NaN reading and an actuator fault, the true plant) dispatches none of the ops that
+    read a value back."""
     case, ref = NOISE_CASES[plant]
     faults = [
         {"kind": "nan", "start": 2, "length": 2, "envs": (1,)},
         {"kind": "stuck", "start": 3, "length": 2, "channel": 0},
     ]
-    loop = ClosedLoop(plant, case, ref, LoopConfig(batch=3, seed=5, faults=faults))
+    loop = closed_loop(plant, case, ref, batch=3, seed=5, faults=faults)
     r_grid = loop.reference_grid(8)
     loop.step(r_grid, {})  # the first step has its own set-up
     with _SyncSpy() as spy:
         for _ in range(5):
             loop.step(r_grid, {})
     assert spy.hits == [], f"{plant}: a step read values back to the host: {sorted(set(spy.hits))}"
-    assert int(loop.meas_faults.sum()) > 0, "the NaN reading should have been seen (the test covers it)"
+    assert int(loop.controller.meas_faults.sum()) > 0, (
+        "the NaN reading should have been seen (the test covers it)"
+    )

@@ -1,9 +1,10 @@
 """Structured-config schema of a run, registered in Hydra's ConfigStore.
 
-The dataclasses of :mod:`rknn_torch.config` are reused for the controller, EKF, estimator and
-simulator; this module adds the plant, case, reference and logger groups and the run's root.
-Registered here (inside the package, not in a script) so that ``compose()`` in tests finds it.
-A typo or a wrong type in ``conf/`` or on the command line fails with the full key.
+The dataclasses of :mod:`rknn_torch.config` are reused for the controller, EKF, estimator, model
+and simulator — they hold every default, and ``conf/`` only what differs; this module adds the
+plant, case, reference and logger groups and the run's root. Registered here (inside the package,
+not in a script) so that ``compose()`` in tests finds it. A typo or a wrong type in ``conf/`` or on
+the command line fails with the full key.
 """
 
 from __future__ import annotations
@@ -13,16 +14,21 @@ from typing import Any
 
 from hydra.core.config_store import ConfigStore
 
-from .config import ControllerConfig, EKFConfig, EstimatorConfig, ModelConfig, SimConfig
+from ..config import ControllerConfig, EKFConfig, EstimatorConfig, ModelConfig, SimConfig
 
 
 @dataclass
 class LawConfig:
-    """θ(t) = offset + amplitude sin(2π t / period), t in the plant's time unit."""
+    """A true parameter's law of time t (plant time unit; :class:`rknn_torch.scenarios.ParameterLaw`):
+    ``sinusoid`` offset + amplitude sin(2π t / period); ``step`` offset + amplitude·[t ≥ start];
+    ``ramp`` offset + amplitude·clip((t − start)/duration, 0, 1)."""
 
     offset: float = 0.0
     amplitude: float = 0.0
     period: float = 1.0
+    kind: str = "sinusoid"
+    start: float = 0.0
+    duration: float = 1.0
 
 
 @dataclass
@@ -30,6 +36,9 @@ class PlantConfig:
     """Which plant, and the paper's per-plant scenario data the case/reference groups use."""
 
     name: str = "three_tank"
+    # start at the steady state whose outputs are these (physical, one per output), solved from
+    # f(x, u) = 0, g(x) = y with the nominal parameters; None → the plant's documented steady state
+    operating_point: list[float] | None = None
     noise_std: list[float] = field(default_factory=list)  # the paper's noise case, per output
     uncertain: dict[str, LawConfig] = field(default_factory=dict)  # the paper's uncertain case
     staircase: dict[str, Any] = field(default_factory=dict)  # {times, levels, steps}
@@ -70,7 +79,7 @@ class LoggerConfig:
 
 @dataclass
 class FaultConfig:
-    """One scheduled fault (see :mod:`rknn_torch.faults`)."""
+    """One scheduled fault (see :mod:`rknn_torch.sim.faults`)."""
 
     kind: str = "nan"  # nan | inf | frozen | spike | stuck | saturated
     start: int = 0  # first step
@@ -84,7 +93,7 @@ class FaultConfig:
 class GridConfig:
     """The vectorised sweep: values per hyperparameter (empty = not swept). Their cartesian product
     is laid over the batch, one environment per grid point, all with the same noise stream, in one
-    process (``rknn_torch.loop.GRID_KEYS``; ``lam`` applies to every input)."""
+    process (``rknn_torch.control.GRID_KEYS``; ``lam`` applies to every input)."""
 
     lam: list[float] = field(default_factory=list)
     T_c: list[float] = field(default_factory=list)

@@ -34,7 +34,7 @@ def report(paths: list[str | Path], out: str | Path, figures: bool = True) -> Pa
     out = Path(out)
     rows = collect_runs(runs)
     if figures:
-        from .figures import close_all, make_figures
+        from ..figures import close_all, make_figures
 
         for row, d in zip(rows, runs, strict=True):
             tf = d / "trajectory.pt"

@@ -15,7 +15,7 @@ from typing import Any
 
 from hydra.experimental.callback import Callback
 
-from .metrics import flatten_metrics
+from ..sim.metrics import flatten_metrics
 
 #: the metric columns of a summary (flattened keys; ``*`` = every output / input / parameter)
 SUMMARY_METRICS = (

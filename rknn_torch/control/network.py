@@ -21,8 +21,8 @@ from ..integrators import RK4, ButcherTableau, get_tableau, rk_advance, rk_combi
 from .rbf import FixedFeatures, RBFLayout, RBFWeights, rbf_eval, rbf_partials, theta_gradient
 
 
-class RKNNController(nn.Module):
-    """Batched RK-NN control law ``u[n] = f_NN(Θ, C[n])``.
+class RKNNNetwork(nn.Module):
+    """The RK-NN network: the batched control law ``u[n] = f_NN(Θ, C[n])``.
 
     Args:
         n_u: R, the number of control inputs.

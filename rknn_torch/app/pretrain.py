@@ -8,7 +8,7 @@ with ``controller.init=<path>``.
 
 Design (three phases; each logged to TensorBoard and shown on the progress bar):
 
-1. **Collect.** The same closed loop as a run (:class:`~rknn_torch.loop.ClosedLoop`: EKF, u⁻,
+1. **Collect.** The same closed loop as a run (:class:`~rknn_torch.sim.Simulation` of the RK-NN controller: EKF, u⁻,
    K-step prediction, δu, one trust-region LM step per sampling step, u* applied) over
    ``pretrain.batch`` environments for ``pretrain.steps`` steps, with
 
@@ -97,17 +97,15 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from .checkpoint import load_controller, save_controller
-from .config import SimConfig
-from .control.features import PAPER_FEATURES
-from .control.objective import PredictionProblem, objective
-from .control.rknn import RKNNController
-from .jacobians import batched_jacobian
-from .loop import ClosedLoop, Trajectory
-from .noise import counter_normal
-from .plants import Plant, make_plant
+from ..checkpoint import load_controller, save_controller
+from ..config import SimConfig
+from ..control import RKNNController, RKNNNetwork
+from ..control.objective import PredictionProblem, objective
+from ..jacobians import batched_jacobian
+from ..noise import counter_normal
+from ..plants import Plant, make_plant
+from ..sim import PlantSimulator, Simulation, Trajectory
 from .schema import CommonConfig
-from .simulator import PlantSimulator
 
 # noise streams of the pretraining draws (the loop uses 1: measurement noise, 2: initial Θ)
 _STREAM_LEVEL = 11
@@ -346,51 +344,64 @@ class _FeatureRecorder:
         return c
 
 
-def run_cold_start(loop: ClosedLoop, seed: int = 0) -> torch.Tensor:
+def run_cold_start(ctrl: RKNNController, seed: int = 0) -> torch.Tensor:
     """The Θ ``(1, Z)`` a default run (``seed`` 0, environment 0) starts from: W = 0, centres
-    around [u0; 0] (the plant's documented steady input), widths σ0 — as ``ClosedLoop`` draws it."""
-    cc, pl, lay = loop.cfg.controller, loop.plant, loop.controller.layout
+    around [u0; 0] (the plant's documented steady input), widths σ0 — as the controller draws it."""
+    cc, pl, lay = ctrl.config.controller, ctrl.plant, ctrl.network.layout
     normals = counter_normal(
-        seed, torch.zeros(1, dtype=torch.long), 0, lay.R * lay.S + lay.S * lay.N, stream=2, dtype=loop.dtype
+        seed, torch.zeros(1, dtype=torch.long), 0, lay.R * lay.S + lay.S * lay.N, stream=2, dtype=ctrl.dtype
     )
-    offset = torch.zeros(loop.features.n_features, dtype=loop.dtype)
-    offset[: pl.n_u] = pl.scale_u(pl.steady_state(1, loop.dtype)[1])[0]
-    return loop.controller.init_weights(
+    offset = torch.zeros(ctrl.features.n_features, dtype=ctrl.dtype)
+    offset[: pl.n_u] = pl.scale_u(pl.steady_state(1, ctrl.dtype)[1])[0]
+    return ctrl.network.init_weights(
         normals, cc.sigma0, cc.center_scale, cc.weight_scale, center_offset=offset
     )
 
 
-def nominal_model_truth(loop: ClosedLoop) -> PlantSimulator:
-    """The "true plant" of pretraining: the loop's own RK model with the nominal parameters."""
-    pl = loop.model.plant
+def nominal_model_truth(ctrl: RKNNController) -> PlantSimulator:
+    """The "true plant" of pretraining: the controller's own RK model with the nominal parameters."""
+    pl = ctrl.model.plant
     return PlantSimulator(
         pl,
-        pl.nominal_params(loop.batch, loop.dtype, loop.device),
-        substeps=loop.model.substeps,
-        tableau=loop.model.tableau,
+        pl.nominal_params(ctrl.batch, ctrl.dtype, ctrl.device),
+        substeps=ctrl.model.substeps,
+        tableau=ctrl.model.tableau,
     )
 
 
 def make_loop(
     plain: dict, plant: Plant, scenario: Scenario, env_ids: torch.Tensor, theta0: torch.Tensor | None
-) -> ClosedLoop:
+) -> Simulation:
     """A closed loop over the scenario's environments with the nominal model as the truth."""
-    from .runner import build_case, loop_config
+    from .runner import build_case, rknn_config
 
-    lc = loop_config({**plain, "sim": vars(SimConfig()), "batch": env_ids.shape[0]})
-    loop = ClosedLoop(
-        plant, build_case(plain["case"]), scenario.reference, lc, theta0=theta0, env_ids=env_ids
+    case = build_case(plain["case"])
+    ctrl = RKNNController(
+        plant,
+        rknn_config(plain),
+        batch=env_ids.shape[0],
+        noise_std=tuple(case.noise_std),
+        estimate=tuple(case.estimate),
+        theta0=theta0,
+        seed=int(plain["seed"]),
+        env_ids=env_ids,
+        dtype=plain["dtype"],
+        device=plain["device"],
     )
-    loop.sim = nominal_model_truth(loop)
-    x0 = scenario.x0.to(dtype=loop.dtype, device=loop.device)
-    u0 = scenario.u0.to(dtype=loop.dtype, device=loop.device)
-    loop.x = x0.clone()
-    loop.ekf.x = x0.clone()
-    loop.ekf.x_prior, loop.ekf.x_post = x0.clone(), x0.clone()
-    loop.x_hat_prev = x0.clone()
-    loop.u_prev = u0.clone()
-    loop.u_net = u0.clone()
-    return loop
+    x0 = scenario.x0.to(dtype=ctrl.dtype, device=ctrl.device)
+    u0 = plant.unscale_u(scenario.u0.to(dtype=ctrl.dtype, device=ctrl.device))
+    sim = Simulation(
+        ctrl,
+        case,
+        scenario.reference,
+        sim=SimConfig(),
+        seed=int(plain["seed"]),
+        env_ids=env_ids,
+        x0=x0,
+        u0=u0,
+    )
+    sim.sim = nominal_model_truth(ctrl)
+    return sim
 
 
 @dataclass
@@ -403,15 +414,15 @@ class Samples:
     r: torch.Tensor  # (M, K, Q) scaled references of the horizon
 
     def problem(
-        self, loop: ClosedLoop, idx: torch.Tensor | None = None
+        self, ctrl: RKNNController, idx: torch.Tensor | None = None
     ) -> tuple[PredictionProblem, torch.Tensor]:
         c, x, p, r = self.c, self.x, self.p, self.r
         if idx is not None:
             c, x, p, r = c[idx], x[idx], p[idx], r[idx]
-        R = loop.plant.n_u
-        sl = loop.sqrt_lam if loop.sqrt_lam.dim() == 1 else loop.sqrt_lam[:1]
+        R = ctrl.plant.n_u
+        sl = ctrl.sqrt_lam if ctrl.sqrt_lam.dim() == 1 else ctrl.sqrt_lam[:1]
         problem = PredictionProblem(
-            loop.model, x, p, r, c[:, :R], sl, loop.sqrt_bound, loop.cfg.model.derivatives
+            ctrl.model, x, p, r, c[:, :R], sl, ctrl.sqrt_bound, ctrl.config.model.derivatives
         )
         return problem, c
 
@@ -419,26 +430,27 @@ class Samples:
         return self.c.shape[0]
 
 
-def collect(loop: ClosedLoop, steps: int, progress=None) -> tuple[Trajectory, Samples]:
+def collect(loop: Simulation, steps: int, progress=None) -> tuple[Trajectory, Samples]:
     """Run the loop and return its trajectory and the pooled objective samples."""
-    rec = _FeatureRecorder(loop.features)
-    loop.features = rec
+    ctrl = loop.controller
+    rec = _FeatureRecorder(ctrl.features)
+    ctrl.features = rec
     try:
         r_grid = loop.reference_grid(steps)
         traj = loop.run(steps, progress=progress)
     finally:
-        loop.features = rec.spec
+        ctrl.features = rec.spec
     if len(rec.log) != steps:
         raise RuntimeError(f"pretrain: recorded {len(rec.log)} feature vectors for {steps} steps")
     c = torch.stack(rec.log, dim=1)  # (B, T, N)
-    pl, K = loop.plant, loop.cfg.controller.horizon
+    pl, K = loop.plant, ctrl.config.controller.horizon
     r_s = pl.scale_y(r_grid)
-    if loop.cfg.controller.preview:
+    if ctrl.config.controller.preview:
         r = torch.stack([r_s[:, n + 1 : n + K + 1] for n in range(steps)], dim=1)
     else:
         r = r_s[:, :steps].unsqueeze(2).expand(-1, -1, K, -1)
     B = loop.batch
-    p = loop.p_hat.unsqueeze(1).expand(B, steps, -1)
+    p = ctrl.p_hat.unsqueeze(1).expand(B, steps, -1)
     samples = Samples(
         c=c.reshape(B * steps, -1),
         x=traj.x_hat.reshape(B * steps, -1),
@@ -450,7 +462,7 @@ def collect(loop: ClosedLoop, steps: int, progress=None) -> tuple[Trajectory, Sa
 
 # ---- the pooled fit ---------------------------------------------------------------------------
 def pooled_loss(
-    controller: RKNNController, problem: PredictionProblem, c: torch.Tensor, theta: torch.Tensor
+    controller: RKNNNetwork, problem: PredictionProblem, c: torch.Tensor, theta: torch.Tensor
 ) -> torch.Tensor:
     """Mean K-step objective of each candidate ``theta (C, Z)`` over the samples: ``(C,)``."""
     M = c.shape[0]
@@ -468,7 +480,7 @@ class FitResult:
 
 
 def pooled_lm(
-    controller: RKNNController,
+    controller: RKNNNetwork,
     problem: PredictionProblem,
     c: torch.Tensor,
     theta: torch.Tensor,
@@ -557,7 +569,8 @@ def _plain(cfg: Any) -> dict:
 
 def validate_pretrain(plain: dict) -> None:
     """Check the configuration before any work (the runs' checks plus the ``pretrain`` section)."""
-    from .runner import ConfigError, validate
+    from ..config import ConfigError
+    from .runner import validate
     from .schema import RunConfig
 
     base = OmegaConf.to_container(OmegaConf.structured(RunConfig), resolve=True)
@@ -639,7 +652,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     env_ids = torch.arange(st.batch)
     theta_start = None
     if plain["controller"]["init"]:
-        feats = tuple(plain["controller"]["features"] or PAPER_FEATURES[plant.name])
+        feats = tuple(plain["controller"]["features"] or plant.controller_features())
         ck = load_controller(
             plain["controller"]["init"], plant.name, feats, plain["controller"]["neurons"], st.batch
         )
@@ -654,8 +667,9 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         scen = random_scenario(plant, lo, hi, st.steps, seed + 7919 * rnd, env_ids, st)
         theta0 = theta_start if theta is None else theta.expand(st.batch, -1).clone()
         loop = make_loop(plain, plant, scen, env_ids, theta0)
+        ctrl = loop.controller
         if cold_theta is None:
-            cold_theta = run_cold_start(loop) if theta_start is None else theta_start[:1].clone()
+            cold_theta = run_cold_start(ctrl) if theta_start is None else theta_start[:1].clone()
         tc = time.perf_counter()
         traj, samples = collect(loop, st.steps, progress=tick)
         t_collect = time.perf_counter() - tc
@@ -670,12 +684,12 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         M = len(samples)
         gen = torch.Generator().manual_seed(seed + rnd)
         idx = torch.randperm(M, generator=gen)[: st.fit_samples] if 0 < st.fit_samples < M else None
-        prob, c = samples.problem(loop, idx)
+        prob, c = samples.problem(ctrl, idx)
         # candidates: [each environment's final Θ (fit_start=best)], the cold start, the previous fit
-        finals = [loop.theta] if st.fit_start == "best" else []
-        cands = torch.cat([*finals, cold_theta.to(loop.theta)] + ([theta] if theta is not None else []))
+        finals = [ctrl.theta] if st.fit_start == "best" else []
+        cands = torch.cat([*finals, cold_theta.to(ctrl.theta)] + ([theta] if theta is not None else []))
         n_fin = finals[0].shape[0] if finals else 0
-        scores = pooled_loss(loop.controller, prob, c, cands)
+        scores = pooled_loss(ctrl.network, prob, c, cands)
         scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, math.inf))
         best = int(scores.argmin())
 
@@ -688,7 +702,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
 
         start_loss = float(scores[best])
         fit = pooled_lm(
-            loop.controller,
+            ctrl.network,
             prob,
             c,
             cands[best : best + 1],
@@ -724,13 +738,13 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         if bar is not None:
             bar.set_description(f"pretrain {plant.name}: validate")
         theta, summary["validation"] = _validate(
-            plain, plant, lo, hi, st, seed, cold_theta, theta, loop.controller.layout, writer, tick
+            plain, plant, lo, hi, st, seed, cold_theta, theta, ctrl.network.layout, writer, tick
         )
     wall = time.perf_counter() - wall
     if bar is not None:
         bar.close()
     summary["wall_s"] = wall
-    feats = tuple(plain["controller"]["features"] or PAPER_FEATURES[plant.name])
+    feats = tuple(plain["controller"]["features"] or plant.controller_features())
     path = save_controller(
         out_dir / "controller.pt",
         theta,

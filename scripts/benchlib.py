@@ -7,7 +7,7 @@ What is measured (each section independent, all written to ``bench.md`` and ``be
 - **Table 3** (paper section 5.3): for each plant and case (nominal, noise, uncertain — the paper's
   case settings of ``conf/plant/*.yaml`` through the ``experiment/`` configs) one environment
   runs ``table_steps`` sampling steps; the loop times every operation of
-  :data:`rknn_torch.loop.OPERATIONS` per step (``times`` of :meth:`ClosedLoop.step`, the same
+  :data:`rknn_torch.control.OPERATIONS` per step (``times`` of :meth:`Simulation.step`, the same
   numbers ``Trajectory.times_ms`` holds). Reported: median and maximum per operation and for
   the total (the sum of the operations in each step — the true plant's simulation is not part
   of the controller and is reported apart), beside the paper's maxima and the ratio. The first
@@ -64,7 +64,13 @@ from typing import Any
 
 import torch
 
-from .loop import OPERATIONS
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(ROOT))
+
+from rknn_torch.app.compose import compose_config  # noqa: E402
+from rknn_torch.app.runner import build_simulation  # noqa: E402
+from rknn_torch.control import OPERATIONS  # noqa: E402
 
 PLANT_NAMES = ("three_tank", "van_de_vusse")
 CASES = ("nominal", "noise", "uncertain")
@@ -91,7 +97,7 @@ TABLE3_ROWS = (
     ("misc", "Miscellaneous tasks"),
     ("total", "Total loop time"),
 )
-"""Table 3's rows in the paper's order: the keys of :data:`rknn_torch.loop.OPERATIONS` + total."""
+"""Table 3's rows in the paper's order: the keys of :data:`rknn_torch.control.OPERATIONS` + total."""
 
 PAPER_TABLE3_MS: dict[str, dict[str, dict[str, float | None]]] = {
     "three_tank": {
@@ -294,19 +300,6 @@ def machine_info(device: str = "cpu") -> dict:
     return info
 
 
-def compose_config(overrides: Sequence[str] = (), conf_dir: str | Path | None = None) -> dict:
-    """The plain, resolved run config of ``conf/config.yaml`` with Hydra ``overrides``."""
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
-
-    from . import schema  # noqa: F401  (registers the structured-config schema)
-
-    conf = Path(conf_dir) if conf_dir is not None else Path(__file__).resolve().parents[1] / "conf"
-    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=list(overrides))
-    return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
-
-
 def case_config(plant: str, case: str, seed: int = 0) -> dict:
     """The paper's scenario for (plant, case) through its experiment config, without loggers."""
     return compose_config([f"experiment={EXPERIMENTS[(plant, case)]}", "logger=none", f"seed={seed}"])
@@ -369,13 +362,11 @@ def table3_case(
 
     Returns ``{"plant", "case", "steps", "skip_first", "ops": {op: {median, p99, max}}, "total",
     "plant_sim", "step_wall", "first_step_ms", "paper", "ratio_max"}`` (ms). ``total`` is, per
-    step, the sum of :data:`~rknn_torch.loop.OPERATIONS`; ``step_wall`` the whole
-    :meth:`ClosedLoop.step` with device synchronisation. ``budget_s`` > 0 stops the run early.
+    step, the sum of :data:`~rknn_torch.control.OPERATIONS`; ``step_wall`` the whole
+    :meth:`Simulation.step` with device synchronisation. ``budget_s`` > 0 stops the run early.
     """
-    from .runner import build_loop
-
     cfg = point_config(case_config(plant, case, seed), 1, dtype, "structured", device)
-    loop, _, _ = build_loop(cfg)
+    loop, _, _ = build_simulation(cfg)
     r_grid = loop.reference_grid(steps)
     per_op: dict[str, list[float]] = {k: [] for k in (*OPERATIONS, "plant")}
     wall: list[float] = []
@@ -415,7 +406,7 @@ def table3_case(
         "first_step_ms": wall[0] if wall else math.nan,
         "paper": paper,
         "ratio_max": ratio,
-        "nonfinite_steps": int(loop.nonfinite.sum()),
+        "nonfinite_steps": int(loop.counters()["nonfinite_steps"].sum()),
         "wall_s": time.perf_counter() - started,
     }
 
@@ -447,8 +438,6 @@ def measure_point(spec: dict) -> dict:
     ``compile`` (bool) and labels (``plant``, ``case``). Never raises for a run-time failure: the
     result's ``status`` is ``"ok"``, ``"OOM"``, ``"skipped: too slow (…)"`` or ``"error: …"``.
     """
-    from .runner import build_loop
-
     cfg = spec["cfg"]
     device = cfg["device"]
     B = int(cfg["batch"])
@@ -476,7 +465,7 @@ def measure_point(spec: dict) -> dict:
     loop = None
     try:
         t0 = time.perf_counter()
-        loop, _, _ = build_loop(cfg)
+        loop, _, _ = build_simulation(cfg)
         sync(device)
         res["build_s"] = time.perf_counter() - t0
         res["rss_after_build_kib"] = maxrss_kib()
@@ -584,7 +573,7 @@ def run_row(specs: Sequence[dict], measure: Callable[[dict], dict], budget_s: fl
 # ---- subprocess workers ---------------------------------------------------------------------
 def _worker_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(ROOT)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.update(extra or {})
     return env
@@ -593,14 +582,14 @@ def _worker_env(extra: dict[str, str] | None = None) -> dict[str, str]:
 def run_worker(
     job: dict, timeout_s: float, env: dict[str, str] | None = None
 ) -> tuple[list[dict], str | None, str]:
-    """Run ``python -m rknn_torch.bench worker`` on ``job`` (a JSON spec on stdin).
+    """Run ``python scripts/benchlib.py worker`` on ``job`` (a JSON spec on stdin).
 
     Returns the points it reported (one ``BENCH_POINT`` line each, as they finish), the reason
     it ended early (None = normal exit; ``"OOM (killed by signal 9)"``, ``"timeout"``, …) and the
     tail of its other output.
     """
     proc = subprocess.Popen(
-        [sys.executable, "-m", "rknn_torch.bench", "worker"],
+        [sys.executable, str(Path(__file__).resolve()), "worker"],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -627,7 +616,7 @@ def run_worker(
 
 
 def _worker_main() -> None:
-    """Entry of ``python -m rknn_torch.bench worker``: a job spec on stdin, points on stdout."""
+    """Entry of ``python scripts/benchlib.py worker``: a job spec on stdin, points on stdout."""
     job = json.loads(sys.stdin.read())
     if job.get("threads"):
         torch.set_num_threads(int(job["threads"]))
@@ -768,15 +757,15 @@ def compile_hot_paths(**compile_kwargs) -> Callable[[], None]:
     Compiled: ``jacobians.state_jacobian``/``output_jacobian`` as the EKF calls them,
     ``param_jacobian`` as the estimator calls it, ``PredictionProblem.residual_and_jacobian``
     (ŷ, ê, J_m) and ``residual`` (the LM's trial), ``control.lm.lm_direction`` (the LM
-    solve), ``RKNNController.control_jacobian`` (u⁻ and G) and ``RKNNController.control`` (u⁺). The loop's bookkeeping stays
+    solve), ``RKNNNetwork.control_jacobian`` (u⁻ and G) and ``RKNNNetwork.control`` (u⁺). The loop's bookkeeping stays
     eager, so the per-operation timers keep working. For a benchmark process only: it patches
     module attributes of this process.
     """
-    from .control import lm as lm_mod
-    from .control.objective import PredictionProblem
-    from .control.rknn import RKNNController
-    from .estimation import ekf as ekf_mod
-    from .estimation import param_estimator as pe_mod
+    from rknn_torch.control import RKNNNetwork
+    from rknn_torch.control import lm as lm_mod
+    from rknn_torch.control.objective import PredictionProblem
+    from rknn_torch.estimation import ekf as ekf_mod
+    from rknn_torch.estimation import param_estimator as pe_mod
 
     kw = {"dynamic": False, **compile_kwargs}
     saved = [
@@ -786,8 +775,8 @@ def compile_hot_paths(**compile_kwargs) -> Callable[[], None]:
         (lm_mod, "lm_direction", lm_mod.lm_direction),
         (PredictionProblem, "residual_and_jacobian", PredictionProblem.residual_and_jacobian),
         (PredictionProblem, "residual", PredictionProblem.residual),
-        (RKNNController, "control", RKNNController.control),
-        (RKNNController, "control_jacobian", RKNNController.control_jacobian),
+        (RKNNNetwork, "control", RKNNNetwork.control),
+        (RKNNNetwork, "control_jacobian", RKNNNetwork.control_jacobian),
     ]
     for owner, name, fn in saved:
         setattr(owner, name, torch.compile(fn, **kw))
@@ -876,10 +865,8 @@ def profile_step(
     """
     from torch.profiler import ProfilerActivity, profile
 
-    from .runner import build_loop
-
     cfg = point_config(case_config(plant, case), batch, dtype, jacobian, device)
-    loop, _, _ = build_loop(cfg)
+    loop, _, _ = build_simulation(cfg)
     r_grid = loop.reference_grid(warmup + 3)
     tm: dict[str, float] = {}
     for _ in range(warmup):
@@ -1266,4 +1253,4 @@ if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "worker":
         _worker_main()
     else:
-        sys.exit("usage: python -m rknn_torch.bench worker  (the benchmark's CLI is scripts/bench.py)")
+        sys.exit("usage: python scripts/benchlib.py worker  (the benchmark's CLI is scripts/bench.py)")

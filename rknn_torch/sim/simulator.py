@@ -13,9 +13,9 @@ from collections.abc import Callable
 
 import torch
 
-from ._checks import check_shape
-from .integrators import RK4, ButcherTableau, get_tableau, rk_advance
-from .plants.base import Plant
+from .._checks import check_shape
+from ..integrators import RK4, ButcherTableau, get_tableau, rk_advance
+from ..plants.base import Plant
 
 ParamLaw = Callable[[float], torch.Tensor]
 """``t -> p (B, n_p)``: the true parameters at time ``t`` (plant time unit)."""
