@@ -122,14 +122,13 @@ def test_rk_nmpc_more_iterations_lower_the_objective_of_the_step():
 @pytest.mark.parametrize(
     ("plant", "steps", "tol"),
     [
-        # measured with the tuned gains: overshoot (7.0, 9.6) mm on the 5 cm steps, |y − r| < 1e-4 m
-        # from step 136 (y1) / 140 (y2) on; over the last 50 of 250 steps max (7.1e-6, 9.6e-6) m;
-        # tolerance 5e-5 m (0.1 % of the step)
+        # measured with the rule's gains (SIMC, τ_c = θ): overshoot (0.02, 0.03) mm on the 5 cm
+        # steps, |y − r| < 1e-4 m from step 39 on; over the last 50 of 250 steps max (2.0e-8,
+        # 2.2e-8) m; tolerance 5e-5 m (0.1 % of the step)
         ("three_tank", 250, (5e-5, 5e-5)),
-        # measured: C_B within 1e-4 mol/l from step 22 on (overshoot 0.3 mmol/l), T within 1e-3 K
-        # from step 15 on (largest excursion 0.079 K, the coupling); over the last 50 of 100 steps
-        # |y − r| ≤ 1e-12; tolerance 1e-6 mol/l and 1e-5 K
-        ("van_de_vusse", 100, (1e-6, 1e-5)),
+        # measured: overshoot 6.0 mmol/l (C_B) and 0.31 K (T, the coupling); |y − r| < 1e-4 from
+        # step 28 (C_B) / 44 (T) on; over the last 50 of 150 steps ≤ 1e-9; tolerance 1e-6 mol/l, 1e-5 K
+        ("van_de_vusse", 150, (1e-6, 1e-5)),
     ],
 )
 def test_pid_tracks_a_constant_reference(plant, steps, tol):
@@ -157,10 +156,9 @@ def test_pid_anti_windup_no_overshoot_once_the_reference_becomes_reachable():
     saturated = float((u1[:100] >= 1e-4 * (1 - 1e-9)).double().mean())
     assert saturated > 0.9, f"the first stretch should saturate u1, got {100 * saturated:.0f} % of the steps"
     at_switch = float(y1[100])
-    # measured: y1 never rises above its value at the switch (0.3628 m) — the integrator holds no
-    # charge; it comes down with a 1.56 cm undershoot below r1 (the proportional kick of the 25 cm
-    # set-point step shuts the pump at once; not windup: the windup case below goes the other way)
-    # and |y1 − r1| ≤ 3.7e-5 m over the last 50 steps. Bounds: rise 1 mm, undershoot 2 cm, 1e-4 m.
+    # measured: y1 never rises above its value at the switch (the integrator holds no charge) and
+    # comes down onto r1 without undershoot (2.9e-8 m below it); |y1 − r1| ≤ 1.9e-8 m over the last
+    # 50 steps. Bounds: rise 1 mm, undershoot 2 cm, 1e-4 m.
     rise = float(y1[100:].max()) - at_switch
     undershoot = 0.35 - float(y1[100:].min())
     assert rise < 1e-3, f"anti-windup: y1 should turn at once after the switch, it rose {rise:.4f} m"
@@ -168,7 +166,7 @@ def test_pid_anti_windup_no_overshoot_once_the_reference_becomes_reachable():
     tail = float((y1[-50:] - 0.35).abs().max())
     assert tail < 1e-4, f"y1 should settle at the reachable reference, |y1 − r1| = {tail:.2e} m"
     # the textbook windup (base of the increments = the unclipped output) is what this test catches:
-    # measured, y1 keeps rising 7.7 cm after the switch and is still 9 cm off at the end.
+    # measured, y1 keeps rising 7.7 cm after the switch and is still 9.0 cm off at the end.
     wound = runs[False].y[0, 100:, 0]
     assert float(wound.max()) - at_switch > 2e-2, (
         "without anti-windup y1 should keep rising (test sensitivity)"

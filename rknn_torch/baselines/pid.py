@@ -1,17 +1,15 @@
 """Decentralised discrete PID, one loop per output, in incremental (velocity) form.
 
-Pairing (output q ↔ input j, :data:`PAIRING`) and signs, measured from the models' steady-state
-gain matrices at the documented operating points (scaled units: u ∈ [0, 1] by its bounds, y by
-the plant's ``y_scale``; ``G[q, j] = ∂y_q/∂u_j`` at steady state, finite differences of fsolve):
+Pairing, signs and gains come from the generic rule of :mod:`rknn_torch.baselines.pid_rule`,
+applied to the plant's own model at the controller's operating point — no per-plant table:
+the relative gain array of the steady-state gain picks the pairing (output q ↔ input j) and the
+signs, a first-order-plus-dead-time fit of each paired loop's step response and Skogestad's SIMC
+PI rule (τ_c = θ, "tight") give the gains. For the built-in plants at their documented steady
+states this pairs every output with the input of the same index, with positive signs (three
+tanks RGA λ11 = 1.45, Van de Vusse 0.61). Gains may also be set by hand (:class:`PIDConfig`).
 
-    three tanks  G = [[5.72, 2.79], [2.79, 4.42]]     y1↔u1, y2↔u2, both gains > 0, RGA λ11 = 1.45
-    Van de Vusse G = [[43.6, −2.97], [150.3, 16.2]]   C_B↔F/V, T↔Q, both gains > 0, RGA λ11 = 0.61
-
-(increasing F/V at the operating point raises C_B at steady state — after an inverse response
-over the first sampling period, the reactor is non-minimum phase; raising Q, i.e. removing less
-heat, raises T). Every loop therefore has sign +1: Δu_j grows with e_q = r_q − y_q.
-
-The law, per loop, in scaled coordinates and per-sample gains (k_i = K_i·T_s, k_d = K_d/T_s)::
+The law, per loop, in scaled coordinates (u ∈ [0, 1] by its bounds, y by the plant's
+``y_scale``) and per-sample gains (k_i = K_i·T_s, k_d = K_d/T_s)::
 
     Δu[n] = k_p (e[n] − e[n−1]) + k_i e[n] − k_d (y[n] − 2y[n−1] + y[n−2])
     v[n]  = b[n−1] + Δu[n],   u*[n] = clip(v[n], 0, 1)
@@ -23,17 +21,8 @@ the test of the anti-windup can tell the two apart.
 
 Which y: ``source="filtered"`` (default) uses the RK-EKF's filtered output g(x̃[n]) — the same
 signal the RK-NN features use by default, so both controllers see the same information; in the
-noise cases the raw measurement would feed σ = 0.05 m of noise straight into k_p and k_d.
+noise cases the raw measurement would feed the sensor noise straight into k_p and k_d.
 ``source="measured"`` uses y[n] and runs no EKF at all.
-
-Tuning (``python -m rknn_torch.baselines.tuning``, protocol in :mod:`rknn_torch.baselines.tuning`):
-a batched grid search (one environment per grid point) on the nominal staircase (three tanks:
-plus the constant reference (0.25, 0.2) m, the only nominal scenario that steps r2), filtered
-source, cost = the ISE in scaled units summed over both outputs; gains normalised by the loop's
-steady-state gain, k = (a, b, c)/G[q,q]; the least aggressive point within 2 % of the best cost
-seen (the three tanks' ISE has no interior minimum: the pump limits the rise, and the plain
-argmin is a relay at the grid's edge). The result is :data:`TUNED_GAINS`, with the grid and the
-costs beside it.
 """
 
 from __future__ import annotations
@@ -48,46 +37,26 @@ from ..config import RKNNConfig
 from ..control.base import ControllerBase, LawOutput, StepContext
 from ..plants import Plant
 
-PAIRING: dict[str, tuple[int, ...]] = {"three_tank": (0, 1), "van_de_vusse": (0, 1)}
-"""``PAIRING[plant][q]`` = the input index that controls output q (see the module docstring)."""
-
-SIGNS: dict[str, tuple[float, ...]] = {"three_tank": (1.0, 1.0), "van_de_vusse": (1.0, 1.0)}
-"""Sign of each loop's steady-state gain (measured, module docstring)."""
-
-TUNED_GAINS: dict[str, dict[str, tuple[float, ...]]] = {
-    # Per-sample gains in scaled units, one value per output q, from `python -m
-    # rknn_torch.baselines.tuning` (grid a ∈ {0.2 … 50} × b ∈ {0.005 … 5}, 80 points, then c ∈
-    # {0, 0.25, 1, 4}, then per-loop refinement; k = (a, b, c)/G[q,q]). Cost = scaled ISE summed.
-    #
-    # | plant | coarse best (a, b): cost | chosen (a, b, c) per loop          | cost   | best seen |
-    # |-------|--------------------------|------------------------------------|--------|-----------|
-    # | tanks | (20, 5): 17.25           | y1 (5, 7, 0), y2 (2.5, 5, 0)       | 17.54  | 17.21     |
-    # | VdV   | (0.5, 0.2): 0.1349       | C_B (0.35, 0.196, 0.25), T (4, 3.2, 0.25) | 0.03294 | 0.03255 |
-    #
-    # (tanks: staircase + constant-reference ISE; VdV: staircase ISE; 2 cores, 459 s and 2117 s.)
-    # The VdV T loop was still climbing at the 4th (last) round, +2× gain per round for −10 %
-    # cost: T answers Q within a sampling period, so its loop tolerates nearly any gain.
-    "three_tank": {"kp": (0.87413, 0.56561), "ki": (1.22378, 1.13122), "kd": (0.0, 0.0)},
-    "van_de_vusse": {"kp": (0.0080275, 0.24691), "ki": (0.0044954, 0.19753), "kd": (0.0057339, 0.015432)},
-}
-
 
 @dataclass
 class PIDConfig:
-    """Gains per output q (scaled units, per-sample); None → :data:`TUNED_GAINS` of the plant.
-
-    A gain may also be a ``(B, Q)`` tensor (one row per environment, the batched grid search).
-    """
+    """Gains per output q (scaled units, per-sample); None → the generic rule
+    (:func:`rknn_torch.baselines.pid_rule.tune_pid`). A gain may also be a ``(B, Q)`` tensor (one
+    row per environment, a batched search)."""
 
     kp: tuple[float, ...] | torch.Tensor | None = None
     ki: tuple[float, ...] | torch.Tensor | None = None
     kd: tuple[float, ...] | torch.Tensor | None = None
+    pairing: tuple[int, ...] | None = None  # pairing[q] = the input of output q; None → the RGA rule
+    tau_c_factor: float = 1.0  # SIMC τ_c = factor·θ (1 = "tight"; larger = smoother), floored at T_s
     source: str = "filtered"  # "filtered": g(x̃[n]) of the RK-EKF; "measured": y[n], no EKF
     anti_windup: bool = True  # base the next increment on the clipped u* (False: textbook windup)
 
     def validate(self) -> None:
         if self.source not in ("filtered", "measured"):
             raise ValueError(f"pid.source: must be 'filtered' or 'measured', got {self.source!r}")
+        if not self.tau_c_factor > 0:
+            raise ValueError(f"pid.tau_c_factor: must be > 0, got {self.tau_c_factor}")
 
 
 class PIDController(ControllerBase):
@@ -133,9 +102,34 @@ class PIDController(ControllerBase):
             device=device,
         )
         pl, B, dt, dev = self.plant, self.batch, self.dtype, self.device
-        if pl.name not in PAIRING:
-            raise ValueError(f"pid: no pairing for plant {pl.name!r}; known: {sorted(PAIRING)}")
-        tuned = TUNED_GAINS[pl.name]
+        if pl.n_u != pl.n_y:
+            raise ValueError(
+                f"pid: a decentralised PID needs n_u = n_y, plant {pl.name!r} has {pl.n_u}, {pl.n_y}"
+            )
+        from .pid_rule import rga, tune_pid
+
+        # the rule at the operating point (environment 0's), with the nominal parameters
+        self.tuning = tune_pid(
+            pl, self.x_ref[:1].double(), self.u_ref[:1].double(), tau_c_factor=s.tau_c_factor
+        )
+        tuned = self.tuning.gains()
+        pairing, signs = self.tuning.pairing, self.tuning.signs
+        if s.pairing is not None:
+            pairing = tuple(int(j) for j in s.pairing)
+            if sorted(pairing) != list(range(pl.n_u)):
+                raise ValueError(
+                    f"pid.pairing: expected a permutation of 0..{pl.n_u - 1}, got {list(pairing)}"
+                )
+            G = self.tuning.G
+            signs = tuple(1.0 if float(G[q, j]) >= 0 else -1.0 for q, j in enumerate(pairing))
+            if rga(G)[list(range(pl.n_y)), list(pairing)].min() <= 0:
+                import warnings
+
+                warnings.warn(
+                    f"pid.pairing {list(pairing)}: a negative relative gain (RGA) — a loop changes sign when the others close",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
 
         def gain(key: str) -> torch.Tensor:
             v = getattr(s, key)
@@ -150,8 +144,8 @@ class PIDController(ControllerBase):
             return g
 
         self.kp, self.ki, self.kd = gain("kp"), gain("ki"), gain("kd")
-        self.pair = list(PAIRING[pl.name])
-        self.sign = torch.tensor(SIGNS[pl.name], dtype=dt, device=dev)
+        self.pair = list(pairing)
+        self.sign = torch.tensor(signs, dtype=dt, device=dev)
         self.reset()
 
     _STATE = (*ControllerBase._STATE, "e_prev", "y_hist", "base")
