@@ -12,13 +12,8 @@ defaults:
   - launcher: null
   - experiment: null
 
+# Every other key's default is in the schema (rknn_torch/app/schema.py: RunConfig).
 name: ${plant.name}_${case.name}_${reference.kind}
-steps: null  # null → the reference's length
-seed: 0
-batch: 1
-dtype: float64
-device: cpu
-threads: null
 
 hydra:
   run:

@@ -25,6 +25,7 @@ import argparse
 import json
 import math
 import re
+import shutil
 import sys
 import tempfile
 import time
@@ -39,7 +40,7 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
 from rknn_torch.app.compose import compose_config, experiments, run_steps  # noqa: E402
-from rknn_torch.app.runner import build_simulation  # noqa: E402
+from rknn_torch.app.runner import build_case, build_simulation  # noqa: E402
 from rknn_torch.baselines import CONTROLLERS, available_controllers, baseline_metrics  # noqa: E402
 from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
@@ -68,7 +69,7 @@ def run_one(controller: str, cfg: dict, steps: int, nmpc_iterations: int):
     wall = time.perf_counter() - wall
     t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
     stretches = reference.stretches(t_grid)
-    amps = {n: law["amplitude"] for n, law in cfg["case"]["param_laws"].items()}
+    amps = {n: law.amplitude for n, law in build_case(cfg["case"]).param_laws.items()}
     m = compute_metrics(traj, plant, stretches, amps)
     if controller != "rknn":
         baseline_metrics(m)
@@ -87,7 +88,7 @@ def experiment_overrides(exp: str, extra_dir: Path) -> tuple[str, list[str]]:
         (extra_dir / "experiment").mkdir(parents=True, exist_ok=True)
         (extra_dir / "experiment" / path.name).write_text(path.read_text())
         return path.stem, [f"experiment={path.stem}"]
-    known = experiments()
+    known = experiments() + sorted(p.stem for p in (extra_dir / "experiment").glob("*.yaml"))
     if exp not in known:
         raise SystemExit(
             f"error: unknown experiment {exp!r}; known: {', '.join(known)} (or give a .yaml path)"
@@ -180,6 +181,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--steps", type=int, default=None, help="override the reference's length")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default outputs/compare/<date>)")
     ap.add_argument("--override", nargs="*", default=[], help="extra Hydra overrides for every run")
+    ap.add_argument(
+        "--conf-dir",
+        type=Path,
+        default=None,
+        help="a directory with your own config groups (plant/, experiment/), searched after conf/",
+    )
     ap.add_argument("--nmpc-iterations", type=int, default=NMPCConfig.iterations)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument(
@@ -203,6 +210,10 @@ def main(argv: list[str] | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, dict]] = {}
     extra = Path(tempfile.mkdtemp(prefix="rknn_compare_conf_"))
+    if args.conf_dir is not None:  # the user's groups, with any experiment file given by path beside them
+        if not args.conf_dir.is_dir():
+            ap.error(f"--conf-dir {args.conf_dir}: no such directory")
+        shutil.copytree(args.conf_dir, extra, dirs_exist_ok=True)
     for exp in args.experiments:
         name, overrides = experiment_overrides(exp, extra)
         label = label_of(name, args.override)

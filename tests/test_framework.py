@@ -26,6 +26,7 @@ import rknn_torch.app.schema  # noqa: F401  (registers the structured-config sch
 from rknn_torch.app.report import aims_table, report
 from rknn_torch.app.runner import ConfigError, build_simulation, run
 from rknn_torch.checkpoint import load_controller
+from rknn_torch.plants import PLANTS
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -33,10 +34,10 @@ EXPERIMENTS = sorted(p.stem for p in (CONF / "experiment").glob("*.yaml"))
 STEPS = 6
 TABLE3_OPS = ("ekf", "estimator", "prediction", "lm", "control_law", "misc")
 BASE_FIGURES = ("outputs", "controls", "corrections", "duty_share", "weights")
-#: the plants' signal names (README tag layout: environment 0, physical units)
+#: the plants' signal names (the TensorBoard tag layout: environment 0, physical units)
 SIGNALS = {
-    "three_tank": {"y": ("y1", "y2"), "u": ("u1", "u2")},
-    "van_de_vusse": {"y": ("C_B", "T"), "u": ("F/V", "Q")},
+    name: {"y": tuple(s.name for s in cls.outputs), "u": tuple(s.name for s in cls.inputs)}
+    for name, cls in PLANTS.items()
 }
 #: size_guidance 0 = keep every event of every kind
 ALL_EVENTS = {

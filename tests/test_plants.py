@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import quadruple_tank  # noqa: F401  (registers docs/examples' plant: the contract covers it too)
 import torch
 from scipy.optimize import fsolve
 
@@ -521,7 +522,8 @@ def test_held_dynamics_reused_over_many_states_match_fresh_evaluations(plant, wr
     term cached from the first state would show here), and its f must equal ``f`` bit for bit."""
     pl, x, u, p = _jac_points(plant.name)
     held = pl.hold(u, p)
-    assert type(held) is not HeldDynamics, "the built-in plants hold their parameter terms"
+    if plant.name in ("three_tank", "van_de_vusse", "cstr"):
+        assert type(held) is not HeldDynamics, "the built-in plants hold their parameter terms"
     for scale in (1.0, 1.03, 0.97):  # one held object, three different states
         xs = x * scale
         f, fx, fw = held.f_jac(xs, wrt)

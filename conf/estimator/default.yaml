@@ -1,4 +1,3 @@
-# RK parameter estimator (eqs. 37–44); active only where the case estimates parameters.
-params: null  # null → the case's list
-gain: 1.0
-min_curvature: 1.0e-10
+# The RK parameter estimator (eqs. 37–44), active only where the case estimates parameters.
+# Every default lives in the schema (rknn_torch/config.py: EstimatorConfig); put here only what a
+# variant changes.

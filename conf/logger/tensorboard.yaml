@@ -1,4 +1,2 @@
-tensorboard: true
-figures: true
-log_every: 1
-progress: true
+# TensorBoard event files, figures and a progress bar: the schema's defaults
+# (rknn_torch/app/schema.py: LoggerConfig).

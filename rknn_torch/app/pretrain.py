@@ -151,6 +151,8 @@ class PretrainConfig(CommonConfig):
     pretrain: PretrainSettings = field(default_factory=PretrainSettings)
     name: str = "pretrain"
     seed: int = 1  # ≠ the runs' default 0: pretraining never sees a run's own noise stream
+    # one intra-op thread: faster at these tensor sizes, and far faster on a busy machine
+    threads: int | None = 1
 
 
 def register_configs() -> None:

@@ -134,9 +134,26 @@ def operating_point(cfg: dict, plant: Plant) -> tuple[torch.Tensor | None, torch
     return x[0], u[0]
 
 
+def import_plant_module(cfg: dict) -> None:
+    """Import ``plant.module`` (a plant registered outside the package); :class:`ConfigError` if it
+    cannot be imported."""
+    import importlib
+
+    module = cfg["plant"].get("module")
+    if not module:
+        return
+    try:
+        importlib.import_module(module)
+    except ImportError as err:
+        raise ConfigError(
+            f"plant.module: cannot import {module!r} ({err}); put the directory that holds it on PYTHONPATH"
+        ) from None
+
+
 def validate(cfg: dict) -> None:
     """Check every key and range constraint before any work starts (raises :class:`ConfigError`)."""
     check_keys(cfg)
+    import_plant_module(cfg)
     pname = cfg["plant"]["name"]
     require(pname in PLANTS, "plant.name", f"one of {sorted(PLANTS)}", pname)
     plant = make_plant(pname)
@@ -367,7 +384,7 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
 
     t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
     stretches = reference.stretches(t_grid)
-    amps = {n: law["amplitude"] for n, law in plain["case"]["param_laws"].items()}
+    amps = {n: law.amplitude for n, law in build_case(plain["case"]).param_laws.items()}
     metrics = compute_metrics(traj, plant, stretches, amps)
     metrics["wall_s"] = wall
     metrics["name"] = plain["name"]

@@ -18,29 +18,20 @@ from ..config import ControllerConfig, EKFConfig, EstimatorConfig, ModelConfig, 
 
 
 @dataclass
-class LawConfig:
-    """A true parameter's law of time t (plant time unit; :class:`rknn_torch.scenarios.ParameterLaw`):
-    ``sinusoid`` offset + amplitude sin(2π t / period); ``step`` offset + amplitude·[t ≥ start];
-    ``ramp`` offset + amplitude·clip((t − start)/duration, 0, 1)."""
-
-    offset: float = 0.0
-    amplitude: float = 0.0
-    period: float = 1.0
-    kind: str = "sinusoid"
-    start: float = 0.0
-    duration: float = 1.0
-
-
-@dataclass
 class PlantConfig:
     """Which plant, and the paper's per-plant scenario data the case/reference groups use."""
 
     name: str = "three_tank"
+    # a Python module to import first, for a plant registered outside the package (on PYTHONPATH)
+    module: str | None = None
     # start at the steady state whose outputs are these (physical, one per output), solved from
     # f(x, u) = 0, g(x) = y with the nominal parameters; None → the plant's documented steady state
     operating_point: list[float] | None = None
     noise_std: list[float] = field(default_factory=list)  # the paper's noise case, per output
-    uncertain: dict[str, LawConfig] = field(default_factory=dict)  # the paper's uncertain case
+    # the paper's uncertain case: {parameter: law}, each law the fields of
+    # rknn_torch.scenarios.ParameterLaw (kind sinusoid|step|ramp, offset, amplitude, period, start,
+    # duration); untyped here so that a law for any parameter can be added (+case.param_laws.<name>=…)
+    uncertain: dict[str, Any] = field(default_factory=dict)
     staircase: dict[str, Any] = field(default_factory=dict)  # {times, levels, steps}
     sinusoid: dict[str, Any] = field(default_factory=dict)  # {offset, amplitude, period, steps}
     constant: dict[str, Any] = field(default_factory=dict)  # {value, steps}
@@ -53,7 +44,7 @@ class PlantConfig:
 class CaseConfig:
     name: str = "nominal"
     noise_std: list[float] = field(default_factory=list)
-    param_laws: dict[str, LawConfig] = field(default_factory=dict)
+    param_laws: dict[str, Any] = field(default_factory=dict)  # {parameter: ParameterLaw fields}
     estimate: list[str] = field(default_factory=list)
 
 

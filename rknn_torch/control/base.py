@@ -46,7 +46,9 @@ def reference_window(
     """r[n..n+length−1] as ``(batch, length, n_y)`` from any :data:`~.protocol.Reference` form."""
     if callable(r):
         t = torch.arange(n, n + length, dtype=like.dtype, device=like.device) * T_s
-        r = r(t)
+        r = torch.as_tensor(r(t), dtype=like.dtype, device=like.device)
+        if r.dim() == 2:  # (H, Q): the same reference for every environment
+            r = r.unsqueeze(0)
     r = torch.as_tensor(r, dtype=like.dtype, device=like.device)
     if r.dim() == 1:
         r = r.reshape(1, 1, -1)
@@ -298,7 +300,16 @@ class ControllerBase:
         return out
 
     def load_state_dict(self, state: dict) -> None:
-        """Restore :meth:`state_dict`; ``ValueError`` naming a missing part or a shape mismatch."""
+        """Restore :meth:`state_dict`; ``ValueError`` naming a missing part or a shape mismatch,
+        and then the controller is as it was (nothing half-loaded)."""
+        backup = self.state_dict()
+        try:
+            self._load_state(state)
+        except (ValueError, KeyError, TypeError):
+            self._load_state(backup)
+            raise
+
+    def _load_state(self, state: dict) -> None:
         load_attrs(self, state, self._STATE, "controller")
         if self.observer is not None:
             if "observer" not in state:

@@ -153,6 +153,27 @@ class RKNNController(ControllerBase):
 
     _STATE = (*ControllerBase._STATE, "u_net", "theta", "theta_init", "e_hist", "skipped_lm")
 
+    # ---- weights: warm start and checkpoint ---------------------------------------------------
+    def load_weights(self, path) -> None:
+        """Warm start: Θ0 from a checkpoint (:func:`rknn_torch.checkpoint.save_controller`, e.g. a
+        pretraining's ``controller.pt`` or a run's), checked against this controller's plant,
+        features and neurons (``ValueError`` naming what differs); then :meth:`reset`."""
+        from ..checkpoint import load_controller
+
+        ck = load_controller(path, self.plant.name, self.features.names, self.network.layout.S, self.batch)
+        self.theta0 = ck["theta"].to(dtype=self.dtype, device=self.device).clone()
+        self.reset()
+
+    def save_weights(self, path, config: dict | None = None):
+        """Write the current Θ as a checkpoint that :meth:`load_weights` and ``controller.init``
+        read; returns the path."""
+        from ..checkpoint import save_controller
+
+        cc = self.config.controller
+        return save_controller(
+            path, self.theta, self.plant.name, self.features.names, self.plant.n_u, cc.neurons, cc.T_c, config
+        )
+
     def _reset_law(self) -> None:
         """Θ = Θ0, u⁺[n−1] = u[n−1], μ = μ0, an empty error history."""
         B, dt, dev = self.batch, self.dtype, self.device
@@ -294,9 +315,8 @@ class RKNNController(ControllerBase):
         out["lm_state"] = {a: getattr(self.lm_state, a).clone() for a in _LM_STATE}
         return out
 
-    def load_state_dict(self, state: dict) -> None:
-        """Restore :meth:`state_dict`; ``ValueError`` naming a missing part or a shape mismatch."""
+    def _load_state(self, state: dict) -> None:
         if "lm_state" not in state:
             raise ValueError("controller state: no 'lm_state' section")
-        super().load_state_dict(state)
+        super()._load_state(state)
         load_attrs(self.lm_state, state["lm_state"], _LM_STATE, "controller.lm_state")

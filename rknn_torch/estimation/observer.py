@@ -182,7 +182,9 @@ def _cloned(d):
 
 def load_attrs(obj: object, state: dict, names: Sequence[str], where: str) -> None:
     """Set ``obj.<name> = state[name]`` for each name; ``ValueError`` naming a missing entry or a
-    shape that differs from the current one (a checkpoint of another batch or plant)."""
+    shape that differs from the current one (a checkpoint of another batch or plant). Every entry
+    is checked before any is set, so a refused state leaves ``obj`` as it was."""
+    new_values = {}
     for a in names:
         if a not in state:
             raise ValueError(f"controller state: no {where}.{a}")
@@ -194,4 +196,6 @@ def load_attrs(obj: object, state: dict, names: Sequence[str], where: str) -> No
                     f"controller state: {where}.{a} expected shape {tuple(cur.shape)}, got {got}"
                 )
             new = new.to(cur.device)
-        setattr(obj, a, new.clone() if isinstance(new, torch.Tensor) else new)
+        new_values[a] = new.clone() if isinstance(new, torch.Tensor) else new
+    for a, v in new_values.items():
+        setattr(obj, a, v)

@@ -269,5 +269,11 @@ class Simulation:
 
         if "controller" not in state:
             raise ValueError("simulation state: no 'controller' section")
+        backup = {a: getattr(self, a) for a in _STATE}
         load_attrs(self, state, _STATE, "simulation")
-        self.controller.load_state_dict(state["controller"])
+        try:
+            self.controller.load_state_dict(state["controller"])
+        except ValueError:
+            for a, v in backup.items():  # the controller restored itself; so does the harness
+                setattr(self, a, v)
+            raise
