@@ -40,7 +40,7 @@ from .control import OPERATIONS, Controller, RKNNController, StepInfo
 from .plants import PLANTS, Plant, Signal, make_plant, register_plant
 from .plants.steady import operating_point, solve_steady_state, steady_state_gain
 from .scenarios import Case, Constant, ParameterLaw, Scenario, Sinusoid, Staircase, paper
-from .sim import Fault, Simulation, Trajectory, compute_metrics
+from .sim import Fault, PlantSimulator, Simulation, Trajectory, compute_metrics
 
 try:
     __version__ = version("rknn-torch")
@@ -66,6 +66,7 @@ __all__ = [
     "PIDController",
     "ParameterLaw",
     "Plant",
+    "PlantSimulator",
     "RKNNConfig",
     "RKNNController",
     "Scenario",

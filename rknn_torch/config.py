@@ -62,6 +62,9 @@ class LMConfig:
     max_step: float = 1.0  # cap on ‖ΔΘ‖, scaled units (0 = none)
     # re-initialise an environment's network after μ has sat at mu_max for this many steps (0 = never)
     stall_patience: int = 200
+    # recover an environment whose objective has been non-finite this many steps in a row: back to its
+    # last input with a finite prediction, the network restarted there (0 = never)
+    nonfinite_patience: int = 3
 
     def validate(self, prefix: str = "controller.lm") -> None:
         require(self.mu_min > 0, f"{prefix}.mu_min", "> 0", self.mu_min)
@@ -83,6 +86,12 @@ class LMConfig:
         require(self.damping_floor >= 0, f"{prefix}.damping_floor", "≥ 0", self.damping_floor)
         require(0 <= self.accept_ratio < 1, f"{prefix}.accept_ratio", "in [0, 1)", self.accept_ratio)
         require(self.stall_patience >= 0, f"{prefix}.stall_patience", "≥ 0 (0 = never)", self.stall_patience)
+        require(
+            self.nonfinite_patience >= 0,
+            f"{prefix}.nonfinite_patience",
+            "≥ 0 (0 = never)",
+            self.nonfinite_patience,
+        )
         _one_of(self.jacobian, f"{prefix}.jacobian", ("structured", "full"))
         _one_of(self.damping, f"{prefix}.damping", ("relative", "absolute"))
 
@@ -107,6 +116,12 @@ class ControllerConfig:
     correction: bool = True  # add δu (eqs. 10–13)
     correction_reg: float = 1e-8  # relative regularisation of J_mᵀJ_m
     correction_order: str = "paper"  # "paper": δu at u⁻ added to u⁺; "post": δu at u⁺
+    # "project": δu minimises the linearised objective inside the input box (saturated inputs held at
+    # their bounds, the others re-optimised); "clip": the paper's unconstrained δu, clipped with u*
+    correction_bounds: str = "clip"
+    # the K-step prediction with the input the plant will get, clip(u, bounds), instead of the
+    # network's unclipped output (the bound penalty rows still see the unclipped u)
+    predict_clipped: bool = False
     init: str | None = None  # checkpoint to warm-start Θ from (None = cold start)
     lm: LMConfig = field(default_factory=LMConfig)
 
@@ -126,6 +141,7 @@ class ControllerConfig:
         _one_of(self.feature_source, f"{prefix}.feature_source", ("filtered", "measured"))
         _one_of(self.u_prev_source, f"{prefix}.u_prev_source", ("network", "applied"))
         _one_of(self.correction_order, f"{prefix}.correction_order", ("paper", "post"))
+        _one_of(self.correction_bounds, f"{prefix}.correction_bounds", ("project", "clip"))
         self.lm.validate(f"{prefix}.lm")
         if plant is None:
             return
@@ -151,6 +167,11 @@ class EKFConfig:
     x0_error: list[float] | None = None  # initial estimate − true state
     gate: float | None = 30.0  # innovation gate on the NIS (outlier rejection); None = off
     gate_patience: int = 5  # accept anyway after this many consecutive gated samples
+    # offset-free estimation: "output" adds a constant disturbance per output to the model
+    # (y = g(x) + d, estimated with x: rknn_torch/estimation/disturbance.py); "none" = the paper's model
+    disturbance: str = "none"
+    # the disturbance's random walk σ per sampling period, as a fraction of each output's y_scale
+    disturbance_std: float = 1e-2
 
     def validate(self, plant: Plant | None = None, prefix: str = "ekf") -> None:
         require(self.r_floor >= 0, f"{prefix}.r_floor", "≥ 0", self.r_floor)
@@ -158,6 +179,8 @@ class EKFConfig:
             self.gate is None or self.gate > 0, f"{prefix}.gate", "> 0 (a NIS threshold) or null", self.gate
         )
         require(self.gate_patience >= 1, f"{prefix}.gate_patience", "≥ 1", self.gate_patience)
+        _one_of(self.disturbance, f"{prefix}.disturbance", ("none", "output"))
+        require(self.disturbance_std > 0, f"{prefix}.disturbance_std", "> 0", self.disturbance_std)
         if plant is None:
             return
         for key in ("q_std", "r_std", "p0_std", "x0_error"):
@@ -193,9 +216,11 @@ class EstimatorConfig:
 
 @dataclass
 class ModelConfig:
-    """The RK model used for prediction, the EKF and the estimator (paper: one RK4 step per T_s)."""
+    """The RK model used for prediction, the EKF and the estimator (the paper: one RK4 step per T_s)."""
 
-    substeps: int = 1  # RK steps per sampling period
+    # RK steps per sampling period; None → the plant's ``model_substeps``: the fewest that keep
+    # one model step stable over the whole input box and the plant's reachable states
+    substeps: int | None = None
     tableau: str = "rk4"
     # Jacobians A, ∂x̂/∂θ, J_m and G = ∂u/∂Θ: "analytic" (the paper's RK sensitivity recursions,
     # hand-derived partials) or "autograd" (torch.func: the tests' reference, slower)
@@ -205,9 +230,16 @@ class ModelConfig:
         from .autodiff import METHODS
         from .integrators import TABLEAUX
 
-        require(self.substeps >= 1, f"{prefix}.substeps", "≥ 1", self.substeps)
+        require(
+            self.substeps is None or self.substeps >= 1, f"{prefix}.substeps", "≥ 1 or null", self.substeps
+        )
         require(self.tableau in TABLEAUX, f"{prefix}.tableau", f"one of {sorted(TABLEAUX)}", self.tableau)
         _one_of(self.derivatives, f"{prefix}.derivatives", METHODS)
+
+
+def model_substeps(model: ModelConfig, plant: Plant) -> int:
+    """The model's RK steps per sampling period: ``model.substeps`` or the plant's own choice."""
+    return int(model.substeps if model.substeps is not None else plant.model_substeps)
 
 
 @dataclass

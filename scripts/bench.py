@@ -36,7 +36,11 @@ def parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
     ap.add_argument("--smoke", action="store_true", help="tiny CI mode (the other size flags are ignored)")
-    ap.add_argument("--out", default=d.out, help="output directory for bench.md / bench.json")
+    ap.add_argument(
+        "--out",
+        default=None,
+        help=f"output directory for bench.md / bench.json (default {d.out}; --smoke: outputs/bench_smoke)",
+    )
     ap.add_argument(
         "--sections",
         nargs="*",
@@ -97,7 +101,7 @@ def parser() -> argparse.ArgumentParser:
 
 def options(args: argparse.Namespace) -> BenchOptions:
     if args.smoke:
-        o = smoke_options(args.out)
+        o = smoke_options(args.out or "outputs/bench_smoke")
         o.device, o.threads = args.device, args.threads
         return o
     return BenchOptions(
@@ -126,7 +130,7 @@ def options(args: argparse.Namespace) -> BenchOptions:
         profile_plant=args.profile_plant,
         profile_top=args.profile_top,
         sections=args.sections,
-        out=args.out,
+        out=args.out or BenchOptions().out,
     )
 
 

@@ -70,7 +70,7 @@ def run_one(controller: str, cfg: dict, steps: int, nmpc_iterations: int):
     t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
     stretches = reference.stretches(t_grid)
     amps = {n: law.amplitude for n, law in build_case(cfg["case"]).param_laws.items()}
-    m = compute_metrics(traj, plant, stretches, amps)
+    m = compute_metrics(traj, plant, stretches, amps, lead=int(cfg["controller"]["horizon"]))
     if controller != "rknn":
         baseline_metrics(m)
     m["wall_s"] = wall
@@ -225,6 +225,11 @@ def main(argv: list[str] | None = None) -> dict:
         trajs, plant = {}, None
         results[label] = {}
         for ctrl in ctrls:
+            if ctrl == "dompc" and not hasattr(make_plant(cfg["plant"]["name"]), "casadi_rhs"):
+                print(
+                    f"skipping dompc on {label}: plant {cfg['plant']['name']!r} has no casadi_rhs (a CasADi model)"
+                )
+                continue
             saved = out / f"{file_stem(label)}__{ctrl}.pt"
             if args.reuse and saved.exists():  # a finished (experiment, controller) of this --out
                 d = torch.load(saved, weights_only=False)

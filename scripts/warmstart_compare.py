@@ -77,7 +77,8 @@ def run_pair(plain: dict, checkpoint: str, separate: bool) -> tuple[list[Traject
             )
             trajs.append(loop.run(steps))
         return trajs, plant, reference, time.perf_counter() - t0
-    cold_ctrl = build_simulation({**plain, "batch": 1})[0].controller  # validates; draws the cold Θ
+    cold_sim, plant, reference = build_simulation({**plain, "batch": 1})  # validates; draws the cold Θ
+    cold_ctrl = cold_sim.controller
     cold = cold_ctrl.theta
     feats = cold_ctrl.features.names
     warm = load_controller(checkpoint, plant.name, feats, cold_ctrl.config.controller.neurons, 1)["theta"]

@@ -447,3 +447,61 @@ def test_van_de_vusse_single_rk4_step_is_unstable_at_high_dilution():
         assert _spectral_radius(four, x, u, p) < 1.0, f"expected a stable 4-substep model at F/V = {dil}"
         rho1 = _spectral_radius(one, x, u, p)
         assert (rho1 < 1.0) == (dil <= 200.0), f"F/V = {dil}: one-step spectral radius {rho1:.3g}"
+
+
+def _rk4_stability(z: torch.Tensor) -> torch.Tensor:
+    """RK4's stability polynomial R(z) = 1 + z + z²/2 + z³/6 + z⁴/24."""
+    return 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24
+
+
+#: the states each built-in plant's ``model_substeps`` is chosen for (its docstring says why)
+REACHABLE = {
+    "three_tank": ((0.02, 0.8), (0.02, 0.8), (0.02, 0.8)),  # m
+    "van_de_vusse": ((0.0, 5.0), (0.0, 1.5), (380.0, 430.0)),  # mol/l, mol/l, K
+    "cstr": ((0.2, 4.2), (0.2, 1.5), (80.0, 150.0), (70.0, 150.0)),  # mol/l, mol/l, °C, °C
+}
+
+
+@pytest.mark.parametrize("name", sorted(REACHABLE))
+def test_the_plants_model_substeps_keep_one_model_step_stable_at_every_input_bound(name):
+    """|R(λ T_s / s)| ≤ 1 for every decaying eigenvalue of ∂f/∂x over the reachable states, at
+    every corner of the input box, with s = ``model_substeps`` — and s − 1 would not do."""
+    from rknn_torch.plants import make_plant
+
+    plant = make_plant(name)
+    X = torch.cartesian_prod(*[torch.linspace(a, b, 7, dtype=DT) for a, b in REACHABLE[name]])
+    lo, hi = plant.u_bounds(X)
+    corners = torch.cartesian_prod(*[torch.stack([lo[j], hi[j]]) for j in range(plant.n_u)])
+
+    def worst(s: int) -> float:
+        out = 0.0
+        for u in corners:
+            _, A, _ = plant.f_jac(X, u.expand(X.shape[0], -1), plant.nominal_params(X.shape[0]), "x")
+            ev = torch.linalg.eigvals(A)
+            ev = ev[ev.real < 0]
+            out = max(out, float(_rk4_stability(ev * (plant.T_s / s)).abs().max()))
+        return out
+
+    s = plant.model_substeps
+    assert worst(s) <= 1.0 + 1e-9, f"{name}: {s} substep(s) leave RK4's stability region ({worst(s):.3f})"
+    if s > 1:
+        assert worst(s - 1) > 1.0, f"{name}: {s - 1} substeps would do; model_substeps is not the fewest"
+
+
+def test_van_de_vusse_prediction_at_the_dilution_bound_stays_finite_and_accurate():
+    """At F/V = 500 1/h the paper's one-step model diverges within the horizon (NaN); the plant's
+    own substeps (3) predict 5 steps stably, within 6 % of a fine integration (RK4, 100 substeps)
+    at this extreme input — a prediction to steer by, no longer a divergence."""
+    plant = VanDeVusse()
+    x, _ = plant.steady_state()
+    p = plant.nominal_params()
+    u = torch.tensor([[500.0, -1000.0]], dtype=DT)
+    fine = RKModel(plant, substeps=100).rollout(x, u, p, 5)[0]
+    paper = RKModel(plant, substeps=1).rollout(x, u, p, 5)[0]
+    ours = RKModel(plant, substeps=plant.model_substeps).rollout(x, u, p, 5)[0]
+    assert not bool(torch.isfinite(paper).all()), "the one-step model should diverge here"
+    # measured: errors (0.060 mol/l, 0.019 mol/l, 0.21 K) on (4.37, 0.36, 405.4): relative 1.4 %,
+    # 5.4 %, 0.05 %; bound 10 %
+    assert bool(torch.isfinite(ours).all())
+    rel = float(((ours - fine).abs() / fine.abs()).max())
+    assert rel < 0.1, f"expected the 3-substep prediction within 10 % of the fine one, got {rel:.2e}"

@@ -57,21 +57,22 @@ def _aims_of(cfg: dict, m: dict) -> list[tuple[str, float, float]]:
         for y, v in m["outputs"].items():
             rows.append((f"steady_state_rel_error {y}", v["steady_state_rel_error"]["worst"], bound))
     if case == "uncertain":
-        ref = cfg["reference"]["value"]
-        for (y, v), r in zip(m["outputs"].items(), ref, strict=True):
+        ref = cfg["reference"]["value"] if kind == "constant" else []
+        for (y, v), r in zip(m["outputs"].items(), ref, strict=False):  # a constant set-point only
             rows.append((f"rmse_late ÷ r {y}", v["rmse_late"]["worst"] / abs(r), 0.02))
         for p, v in m.get("params", {}).items():
             if "param_rel_rmse_late" in v:
                 rows.append((f"param_rel_rmse_late {p}", v["param_rel_rmse_late"]["worst"], 0.10))
     for u, v in m["inputs"].items():
-        rows.append((f"du_share_late {u}", v["du_share_late"]["worst"], 0.10))
+        if "du_share_late" in v:  # a baseline has no network to share the control with
+            rows.append((f"du_share_late {u}", v["du_share_late"]["worst"], 0.10))
     rows.append(("nonfinite_steps", m["nonfinite_steps"]["worst"], 0.0))
     rows.append(("bound_violations", m["bound_violations"]["worst"], 0.0))
     return rows
 
 
 def aims_table(paths: list[str | Path], out: str | Path) -> Path:
-    """Markdown table of every aim of the controller issue for the runs under ``paths``."""
+    """Markdown table of the aims of the paper's scenarios (docs/results.md) for the runs under ``paths``."""
     import json
 
     lines = ["| run | aim | measured | bound | met |", "|---|---|---|---|---|"]

@@ -385,14 +385,15 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
     t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
     stretches = reference.stretches(t_grid)
     amps = {n: law.amplitude for n, law in build_case(plain["case"]).param_laws.items()}
-    metrics = compute_metrics(traj, plant, stretches, amps)
+    lead = int(plain["controller"]["horizon"])
+    metrics = compute_metrics(traj, plant, stretches, amps, lead=lead)
     metrics["wall_s"] = wall
     metrics["name"] = plain["name"]
 
     if active_grid(plain):
         rows = []
         for i, point in enumerate(grid_points(active_grid(plain))):
-            mi = compute_metrics(slice_trajectory(traj, i), plant, stretches, amps)
+            mi = compute_metrics(slice_trajectory(traj, i), plant, stretches, amps, lead=lead)
             flat = {k: v for k, v in flatten_metrics(mi).items() if k.endswith("/mean")}
             rows.append({**{f"grid.{k}": v for k, v in point.items()}, **flat})
         metrics["grid"] = rows
@@ -432,31 +433,70 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
     return metrics
 
 
+def _pct(v: float | None) -> str:
+    return "–" if v is None or not math.isfinite(v) else f"{100 * v:.3f} %"
+
+
 def summary(metrics: dict, out_dir: Path) -> str:
-    """A short human summary of a run's metrics."""
+    """A short human summary of a run's metrics, ending with a warning line for anything a user must
+    not miss (non-finite steps, inputs saturated for long, environments that never recovered)."""
     lines = [
         f"run {metrics.get('name', '')}: {metrics['steps']} steps × {metrics['batch']} env in {metrics['wall_s']:.1f} s"
     ]
     for name, m in metrics["outputs"].items():
-        sse = m.get("steady_state_rel_error", {}).get("worst", math.nan)
+        sse = m.get("steady_state_rel_error", {}).get("worst")
         lines.append(
             f"  {name}: ISE {m['ise']['mean']:.4g}  IAE {m['iae']['mean']:.4g}  "
-            f"rmse_late {m['rmse_late']['mean']:.3g}  steady-state rel. error {100 * sse:.3f} %"
+            f"rmse_late {m['rmse_late']['mean']:.3g}  steady-state rel. error {_pct(sse)}"
         )
     for name, m in metrics["inputs"].items():
-        lines.append(f"  {name}: δu share (2nd half) {100 * m['du_share_late']['mean']:.2f} %")
+        share = m.get("du_share_late", {}).get("mean")
+        sat = m.get("saturated_share", {}).get("mean")
+        lines.append(f"  {name}: δu share (2nd half) {_pct(share)}  at a bound {_pct(sat)} of the steps")
     for name, m in metrics.get("params", {}).items():
-        rel = m.get("param_rel_rmse_late", {}).get("mean", math.nan)
+        rel = m.get("param_rel_rmse_late", {}).get("mean")
         lines.append(
-            f"  {name}: estimate RMSE (2nd half) {m['rmse_late']['mean']:.4g} ({100 * rel:.2f} % of amplitude)"
+            f"  {name}: estimate RMSE (2nd half) {m['rmse_late']['mean']:.4g} ({_pct(rel)} of amplitude)"
         )
     lm = metrics["loop_ms"]["total"]
     lines.append(
         f"  loop time per step: median {lm['median']:.2f} ms, max {lm['max']:.2f} ms; "
         f"non-finite steps {metrics['nonfinite_steps']['worst']:.0f}, bound violations {metrics['bound_violations']['worst']:.0f}"
     )
+    lines.extend(warnings(metrics))
     lines.append(f"  files: {os.fspath(out_dir)}")
     return "\n".join(lines)
+
+
+SATURATION_WARNING = 0.1
+"""An input at a bound for more than this fraction of the run gets a warning in the summary."""
+
+
+def warnings(metrics: dict) -> list[str]:
+    """``WARNING: …`` lines for what a user must not miss in a run's metrics (empty when all is well)."""
+    B = metrics["batch"]
+    out = []
+    nf = metrics["nonfinite_steps"]
+    if nf["worst"] > 0:
+        n_env = round(metrics.get("nonfinite_envs", {}).get("mean", 0.0) * B)
+        out.append(
+            f"  WARNING: non-finite steps (worst environment {nf['worst']:.0f} of {metrics['steps']}, "
+            f"{n_env} of {B} environments): the guard held the input; see counters in metrics.json"
+        )
+    for name, m in metrics["inputs"].items():
+        sat = m.get("saturated_share", {})
+        if sat.get("worst", 0.0) > SATURATION_WARNING:
+            out.append(
+                f"  WARNING: {name} sat at a bound for {100 * sat['worst']:.0f} % of the run (worst environment; "
+                f"mean {100 * sat['mean']:.0f} %): is the reference reachable within the input bounds?"
+            )
+    unrec = metrics.get("unrecovered", {})
+    if unrec.get("worst", 0.0) > 0:
+        out.append(
+            f"  WARNING: {round(unrec['mean'] * B)} of {B} environments never recovered (still failing in the "
+            "last 10 % of the run: non-finite, or parked at a bound more than 1 % off)"
+        )
+    return out
 
 
 __all__ = ["OPERATIONS", "ConfigError", "build_simulation", "run", "summary", "validate"]

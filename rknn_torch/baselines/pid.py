@@ -158,7 +158,7 @@ class PIDController(ControllerBase):
     def _law(self, ctx: StepContext) -> LawOutput:
         t0 = time.perf_counter()
         pl = self.plant
-        y = pl.g(ctx.x_hat, ctx.u_prev_phys) if self.settings.source == "filtered" else ctx.y
+        y = self.model.plant.g(ctx.x_hat, ctx.u_prev_phys) if self.settings.source == "filtered" else ctx.y
         y_s = pl.scale_y(y)
         e = ctx.r_s[:, 0] - y_s
         if self.e_prev is None:  # first step: no history, the differences start at 0

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .._checks import check_shape
-from ..config import ConfigError, RKNNConfig, resolve_dtype
+from ..config import ConfigError, RKNNConfig, model_substeps, resolve_dtype
 from ..estimation.observer import Observer, load_attrs
 from ..model import RKModel
 from ..ops import finite_rows
@@ -147,7 +147,12 @@ class ControllerBase:
         xs, us = pl.steady_state(B, dt, dev)
         self.x_ref = xs if x0 is None else as_batch("x0", x0, pl.n_x, B, like)
         self.u_ref = us if u0 is None else as_batch("u0", u0, pl.n_u, B, like)
-        self.model = RKModel(pl, tableau=cfg.model.tableau, substeps=cfg.model.substeps)
+        model_plant = pl
+        if cfg.ekf.disturbance == "output":  # offset-free: y = g(x) + d, d estimated with x
+            from ..estimation.disturbance import OutputDisturbance
+
+            model_plant = OutputDisturbance(pl)
+        self.model = RKModel(model_plant, tableau=cfg.model.tableau, substeps=model_substeps(cfg.model, pl))
         self._span = pl.as_tensor(pl.u_max, like) - pl.as_tensor(pl.u_min, like)  # physical per scaled u
         self.observer: Observer | None = None
         if observe:
@@ -179,6 +184,8 @@ class ControllerBase:
         x0 = self.x_ref if x0 is None else as_batch("x0", x0, pl.n_x, B, self.x_ref)
         u0 = self.u_ref if u0 is None else as_batch("u0", u0, pl.n_u, B, self.x_ref)
         if self.observer is not None:
+            if self.model.plant is not pl:  # the disturbance states start at 0
+                x0 = torch.cat([x0, torch.zeros(B, pl.n_y, dtype=x0.dtype, device=x0.device)], dim=1)
             self.observer.reset(x0)
         self.u_prev = pl.scale_u(u0)  # u*[n−1] applied, scaled
         zeros = torch.zeros(B, dtype=torch.long, device=self.device)
@@ -252,7 +259,7 @@ class ControllerBase:
             u=u_phys,
             u_nn=pl.unscale_u(out.u_nn),
             du=out.du * self._span,
-            x_hat=x_hat,
+            x_hat=x_hat if x_hat is None or x_hat.shape[1] == pl.n_x else x_hat[:, : pl.n_x],
             p_hat=self.observer.p_hat if self.observer is not None else None,
             F=out.F,
             mu=out.mu,
@@ -279,8 +286,15 @@ class ControllerBase:
 
     @property
     def x_hat(self) -> torch.Tensor | None:
-        """x̃[n], the EKF's current belief ``(B, n_x)`` (None without an observer)."""
-        return self.observer.ekf.x if self.observer is not None else None
+        """x̃[n], the EKF's current belief of the plant's state ``(B, n_x)`` (None without an observer)."""
+        return self.observer.ekf.x[:, : self.plant.n_x] if self.observer is not None else None
+
+    @property
+    def d_hat(self) -> torch.Tensor | None:
+        """The estimated output disturbance ``(B, n_y)`` (``ekf.disturbance="output"``), else None."""
+        if self.observer is None or self.model.plant is self.plant:
+            return None
+        return self.observer.ekf.x[:, self.plant.n_x :]
 
     def counters(self) -> dict[str, torch.Tensor]:
         """Per-environment fault and event counters ``(B,)``."""

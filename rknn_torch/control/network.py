@@ -137,7 +137,7 @@ class RKNNNetwork(nn.Module):
 
         Decision (the paper gives no initial weights): output weights W = ``weight_scale``·N(0,1)
         (0 by default, so the network starts by holding u[n−1] and δu does the first moves, as in
-        the paper's figures); centres ρ = ``center_offset`` + ``center_scale``·N(0,1); widths σ0.
+        the paper's figures); centres ρ = ``center_offset`` (``(N,)`` or ``(B, N)``) + ``center_scale``·N(0,1); widths σ0.
         The caller supplies the normals (the loop draws them per environment from
         :func:`rknn_torch.noise.counter_normal`, so environment i's Θ0 does not depend on B).
         ``sigma0``, ``center_scale`` and ``weight_scale`` may be scalars or per-environment ``(B,)``.
@@ -153,7 +153,7 @@ class RKNNNetwork(nn.Module):
             raise ValueError(f"sigma0 must exceed σ_min = 1e-3, got {sigma0}")
         w = per_env(weight_scale) * normals[:, : R * S].reshape(batch, R, S)
         rho = per_env(center_scale) * normals[:, R * S :].reshape(batch, S, N)
-        if center_offset is not None:
-            rho = rho + center_offset.to(normals).reshape(1, 1, N)
+        if center_offset is not None:  # (N,) for every environment or (B, N) one each
+            rho = rho + center_offset.to(normals).reshape(-1, 1, N)
         sigma = per_env(sigma0).reshape(-1, 1).expand(batch, S)
         return self.layout.join(w, rho, sigma)

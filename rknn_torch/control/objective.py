@@ -64,6 +64,7 @@ class PredictionProblem:
     sqrt_lam: torch.Tensor
     sqrt_bound: float | torch.Tensor = 0.0
     derivatives: str = "analytic"
+    clip_inputs: bool = False
 
     def __post_init__(self) -> None:
         check_method(self.derivatives)
@@ -77,8 +78,11 @@ class PredictionProblem:
         return self.r.shape[1]
 
     def predict(self, u_s: torch.Tensor) -> torch.Tensor:
-        """ŷ[n+1..n+K] scaled, ``(B, K, Q)``, for the held scaled control ``u_s (B, R)`` (eq. 45)."""
+        """ŷ[n+1..n+K] scaled, ``(B, K, Q)``, for the held scaled control ``u_s (B, R)`` (eq. 45);
+        with ``clip_inputs`` the model gets the input the plant would get, clip(u_s, 0, 1)."""
         plant = self.model.plant
+        if self.clip_inputs:
+            u_s = torch.clamp(u_s, 0.0, 1.0)
         _, y = self.model.rollout(self.x, plant.unscale_u(u_s), self.p, self.horizon)
         return plant.scale_y(y)
 
@@ -103,11 +107,14 @@ class PredictionProblem:
             return e, jm
         plant = self.model.plant
         B, R = u_s.shape
-        _, y, dy = self.model.rollout_sensitivity(self.x, plant.unscale_u(u_s), self.p, self.horizon)
+        u_m = torch.clamp(u_s, 0.0, 1.0) if self.clip_inputs else u_s  # what the model gets
+        _, y, dy = self.model.rollout_sensitivity(self.x, plant.unscale_u(u_m), self.p, self.horizon)
         lo, hi = plant.u_bounds(u_s)
         y_scale = plant.as_tensor(plant.y_scale, u_s)
         # ∂ŷ_s/∂u_s = diag(1/y_scale) ∂y/∂u diag(u_max − u_min); the residual is r − ŷ
         jp = dy * ((hi - lo) / y_scale.unsqueeze(-1))  # (B, K, Q, R)
+        if self.clip_inputs:  # ∂clip/∂u: 1 inside the box, 0 outside (the bound rows take over there)
+            jp = jp * ((u_s >= 0.0) & (u_s <= 1.0)).to(u_s.dtype).view(B, 1, 1, R)
         j_parts = [-jp.transpose(1, 2).reshape(B, -1, R), torch.diag_embed(self.sqrt_lam.expand(B, R))]
         if self.has_bound_rows:
             outside = ((u_s > 1.0) | (u_s < 0.0)).to(u_s.dtype)
@@ -139,3 +146,63 @@ def correction(e: torch.Tensor, jm: torch.Tensor, reg: float = 1e-8) -> torch.Te
     eta = reg * (1.0 + torch.diagonal(m, dim1=1, dim2=2).sum(-1) / R)
     rhs = (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)
     return -torch.linalg.solve(m + eta[:, None, None] * eye, rhs)
+
+
+MAX_BOX_INPUTS = 4
+""":func:`bounded_correction` enumerates the 3^R faces of the input box; beyond R = 4 it clips."""
+
+
+def bounded_correction(
+    e: torch.Tensor, jm: torch.Tensor, u: torch.Tensor, reg: float = 1e-8, tol: float = 1e-12
+) -> torch.Tensor:
+    """The correction of eqs. (10)–(13) with the input bounds: the box-constrained Gauss–Newton step
+
+        δu = argmin ‖ê + J_m δ‖² + η‖δ‖²   subject to   0 ≤ u + δ ≤ 1   (scaled inputs)
+
+    A decision (the paper clips u* = clip(u⁺ + δu) after an unconstrained δu): when the unconstrained
+    step leaves the box, clipping it component by component is not the constrained optimum — the
+    inputs still free should be re-optimised with the saturated ones held at their bounds. Measured
+    on a simultaneous Van de Vusse step (C_B up, T down; docs/robustness.md), the clipped step
+    drove Q to its cooling bound with F/V computed as if Q could go on, which pushed the reactor
+    onto the high-dilution branch and kept it there. The quadratic is strictly convex (η > 0), so
+    its minimiser on the box is the unconstrained minimiser of one of the box's 3^R faces (each
+    input free, at its lower or at its upper bound) that is feasible; all faces are solved in one
+    batched solve — the fixed inputs' rows replaced by δ_i = bound — and the feasible one of least
+    value is kept (no host sync). ``u (B, R)``: the point the step starts from (u⁻); η as in
+    :func:`correction`. For R > :data:`MAX_BOX_INPUTS` the unconstrained step is clipped into the box.
+    """
+    m = jm.transpose(1, 2) @ jm  # (B, R, R)
+    B, R = u.shape
+    eye = torch.eye(R, dtype=m.dtype, device=m.device)
+    eta = reg * (1.0 + torch.diagonal(m, dim1=1, dim2=2).sum(-1) / R)
+    m = m + eta[:, None, None] * eye
+    g = (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)  # J_mᵀ ê
+    lo, hi = -u, 1.0 - u  # bounds of δ
+    if R > MAX_BOX_INPUTS:
+        return torch.minimum(torch.maximum(-torch.linalg.solve(m, g), lo), hi)
+    faces = _box_faces(R, u.device)  # (C, R): 0 free, 1 at the lower bound, 2 at the upper bound
+    C = faces.shape[0]
+    fixed = (faces > 0).to(m.dtype)  # (C, R)
+    bound = torch.where(faces.unsqueeze(1) == 1, lo.unsqueeze(0), hi.unsqueeze(0))  # (C, B, R)
+    # free rows: M δ = −g; fixed rows: δ_i = bound_i
+    sys_m = m.unsqueeze(0) * (1.0 - fixed)[:, None, :, None] + (fixed[:, None, :, None] * eye)  # (C, B, R, R)
+    rhs = -g.unsqueeze(0) * (1.0 - fixed)[:, None, :] + fixed[:, None, :] * bound  # (C, B, R)
+    delta = torch.linalg.solve(sys_m.reshape(C * B, R, R), rhs.reshape(C * B, R)).reshape(C, B, R)
+    inside = ((delta >= lo - tol) & (delta <= hi + tol)).all(-1)  # (C, B)
+    value = 0.5 * ((delta.unsqueeze(-2) @ m.unsqueeze(0)).squeeze(-2) * delta).sum(-1) + (g * delta).sum(-1)
+    value = torch.where(inside & torch.isfinite(value), value, torch.full_like(value, float("inf")))
+    best = value.argmin(0)  # (B,)
+    out = delta.gather(0, best.view(1, B, 1).expand(1, B, R)).squeeze(0)
+    return torch.minimum(torch.maximum(out, lo), hi)  # rounding at the faces
+
+
+_FACES: dict[tuple[int, str], torch.Tensor] = {}
+
+
+def _box_faces(R: int, device) -> torch.Tensor:
+    """All 3^R assignments (free, lower, upper) of R inputs, cached per (R, device)."""
+    key = (R, str(device))
+    if key not in _FACES:
+        with torch.inference_mode(False):
+            _FACES[key] = torch.cartesian_prod(*[torch.arange(3, device=device)] * R).reshape(-1, R)
+    return _FACES[key]

@@ -42,7 +42,7 @@ from .base import ControllerBase, LawOutput, StepContext
 from .features import FeatureSpec
 from .lm import LMState, lm_update
 from .network import RKNNNetwork
-from .objective import PredictionProblem, correction, objective
+from .objective import PredictionProblem, bounded_correction, correction, objective
 
 GRID_KEYS = ("lam", "T_c", "sigma0", "center_scale", "weight_scale", "mu0", "bound_penalty")
 """Controller hyperparameters that may differ per environment (the vectorised sweep): each a
@@ -135,8 +135,10 @@ class RKNNController(ControllerBase):
         lay = self.network.layout
         if theta0 is None:
             normals = counter_normal(seed, self.env_ids, 0, lay.R * lay.S + lay.S * lay.N, stream=2, dtype=dt)
-            offset = torch.zeros(self.features.n_features, dtype=dt, device=dev)
-            offset[: pl.n_u] = pl.scale_u(self.u_ref)[0]
+            # centres around [u0; 0]: every environment's own operating input (the same in each row
+            # unless the operating points differ per environment)
+            offset = torch.zeros(B, self.features.n_features, dtype=dt, device=dev)
+            offset[:, : pl.n_u] = pl.scale_u(self.u_ref)
             theta0 = self.network.init_weights(
                 normals,
                 value("sigma0", cc.sigma0),
@@ -151,7 +153,17 @@ class RKNNController(ControllerBase):
         self.theta0 = theta0.clone()
         self.reset()
 
-    _STATE = (*ControllerBase._STATE, "u_net", "theta", "theta_init", "e_hist", "skipped_lm")
+    _STATE = (
+        *ControllerBase._STATE,
+        "u_net",
+        "theta",
+        "theta_init",
+        "e_hist",
+        "skipped_lm",
+        "u_good",
+        "nonfinite_run",
+        "recoveries",
+    )
 
     # ---- weights: warm start and checkpoint ---------------------------------------------------
     def load_weights(self, path) -> None:
@@ -184,10 +196,15 @@ class RKNNController(ControllerBase):
         self.lm_state.mu = self.mu0.clone()
         self.e_hist = torch.zeros(B, 3, self.plant.n_y, dtype=dt, device=dev)
         self.skipped_lm = torch.zeros(B, dtype=torch.long, device=dev)
+        self.u_good = self.u_prev.clone()  # the last applied u* whose prediction was finite
+        self.nonfinite_run = torch.zeros(B, dtype=torch.long, device=dev)  # consecutive non-finite F
+        self.recoveries = torch.zeros(B, dtype=torch.long, device=dev)
 
     def _accept(self, ok: torch.Tensor, out: LawOutput) -> None:
         self.theta = torch.where(ok.unsqueeze(-1), out.theta, self.theta)
         self.u_net = torch.where(ok.unsqueeze(-1), torch.clamp(out.u_nn, 0.0, 1.0), self.u_net)
+        good = ok & torch.isfinite(out.F)
+        self.u_good = torch.where(good.unsqueeze(-1), out.u, self.u_good)
 
     def _law(self, ctx: StepContext) -> LawOutput:
         """The RK-NN law — pseudocode steps 2 and 5–8: features, u⁻, prediction, δu, LM, u⁺;
@@ -197,9 +214,10 @@ class RKNNController(ControllerBase):
         t3 = clock()
         x_hat, r_s = ctx.x_hat, ctx.r_s
         # 2: features and u⁻
-        y_feat = pl.g(x_hat, ctx.u_prev_phys) if cc.feature_source == "filtered" else ctx.y
+        g_out = self.model.plant.g  # the model's output map (with the disturbance estimate, if any)
+        y_feat = g_out(x_hat, ctx.u_prev_phys) if cc.feature_source == "filtered" else ctx.y
         y_feat_s = pl.scale_y(y_feat)
-        y_feat_s = torch.where(torch.isfinite(y_feat_s), y_feat_s, pl.scale_y(pl.g(x_hat, ctx.u_prev_phys)))
+        y_feat_s = torch.where(torch.isfinite(y_feat_s), y_feat_s, pl.scale_y(g_out(x_hat, ctx.u_prev_phys)))
         e_now = r_s[:, 0] - y_feat_s
         self.e_hist = torch.cat([e_now.unsqueeze(1), self.e_hist[:, :2]], dim=1)
         if self.n == 0:  # no history yet: differences start at 0
@@ -222,6 +240,7 @@ class RKNNController(ControllerBase):
             self.sqrt_lam,
             self.sqrt_bound,
             self.config.model.derivatives,
+            clip_inputs=cc.predict_clipped,
         )
         e, jm = problem.residual_and_jacobian(u_minus)
         F = objective(e)
@@ -231,7 +250,7 @@ class RKNNController(ControllerBase):
         # gate fires in the first steps of a Van de Vusse set-point change, and freezing the LM
         # there destabilised the loop)
         reading_ok = ctx.reading_ok
-        du = correction(e, jm, cc.correction_reg) if cc.correction else torch.zeros_like(u_minus)
+        du = self._correction(e, jm, u_minus) if cc.correction else torch.zeros_like(u_minus)
         t5 = clock()
         # 6–8: LM and u⁺
         res = lm_update(
@@ -250,13 +269,20 @@ class RKNNController(ControllerBase):
         t6 = clock()
         if cc.correction and cc.correction_order == "post":
             e2, jm2 = problem.residual_and_jacobian(res.u)
-            du = correction(e2, jm2, cc.correction_reg)
+            du = self._correction(e2, jm2, res.u)
         du = torch.where(active.unsqueeze(-1), du, torch.zeros_like(du))
         self.skipped_lm += (~active).long()
-        theta = self._restart_stalled(res.theta, c, (F > cc.lm.epsilon) & reading_ok)
+        theta, recover = self._restart_stalled(
+            res.theta, c, (F > cc.lm.epsilon) & reading_ok, torch.isfinite(F)
+        )
+        u_star, u_nn = torch.clamp(res.u + du, 0.0, 1.0), res.u
+        if recover is not None:  # back to the last input with a finite prediction (module docstring)
+            back = recover.unsqueeze(-1)
+            u_star, u_nn = torch.where(back, self.u_good, u_star), torch.where(back, self.u_good, u_nn)
+            du = torch.where(back, torch.zeros_like(du), du)
         return LawOutput(
-            u=torch.clamp(res.u + du, 0.0, 1.0),
-            u_nn=res.u,
+            u=u_star,
+            u_nn=u_nn,
             du=du,
             F=F,
             theta=theta,
@@ -265,27 +291,64 @@ class RKNNController(ControllerBase):
             times={"control_law": (t4 - t3) * 1e3, "prediction": (t5 - t4) * 1e3, "lm": (t6 - t5) * 1e3},
         )
 
-    def _restart_stalled(self, theta: torch.Tensor, c: torch.Tensor, active: torch.Tensor) -> torch.Tensor:
-        """Re-initialise the networks whose LM has stalled; returns the weights to keep.
+    def _correction(self, e: torch.Tensor, jm: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """δu at ``u (B, R)``: inside the input box (``correction_bounds="project"``, see
+        :func:`~.objective.bounded_correction`) or the paper's unconstrained step (``"clip"``)."""
+        cc = self.config.controller
+        if cc.correction_bounds == "project":
+            return bounded_correction(e, jm, u, cc.correction_reg)
+        return correction(e, jm, cc.correction_reg)
 
-        A decision (the paper is silent; found by a 100 000-step soak, docs/reliability.md): an
-        environment's network can end where the LM cannot move it — its features far from every
-        centre (ψ ≈ 0, so ∂u/∂Θ ≈ 0) or its weights wrecked by one huge near-Gauss–Newton step —
-        and then every LM step is rejected and μ sits at ``mu_max`` for good: the network holds
-        u[n−1] and δu alone controls. After ``lm.stall_patience`` consecutive steps at ``mu_max``
-        the environment restarts from its initial weights Θ0 with the centres moved so that their
-        mean is today's features C[n] (w = Θ0's, 0 by default: the restarted network holds u[n−1],
-        so the control stays continuous), μ = μ0 and ν = 2. Counted as ``lm_resets``. Only steps on
-        which the LM ran (``active``) count. No host sync: the restart is a ``where`` over the
-        batch, so the step stays sync-free (``tests/test_controller.py`` checks that it reads no
-        value back).
+    def _restart_stalled(
+        self, theta: torch.Tensor, c: torch.Tensor, active: torch.Tensor, finite: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Re-initialise the networks that cannot go on; returns the weights to keep and the
+        environments recovering from a non-finite objective (None when recovery is off).
+
+        Two decisions (the paper is silent; docs/reliability.md):
+
+        - **Stall** (found by a 100 000-step soak): an environment's network can end where the LM
+          cannot move it — its features far from every centre (ψ ≈ 0, so ∂u/∂Θ ≈ 0) or its weights
+          wrecked by one huge near-Gauss–Newton step — and then every LM step is rejected and μ sits
+          at ``mu_max`` for good: the network holds u[n−1] and δu alone controls. After
+          ``lm.stall_patience`` consecutive steps at ``mu_max`` (counting only steps on which the LM
+          ran, ``active``) the environment restarts from its initial weights Θ0 with the centres
+          moved so that their mean is today's features C[n] (w = Θ0's, 0 by default: the restarted
+          network holds u[n−1], so the control stays continuous), μ = μ0, ν = 2; counted as
+          ``lm_resets``.
+        - **Non-finite objective**: where the K-step prediction itself is non-finite the LM cannot
+          run (no step, μ unchanged), so a stall never shows; an input that made the prediction
+          diverge would be held for good. After ``lm.nonfinite_patience`` consecutive non-finite
+          objectives the environment goes back to the last input it applied with a finite
+          prediction (``u_good``), and its network restarts there as above; counted as
+          ``recoveries`` (and each step as ``nonfinite_steps``).
+
+        No host sync: both are ``where`` over the batch, so the step stays sync-free
+        (``tests/test_controller.py`` checks that it reads no value back).
         """
         lm, st = self.config.controller.lm, self.lm_state
-        if lm.stall_patience <= 0:
-            return theta
-        run = torch.where(st.mu >= lm.mu_max, st.stall_run + 1, torch.zeros_like(st.stall_run))
-        st.stall_run = torch.where(active, run, st.stall_run)
-        restart = st.stall_run >= lm.stall_patience
+        if lm.stall_patience <= 0 and lm.nonfinite_patience <= 0:
+            return theta, None
+        restart = torch.zeros_like(active)
+        if lm.stall_patience > 0:
+            run = torch.where(st.mu >= lm.mu_max, st.stall_run + 1, torch.zeros_like(st.stall_run))
+            st.stall_run = torch.where(active, run, st.stall_run)
+            restart = st.stall_run >= lm.stall_patience
+            st.stall_run = torch.where(restart, torch.zeros_like(st.stall_run), st.stall_run)
+            st.resets += restart.long()
+        recover = None
+        if lm.nonfinite_patience > 0:
+            self.nonfinite_run = torch.where(
+                finite, torch.zeros_like(self.nonfinite_run), self.nonfinite_run + 1
+            )
+            recover = self.nonfinite_run >= lm.nonfinite_patience
+            self.nonfinite_run = torch.where(
+                recover, torch.zeros_like(self.nonfinite_run), self.nonfinite_run
+            )
+            self.recoveries += recover.long()
+            R = self.plant.n_u
+            c = torch.where(recover.unsqueeze(-1), torch.cat([self.u_good, c[:, R:]], dim=1), c)
+            restart = restart | recover
         lay = self.network.layout
         w0, rho0, raw0 = lay.blocks(self.theta_init)
         rho0 = rho0.reshape(-1, lay.S, lay.N)
@@ -293,9 +356,7 @@ class RKNNController(ControllerBase):
         fresh = torch.cat([w0, rho.reshape(-1, lay.S * lay.N), raw0], 1)
         st.mu = torch.where(restart, self.mu0, st.mu)
         st.nu = torch.where(restart, torch.full_like(st.nu, 2.0), st.nu)
-        st.stall_run = torch.where(restart, torch.zeros_like(st.stall_run), st.stall_run)
-        st.resets += restart.long()
-        return torch.where(restart.unsqueeze(-1), fresh, theta)
+        return torch.where(restart.unsqueeze(-1), fresh, theta), recover
 
     # ---- bookkeeping -------------------------------------------------------------------------
     def counters(self) -> dict[str, torch.Tensor]:
@@ -306,6 +367,7 @@ class RKNNController(ControllerBase):
             "lm_nonfinite": self.lm_state.nonfinite.clone(),
             "lm_resets": self.lm_state.resets.clone(),
             "lm_skipped": self.skipped_lm.clone(),
+            "recoveries": self.recoveries.clone(),
         }
 
     def state_dict(self) -> dict:

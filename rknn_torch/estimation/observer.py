@@ -79,9 +79,14 @@ class Observer:
         self.batch, self.dtype, self.device = batch, dtype, device
         self.derivatives = derivatives
         pl, dt = self.plant, dtype
-        xs = x_ref.reshape(-1, pl.n_x)[0].to(dt).abs().cpu() + 1e-2
+        base = getattr(pl, "base", pl)  # the plant itself, or the plant inside a disturbance model
+        xs = x_ref.reshape(-1, base.n_x)[0].to(dt).abs().cpu() + 1e-2
         self.q_std = torch.tensor(ekf.q_std, dtype=dt) if ekf.q_std is not None else 1e-4 * xs
         self.p0_std = torch.tensor(ekf.p0_std, dtype=dt) if ekf.p0_std is not None else 1e-2 * xs
+        if base is not pl:  # the output disturbances: a random walk of disturbance_std·y_scale per period
+            ys = torch.tensor(base.y_scale, dtype=dt)
+            self.q_std = torch.cat([self.q_std, ekf.disturbance_std * ys])
+            self.p0_std = torch.cat([self.p0_std, 10.0 * ekf.disturbance_std * ys])
         if ekf.r_std is not None:
             self.r_std = torch.tensor(ekf.r_std, dtype=dt)
         else:
@@ -90,6 +95,8 @@ class Observer:
         self.x0_error = (
             torch.tensor(ekf.x0_error, dtype=dt, device=device) if ekf.x0_error is not None else 0.0
         )
+        if base is not pl and ekf.x0_error is not None:  # no initial error on the disturbances
+            self.x0_error = torch.cat([self.x0_error, torch.zeros(base.n_y, dtype=dt, device=device)])
         names = estimator.params if estimator.params is not None else list(estimate)
         self.estimated: tuple[str, ...] = tuple(names)
         self.ekf: RKEKF

@@ -95,6 +95,12 @@ class Plant(nn.Module):
                          and staircases of the stress study and of pretraining are drawn in it);
                          ``None`` → ±1 ``y_scale`` around ``y_offset``.
 
+        model_substeps:  RK4 steps per sampling period of the controller's model (the EKF, the
+                         estimator and the K-step prediction): the fewest for which one model step
+                         is stable — |R(λ T_s / s)| ≤ 1 for every decaying eigenvalue λ of ∂f/∂x,
+                         R RK4's stability polynomial — at every corner of the input box over the
+                         plant's reachable states (documented and tested per plant).
+
     Optional: ``casadi_rhs(x, u, p, ca)`` — ``f`` as a CasADi expression (``ca`` the casadi
     module), which the do-mpc reference (:mod:`rknn_torch.baselines.dompc`) needs.
 
@@ -126,6 +132,7 @@ class Plant(nn.Module):
     output_states: ClassVar[tuple[int, ...] | None] = None
     features: ClassVar[tuple[str, ...] | None] = None
     operating_range: ClassVar[tuple[tuple[float, float], ...] | None] = None
+    model_substeps: ClassVar[int] = 1
 
     def __init_subclass__(cls, **kwargs) -> None:
         """A subclass that redefines ``f`` (or ``g``) without its own ``f_jac`` (or

@@ -110,7 +110,7 @@ Stiffness (measured)
     either bound (Q̇ does not enter ∂f/∂x) all have negative real parts, some mildly complex,
     with max |λ| = 221 1/h (F = 100, C_b = 1.0, T_R = 141 °C): |λ|·T_s = 1.10, well inside RK4's
     stability limit (≈ 2.79 on the real axis; max |R(T_s λ)| = 0.97 for RK4's stability
-    polynomial R). So one RK4 step of T_s (``model.substeps=1``) is stable over the whole input
+    polynomial R). So one RK4 step of T_s (``model_substeps = 1``) is stable over the whole input
     box and operating range. Over do-mpc's whole state box (C_a, C_b ∈ [0.1, 2] mol/l,
     T_K ∈ [50, 180] °C, F at its bounds) the reaction rates grow with T_R: |λ|·T_s is 2.2 at
     T_R = 160 °C and 2.7 at 165 °C (one step still stable, max |R| = 0.985), but 3.3 at 170 °C and
@@ -221,6 +221,7 @@ class CSTR(Plant):
     features: ClassVar[tuple[str, ...]] = ("y1", "y2", "de1", "e1", "d2e1", "de2", "e2", "d2e2")
     # Per output (lo, hi), physical: set-points with a steady state ≥ 5 % inside both input bounds.
     operating_range: ClassVar[tuple[tuple[float, float], ...]] = ((0.6, 1.0), (136.0, 141.0))
+    model_substeps = 1  # one RK4 step of T_s is stable over the input box and range (docstring)
 
     T_floor = 200.0  # K (absolute), see the module docstring
     T_zero = 273.15  # K at 0 °C, as do-mpc writes it

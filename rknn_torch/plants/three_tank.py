@@ -47,6 +47,13 @@ Smoothing (a decision; the paper is silent)
     ``≈ ε²/(4 d²)`` elsewhere (2.5e-7 at d = 0.1 m for ε = 1e-4 m). ``flow_eps = 0`` gives the
     paper's exact formula, used by the simulated true plant, which needs no derivatives.
 
+Stiffness and the model's substeps (measured; ``model_substeps = 1``)
+    The smoothing's slope ``ε^(-1/2)`` makes ∂f/∂h largest where a level difference or a level
+    is 0. Over levels in [0.02, 0.8] m at every corner of the input box the largest decaying
+    eigenvalue is |λ| = 2.33 1/s (|λ| T_s = 2.33 < RK4's 2.79; max |R(λ T_s)| = 0.997), so one
+    RK4 step of T_s = 1 s — the paper's model — is stable there; only with tanks empty to the
+    millimetre (|λ| T_s = 2.88) would it need two.
+
 Example
     >>> import torch
     >>> from rknn_torch.plants import ThreeTank
@@ -170,6 +177,9 @@ class ThreeTank(Plant):
     u0 = (5.324744548906206e-05, 3.420923132183096e-05)
     output_states = (0, 1)
     features = ("y1", "y2", "de1", "e1", "d2e1", "de2", "e2", "d2e2")  # the paper's Ω[n] (section 5)
+    # the box random set-points are drawn from (levels the pumps can hold; near the corners where one
+    # level is high and the other low no steady state has both pumps ≥ 5 % inside their range)
+    operating_range = ((0.1, 0.35), (0.1, 0.3))
 
     def __init__(self, flow_eps: float = 1e-4) -> None:
         super().__init__()

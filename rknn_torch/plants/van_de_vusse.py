@@ -48,12 +48,17 @@ Steady state (default initial state)
 
 Time unit: hours, T_s = 0.01 h.
 
-Stiffness (measured)
-    One RK4 step of T_s = 0.01 h — the paper's model, ``model.substeps=1`` — is stable only for
-    F/V ≲ 220 1/h (the fastest eigenvalue is ≈ −(F/V + k1 + 2 k3 C_A); RK4 needs |hλ| ≤ 2.79).
-    Around the operating points (F/V ≈ 20–30 1/h) that is ample; a model asked to predict at the
-    upper bound 500 1/h diverges, the LM step is then rejected as non-finite (counted), and
-    ``model.substeps=4`` makes the model stable over the whole input range (4× the model cost).
+Stiffness and the model's substeps (measured; ``model_substeps = 3``)
+    The fastest decaying eigenvalue of ∂f/∂x is ≈ −(F/V + k1 + 2 k3 C_A): at the operating
+    points (F/V ≈ 20–30 1/h) one RK4 step of T_s = 0.01 h — the paper's model — is ample, but at
+    the input bound F/V = 500 1/h it is |λ| T_s ≈ 5–8, beyond RK4's real-axis limit 2.79, and the
+    prediction diverges: a controller driven there (a large simultaneous step of both outputs
+    from the documented steady state) sees a non-finite objective for good. Over the reachable
+    states C_A ∈ [0, 5] mol/l, C_B ∈ [0, 1.5] mol/l, T ∈ [380, 430] K at every corner of the
+    input box the largest |λ| is 788 1/h (|λ| T_s = 7.9); the RK4 stability factor max |R(λ h)|
+    is 103 (1 step), 4.7 (2), 1.000 (3): hence three substeps (h = T_s/3), the fewest that are
+    stable, for 3× the model's cost. ``tests/test_model.py`` checks the bound at the corners of
+    the input box and that a 5-step prediction at F/V = 500 1/h stays finite and accurate.
 
 Guard (a decision; the paper is silent)
     The Arrhenius factors ``exp(−E/T)`` overflow for T ≤ 0 (a diverging estimate can get
@@ -136,6 +141,11 @@ class VanDeVusse(Plant):
 
     output_states = (1, 2)
     features = ("y1", "y2", "de1", "d2e1", "de2", "d2e2")  # the paper's Ω[n] (section 5)
+    model_substeps = 3  # one RK4 step of T_s is unstable at F/V = 500 1/h (module docstring)
+    # the box random set-points are drawn from (the stress study keeps those whose steady state has
+    # every input ≥ 5 % of its range inside its bounds: F/V's range is 20× its operating values, so
+    # that leaves C_B ≳ 0.95 mol/l, T ≈ 405–413 K; above T ≈ 415 K no Q ≤ 0 holds the temperature)
+    operating_range = ((0.9, 1.05), (400.0, 415.0))
 
     T_floor = 200.0  # K, see the module docstring
 

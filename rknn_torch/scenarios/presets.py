@@ -109,13 +109,14 @@ class Scenario:
 
         return Simulation(controller, self.case, self.reference, **kwargs)
 
-    def metrics(self, traj, plant=None) -> dict:
-        """The metrics of a run of this scenario (steady-state errors over the reference's stretches)."""
+    def metrics(self, traj, plant=None, lead: int = 5) -> dict:
+        """The metrics of a run of this scenario (steady-state errors over the reference's stretches,
+        each window ending ``lead`` steps — the default horizon K — before a switch)."""
         from ..plants import make_plant
         from ..sim import compute_metrics
 
         pl = plant if plant is not None else make_plant(self.plant)
-        return compute_metrics(traj, pl, self.reference.stretches(traj.t), self.param_amplitude)
+        return compute_metrics(traj, pl, self.reference.stretches(traj.t), self.param_amplitude, lead=lead)
 
 
 PAPER: dict[str, tuple[str, str, str]] = {

@@ -1,0 +1,890 @@
+"""Offline pretraining of the RK-NN weights Θ on the nominal RK model (a warm start for runs).
+
+``pretrain(cfg, out_dir) -> Path`` (what ``scripts/pretrain.py`` wraps) trains Θ **without the
+true plant**: the closed loop's "true plant" is the RK model itself with the nominal parameters,
+and every step of the design below uses only the model, the controller and the objective the
+runs use. The result is a checkpoint (:mod:`rknn_torch.checkpoint`) that any run or sweep loads
+with ``controller.init=<path>``.
+
+Design (three phases; each logged to TensorBoard and shown on the progress bar):
+
+1. **Collect.** The same closed loop as a run (:class:`~rknn_torch.sim.Simulation` of the RK-NN controller: EKF, u⁻,
+   K-step prediction, δu, one trust-region LM step per sampling step, u* applied) over
+   ``pretrain.batch`` environments for ``pretrain.steps`` steps, with
+
+   - the truth replaced by ``PlantSimulator(model plant, nominal θ, substeps = model.substeps,
+     tableau = model.tableau)``: one sampling period of the simulator is then exactly
+     :meth:`RKModel.step <rknn_torch.model.RKModel.step>` with the nominal parameters (the
+     three-tank smoothed flows ``flow_eps = 1e-4`` included), plus the simulator's physical clamp
+     (levels ≥ 0) that never acts inside the operating range. ``sim.*`` of a run plays no part.
+   - randomised references: per environment a staircase whose levels are drawn uniformly in the
+     plant's operating range — the hull of every reference in ``conf/plant/<plant>.yaml``
+     (staircase, sinusoid, constant, uncertain case), widened by ``range_margin``·y_scale — each
+     new level within ``max_jump``·y_scale of the previous one (the scenarios' steps are
+     0.5–1 y_scale), and kept only where a steady state with inputs inside their bounds exists
+     (damped Newton on f(x, u) = 0, g(x) = r, nominal θ). Hold times are uniform in
+     [hold_min, hold_max] steps; at a switch only one output changes with probability
+     ``single_change``.
+   - randomised initial states: the steady state of another feasible random level (so an
+     environment starts with a set-point step, like the three-tank staircase), the plant's
+     documented steady state for a fraction ``nominal_start`` of the environments (where the
+     scenarios start) and a reference starting at rest for a fraction ``start_at_rest``.
+   - the case's measurement noise if ``case=noise`` (counter-based, per environment, seed 1 by
+     default so that pretraining never sees a run's own noise stream).
+
+   Every step records the features C[n] (through a recording wrapper around the loop's
+   feature builder — one call per step, checked), x̃[n] and r: one sample of the K-step
+   objective per environment and step, exactly the loop's (tests reproduce u⁺ and F from them).
+
+2. **Fit.** One Θ for all samples (a random subsample of ``fit_samples``): Levenberg–Marquardt on
+   the pooled K-step loss
+
+       L(Θ) = mean_samples ‖ê_s(f_NN(Θ, C_s))‖²,  ê_s the run's residual (eqs. 5, 71: errors over
+                                                  the horizon, √λ Δu and input-bound rows)
+
+   with the structured Jacobian of the runs (J_s = J_m,s G_s, eq. 6), the normal equations
+   summed over samples (Z × Z), the relative damping μ·(trace/Z + floor) and Nielsen's
+   gain-ratio rule of :mod:`rknn_torch.control.lm`. It starts from the cold start of a default
+   run (``fit_start=cold``) or the best of that and every environment's final Θ on the same
+   samples (``fit_start=best``; measured: the final Θs' centres drift far out — up to 4.6 scaled
+   units on Van de Vusse — and a warm start from them degraded a 5000-step noise run).
+
+   Why pool instead of keeping one environment's Θ: the online LM fits Θ to the last few
+   samples of its environment, so a final Θ knows its own last set-points (measured: in closed
+   loop the final Θs behave like the cold start); and Θ holds RBF centres, so an element-wise
+   mean or median across environments mixes unrelated neurons. The pooled fit is one coherent Θ
+   that minimises the objective the online LM and δu then work on, so u⁻ = f_NN(Θ, C) starts
+   nearer the K-step optimum.
+
+3. **Select** (``validate_batch`` > 0): a closed loop on fresh random staircases (other
+   environment ids, the same nominal-model truth) runs the cold start and the fit with its
+   output weights scaled, W·α for α in ``select_scales``, side by side on the same references;
+   among the candidates whose early ISE is nowhere above the cold start's (``select_ise_tol``),
+   the one with the lowest early δu share (:func:`validation_fitness`) is saved. The cold start's
+   own weights — those of a default run (seed 0, environment 0, :func:`run_cold_start`) — are
+   kept when no candidate beats them, so a default run warm-started from such a checkpoint is
+   its cold start, bit for bit, rather than something worse; the summary says which candidate
+   was kept. Measured with the defaults (S = 2 neurons): no candidate qualifies on either
+   plant — on the three tanks the fit's velocity-form response fights δu whenever a pump
+   saturates, on Van de Vusse every candidate raises the early ISE of C_B or T by 0.3–63 %; the
+   fit kept as is (``validate_batch=0``) degrades the three-tank runs' final metrics
+   (scripts/warmstart_compare.py). With ``controller.neurons=6`` the Van de Vusse fit (W·0.75)
+   qualifies.
+
+``pretrain.rounds`` > 1 repeats 1–2 with the fitted Θ as every environment's start (data from
+the warm-started loop, DAgger-style).
+
+Output directory: ``controller.pt`` (Θ as ``(1, Z)``, broadcast by ``load_controller`` to any
+batch; plant, feature names, n_u, neurons, T_c, format version and the config with a
+``pretrain_summary``), ``summary.json``, TensorBoard event files under ``tb/`` (``collect/*``
+per step: mean objective F, RMS error, δu share, median μ; ``fit/*`` per LM iteration: loss, μ,
+accepted; ``validate/fitness`` per candidate; the summary as text). ``threads: 1`` by default:
+one intra-op thread is faster at these tensor sizes, and far faster on a shared machine
+(measured: a 3200-sample rollout 10 ms with one thread, 240 ms with two on a busy 2-core box).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+from ..checkpoint import load_controller, save_controller
+from ..config import SimConfig
+from ..control import RKNNController, RKNNNetwork
+from ..control.objective import PredictionProblem, objective
+from ..jacobians import batched_jacobian
+from ..noise import counter_normal
+from ..plants import Plant, make_plant
+from ..sim import PlantSimulator, Simulation, Trajectory
+from .schema import CommonConfig
+
+# noise streams of the pretraining draws (the loop uses 1: measurement noise, 2: initial Θ)
+_STREAM_LEVEL = 11
+_STREAM_HOLD = 12
+_STREAM_MIX = 13
+_STREAM_START = 14
+_VALIDATION_ENV_OFFSET = 1_000_000
+
+
+@dataclass
+class PretrainSettings:
+    """The ``pretrain:`` section (see the module docstring for what each phase does)."""
+
+    batch: int = 128  # environments of the collecting closed loop
+    steps: int = 300  # sampling steps of the collecting closed loop
+    hold_min: int = 40  # reference hold time, steps
+    hold_max: int = 100
+    range_margin: float = 0.25  # operating range = scenario hull ± range_margin · y_scale
+    r_min: list[float] | None = None  # explicit range per output (physical); None → derived
+    r_max: list[float] | None = None
+    single_change: float = 0.5  # probability that a switch changes one output only
+    max_jump: float = 1.0  # a new level lies within max_jump · y_scale of the previous (0 = anywhere)
+    nominal_start: float = 0.25  # fraction of environments starting at the plant's x0
+    start_at_rest: float = 0.25  # fraction whose first reference equals the initial level
+    u_margin: float = 0.02  # feasible levels need steady inputs in [u_margin, 1 − u_margin] (scaled)
+    rounds: int = 1  # collect + fit rounds (> 1: later rounds start from the fitted Θ)
+    fit_samples: int = 4096  # random subsample of the pooled samples the fit uses (0 = all)
+    fit_iterations: int = 100  # LM iterations on the pooled loss
+    fit_mu0: float = 1e-3  # initial relative damping of the pooled LM
+    fit_tol: float = 1e-6  # stop after 5 accepted steps in a row with a relative decrease below this
+    fit_start: str = "cold"  # "cold": the default run's cold start | "best": also each env's final Θ
+    newton_iterations: int = 30  # steady-state solves
+    validate_batch: int = 16  # scenarios of the validation / selection loop (0 = keep the fit)
+    validate_steps: int = 120
+    select_scales: list[float] = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0])
+    select_ise_tol: float = 0.0  # a candidate's early ISE may exceed the cold start's by this fraction
+
+
+@dataclass
+class PretrainConfig(CommonConfig):
+    """Root schema of ``conf/pretrain.yaml`` (registered as ``pretrain_schema``)."""
+
+    pretrain: PretrainSettings = field(default_factory=PretrainSettings)
+    name: str = "pretrain"
+    seed: int = 1  # ≠ the runs' default 0: pretraining never sees a run's own noise stream
+    # one intra-op thread: faster at these tensor sizes, and far faster on a busy machine
+    threads: int | None = 1
+
+
+def register_configs() -> None:
+    ConfigStore.instance().store(name="pretrain_schema", node=PretrainConfig)
+
+
+register_configs()
+
+
+# ---- operating range and steady states ---------------------------------------------------------
+def operating_range(plant: Plant, plant_cfg: dict, margin: float) -> tuple[list[float], list[float]]:
+    """Per-output [lo, hi] (physical): the hull of the plant's scenario references ± margin·y_scale."""
+    Q = plant.n_y
+    vals: list[list[float]] = [[] for _ in range(Q)]
+    st = plant_cfg.get("staircase") or {}
+    for q, lv in enumerate(st.get("levels") or []):
+        vals[q].extend(float(v) for v in lv)
+    si = plant_cfg.get("sinusoid") or {}
+    for q, (o, a) in enumerate(zip(si.get("offset") or [], si.get("amplitude") or [], strict=False)):
+        vals[q].extend([float(o) - abs(float(a)), float(o) + abs(float(a))])
+    for key in ("constant",):
+        for q, v in enumerate((plant_cfg.get(key) or {}).get("value") or []):
+            vals[q].append(float(v))
+    for q, v in enumerate(plant_cfg.get("uncertain_reference") or []):
+        vals[q].append(float(v))
+    lo, hi = [], []
+    for q in range(Q):
+        vq = vals[q] or [plant.y_offset[q]]
+        lo.append(min(vq) - margin * plant.y_scale[q])
+        hi.append(max(vq) + margin * plant.y_scale[q])
+    return lo, hi
+
+
+def steady_states(
+    plant: Plant, y_target: torch.Tensor, iterations: int = 30
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Steady states of the nominal model with outputs ``y_target (M, Q)`` (physical).
+
+    Damped Newton on ``[f(x, u, θ_nom)·T_s; scale_y(g(x)) − scale_y(y)] = 0`` over (x, u_scaled),
+    from the plant's documented steady state (needs n_u = n_y). Returns ``x (M, n_x)``,
+    ``u (M, R)`` scaled and the residual's max-norm ``(M,)`` (non-finite where Newton failed).
+    """
+    if plant.n_u != plant.n_y:
+        raise ValueError(
+            f"pretrain: steady-state levels need n_u = n_y, plant {plant.name} has {plant.n_u}, {plant.n_y}"
+        )
+    M, dt = y_target.shape[0], y_target.dtype
+    x0, u0 = plant.steady_state(M, dt, y_target.device)
+    p = plant.nominal_params(M, dt, y_target.device)
+    xs = x0.abs() + 1e-2
+    nx = plant.n_x
+    ys = plant.scale_y(y_target)
+
+    def fn(z: torch.Tensor) -> torch.Tensor:
+        x = z[:, :nx] * xs
+        u = plant.unscale_u(z[:, nx:])
+        return torch.cat([plant.f(x, u, p) * plant.T_s / xs, plant.scale_y(plant.g(x, u)) - ys], dim=1)
+
+    z = torch.cat([x0 / xs, plant.scale_u(u0)], dim=1)
+    for _ in range(iterations):
+        jac, r = batched_jacobian(fn, z)
+        dz = torch.linalg.solve(jac, -r.unsqueeze(-1)).squeeze(-1)
+        dz = torch.where(torch.isfinite(dz), dz, torch.zeros_like(dz))
+        step = torch.clamp(0.5 / dz.abs().amax(-1, keepdim=True).clamp_min(1e-300), max=1.0)
+        z = z + step * dz
+    res = fn(z).abs().amax(-1)
+    res = torch.where(torch.isfinite(res), res, torch.full_like(res, math.inf))
+    return z[:, :nx] * xs, z[:, nx:], res
+
+
+def _uniform(seed: int, env_ids: torch.Tensor, step: int, dim: int, stream: int) -> torch.Tensor:
+    """Counter-based uniforms in (0, 1), ``(B, dim)``: environment i's draw does not depend on B."""
+    z = counter_normal(seed, env_ids, step, dim, stream=stream)
+    return 0.5 * (1.0 + torch.erf(z / math.sqrt(2.0)))
+
+
+class _LevelSampler:
+    """Feasible output levels: uniform in the box, kept where a steady state with inputs inside
+    [u_margin, 1 − u_margin] exists (rejection, re-drawn with a new counter)."""
+
+    def __init__(self, plant: Plant, lo, hi, seed: int, env_ids: torch.Tensor, st: PretrainSettings):
+        self.plant, self.seed, self.env_ids, self.st = plant, seed, env_ids, st
+        self.lo = torch.tensor(lo, dtype=torch.float64)
+        self.hi = torch.tensor(hi, dtype=torch.float64)
+
+    def feasible(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x, u, res = steady_states(self.plant, y, self.st.newton_iterations)
+        m = self.st.u_margin
+        ok = (res < 1e-9) & ((u >= m) & (u <= 1.0 - m)).all(-1)
+        return ok, x, u
+
+    def draw(
+        self, k: int, around: torch.Tensor | None = None, tries: int = 8
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Level ``k`` of every environment: ``y (B, Q)``, steady ``x (B, n_x)``, ``u (B, R)`` scaled;
+        within ``max_jump``·y_scale of ``around (B, Q)`` if given."""
+        Q = self.plant.n_y
+        B = self.env_ids.shape[0]
+        lo, hi = self.lo.expand(B, Q), self.hi.expand(B, Q)
+        if around is not None and self.st.max_jump > 0:
+            j = self.st.max_jump * torch.tensor(self.plant.y_scale, dtype=torch.float64)
+            lo, hi = torch.maximum(lo, around - j), torch.minimum(hi, around + j)
+        y = torch.empty(B, Q, dtype=torch.float64)
+        x = torch.empty(B, self.plant.n_x, dtype=torch.float64)
+        u = torch.empty(B, self.plant.n_u, dtype=torch.float64)
+        todo = torch.ones(B, dtype=torch.bool)
+        for t in range(tries):
+            idx = todo.nonzero().flatten()
+            if idx.numel() == 0:
+                break
+            cand = lo[idx] + (hi[idx] - lo[idx]) * _uniform(
+                self.seed, self.env_ids[idx], k * 64 + t, Q, _STREAM_LEVEL
+            )
+            ok, xc, uc = self.feasible(cand)
+            if t == tries - 1:  # last try: fall back to the documented steady state
+                x0, u0 = self.plant.steady_state(int((~ok).sum()), torch.float64)
+                cand[~ok], xc[~ok], uc[~ok] = self.plant.g(x0, u0), x0, self.plant.scale_u(u0)
+                ok = torch.ones_like(ok)
+            y[idx[ok]], x[idx[ok]], u[idx[ok]] = cand[ok], xc[ok], uc[ok]
+            todo[idx[ok]] = False
+        return y, x, u
+
+
+@dataclass
+class Scenario:
+    """Random references and initial states of B environments."""
+
+    reference: torch.Tensor  # (B, T, Q) physical, on the grid n = 0 … T − 1
+    x0: torch.Tensor  # (B, n_x) initial (steady) state
+    u0: torch.Tensor  # (B, R) its input, scaled
+
+
+def random_scenario(
+    plant: Plant, lo, hi, steps: int, seed: int, env_ids: torch.Tensor, st: PretrainSettings
+) -> Scenario:
+    """Random feasible staircases over ``steps`` (+ margin) and random steady initial states."""
+    B, Q = env_ids.shape[0], plant.n_y
+    T = steps + 64  # covers the horizon (K ≤ 63)
+    sampler = _LevelSampler(plant, lo, hi, seed, env_ids, st)
+    start = _uniform(seed, env_ids, 0, 2, _STREAM_START)
+    # initial state: a random feasible level's steady state, or the documented one
+    y_init, x_init, u_init = sampler.draw(0)
+    nominal = start[:, 0] < st.nominal_start
+    if bool(nominal.any()):
+        xn, un = plant.steady_state(int(nominal.sum()), torch.float64)
+        x_init[nominal], u_init[nominal], y_init[nominal] = xn, plant.scale_u(un), plant.g(xn, un)
+    ref = torch.empty(B, T, Q, dtype=torch.float64)
+    n_at = torch.zeros(B, dtype=torch.long)
+    level = y_init.clone()
+    k = 1
+    at_rest = start[:, 1] < st.start_at_rest
+    while bool((n_at < T).any()):
+        new, _, _ = sampler.draw(k, around=level)
+        mix = _uniform(seed, env_ids, k, 2, _STREAM_MIX)
+        if k == 1:
+            new = torch.where(at_rest.unsqueeze(-1), level, new)
+        single = mix[:, 0] < st.single_change
+        which = (mix[:, 1] * Q).long().clamp(max=Q - 1)  # the output that changes
+        if bool(single.any()) and k > 1:
+            cand = level.clone()
+            cand[torch.arange(B), which] = new[torch.arange(B), which]
+            ok, _, _ = sampler.feasible(cand)
+            new = torch.where((single & ok).unsqueeze(-1), cand, new)
+        hold = st.hold_min + (
+            _uniform(seed, env_ids, k, 1, _STREAM_HOLD)[:, 0] * (st.hold_max - st.hold_min + 1)
+        ).long().clamp(max=st.hold_max - st.hold_min)
+        for b in range(B):
+            a = int(n_at[b])
+            if a < T:
+                ref[b, a : a + int(hold[b])] = new[b]
+        n_at += hold
+        level = new
+        k += 1
+    return Scenario(reference=ref, x0=x_init, u0=u_init)
+
+
+# ---- the collecting closed loop ----------------------------------------------------------------
+class _FeatureRecorder:
+    """Wraps the loop's :class:`FeatureSpec`: records every C[n] it builds (one call per step)."""
+
+    def __init__(self, spec) -> None:
+        self.spec = spec
+        self.log: list[torch.Tensor] = []
+
+    def __getattr__(self, name: str):
+        return getattr(self.spec, name)
+
+    def build(self, *args, **kwargs) -> torch.Tensor:
+        c = self.spec.build(*args, **kwargs)
+        self.log.append(c.detach().clone())
+        return c
+
+
+def run_cold_start(ctrl: RKNNController, seed: int = 0) -> torch.Tensor:
+    """The Θ ``(1, Z)`` a default run (``seed`` 0, environment 0) starts from: W = 0, centres
+    around [u0; 0] (the plant's documented steady input), widths σ0 — as the controller draws it."""
+    cc, pl, lay = ctrl.config.controller, ctrl.plant, ctrl.network.layout
+    normals = counter_normal(
+        seed, torch.zeros(1, dtype=torch.long), 0, lay.R * lay.S + lay.S * lay.N, stream=2, dtype=ctrl.dtype
+    )
+    offset = torch.zeros(ctrl.features.n_features, dtype=ctrl.dtype)
+    offset[: pl.n_u] = pl.scale_u(pl.steady_state(1, ctrl.dtype)[1])[0]
+    return ctrl.network.init_weights(
+        normals, cc.sigma0, cc.center_scale, cc.weight_scale, center_offset=offset
+    )
+
+
+def nominal_model_truth(ctrl: RKNNController) -> PlantSimulator:
+    """The "true plant" of pretraining: the controller's own RK model with the nominal parameters."""
+    pl = ctrl.model.plant
+    return PlantSimulator(
+        pl,
+        pl.nominal_params(ctrl.batch, ctrl.dtype, ctrl.device),
+        substeps=ctrl.model.substeps,
+        tableau=ctrl.model.tableau,
+    )
+
+
+def make_loop(
+    plain: dict, plant: Plant, scenario: Scenario, env_ids: torch.Tensor, theta0: torch.Tensor | None
+) -> Simulation:
+    """A closed loop over the scenario's environments with the nominal model as the truth."""
+    from .runner import build_case, rknn_config
+
+    case = build_case(plain["case"])
+    ctrl = RKNNController(
+        plant,
+        rknn_config(plain),
+        batch=env_ids.shape[0],
+        noise_std=tuple(case.noise_std),
+        estimate=tuple(case.estimate),
+        theta0=theta0,
+        seed=int(plain["seed"]),
+        env_ids=env_ids,
+        dtype=plain["dtype"],
+        device=plain["device"],
+    )
+    x0 = scenario.x0.to(dtype=ctrl.dtype, device=ctrl.device)
+    u0 = plant.unscale_u(scenario.u0.to(dtype=ctrl.dtype, device=ctrl.device))
+    sim = Simulation(
+        ctrl,
+        case,
+        scenario.reference,
+        sim=SimConfig(),
+        seed=int(plain["seed"]),
+        env_ids=env_ids,
+        x0=x0,
+        u0=u0,
+    )
+    sim.sim = nominal_model_truth(ctrl)
+    return sim
+
+
+@dataclass
+class Samples:
+    """Pooled samples of the K-step objective: one per environment and step."""
+
+    c: torch.Tensor  # (M, N) features
+    x: torch.Tensor  # (M, n_x) x̃[n]
+    p: torch.Tensor  # (M, n_p) θ̂
+    r: torch.Tensor  # (M, K, Q) scaled references of the horizon
+
+    def problem(
+        self, ctrl: RKNNController, idx: torch.Tensor | None = None
+    ) -> tuple[PredictionProblem, torch.Tensor]:
+        c, x, p, r = self.c, self.x, self.p, self.r
+        if idx is not None:
+            c, x, p, r = c[idx], x[idx], p[idx], r[idx]
+        R = ctrl.plant.n_u
+        sl = ctrl.sqrt_lam if ctrl.sqrt_lam.dim() == 1 else ctrl.sqrt_lam[:1]
+        problem = PredictionProblem(
+            ctrl.model, x, p, r, c[:, :R], sl, ctrl.sqrt_bound, ctrl.config.model.derivatives
+        )
+        return problem, c
+
+    def __len__(self) -> int:
+        return self.c.shape[0]
+
+
+def collect(loop: Simulation, steps: int, progress=None) -> tuple[Trajectory, Samples]:
+    """Run the loop and return its trajectory and the pooled objective samples."""
+    ctrl = loop.controller
+    rec = _FeatureRecorder(ctrl.features)
+    ctrl.features = rec
+    try:
+        r_grid = loop.reference_grid(steps)
+        traj = loop.run(steps, progress=progress)
+    finally:
+        ctrl.features = rec.spec
+    if len(rec.log) != steps:
+        raise RuntimeError(f"pretrain: recorded {len(rec.log)} feature vectors for {steps} steps")
+    c = torch.stack(rec.log, dim=1)  # (B, T, N)
+    pl, K = loop.plant, ctrl.config.controller.horizon
+    r_s = pl.scale_y(r_grid)
+    if ctrl.config.controller.preview:
+        r = torch.stack([r_s[:, n + 1 : n + K + 1] for n in range(steps)], dim=1)
+    else:
+        r = r_s[:, :steps].unsqueeze(2).expand(-1, -1, K, -1)
+    B = loop.batch
+    p = ctrl.p_hat.unsqueeze(1).expand(B, steps, -1)
+    samples = Samples(
+        c=c.reshape(B * steps, -1),
+        x=traj.x_hat.reshape(B * steps, -1),
+        p=p.reshape(B * steps, -1),
+        r=r.reshape(B * steps, K, -1),
+    )
+    return traj, samples
+
+
+# ---- the pooled fit ---------------------------------------------------------------------------
+def pooled_loss(
+    controller: RKNNNetwork, problem: PredictionProblem, c: torch.Tensor, theta: torch.Tensor
+) -> torch.Tensor:
+    """Mean K-step objective of each candidate ``theta (C, Z)`` over the samples: ``(C,)``."""
+    M = c.shape[0]
+    out = []
+    for th in theta:
+        u = controller.control(th.unsqueeze(0).expand(M, -1), c)
+        out.append(objective(problem.residual(u)).mean())
+    return torch.stack(out)
+
+
+@dataclass
+class FitResult:
+    theta: torch.Tensor  # (1, Z)
+    history: list[dict[str, float]]
+
+
+def pooled_lm(
+    controller: RKNNNetwork,
+    problem: PredictionProblem,
+    c: torch.Tensor,
+    theta: torch.Tensor,
+    iterations: int,
+    mu0: float = 1e-3,
+    damping_floor: float = 1e-6,
+    tol: float = 1e-6,
+    callback=None,
+    free: torch.Tensor | None = None,
+    patience: int = 5,
+) -> FitResult:
+    """LM on ``L(Θ) = mean_s ‖ê_s(f_NN(Θ, C_s))‖²`` for one ``theta (1, Z)`` (module docstring).
+
+    ``free``: indices of the entries of Θ that are fitted (default all); the others stay fixed.
+    Stops after ``iterations`` or once ``patience`` accepted steps in a row lowered L by less
+    than the fraction ``tol`` (from the cold start, W = 0, the first steps move W alone and
+    can be tiny).
+    """
+    M = c.shape[0]
+    free = torch.arange(theta.shape[-1]) if free is None else free
+    Z = free.numel()
+    mu, nu = mu0, 2.0
+    th = theta.clone()
+    history: list[dict[str, float]] = []
+    small = 0  # consecutive accepted steps with a relative decrease below tol
+
+    def local(t: torch.Tensor):
+        tb = t.expand(M, -1)
+        u, g = controller.control_jacobian(tb, c, problem.derivatives)  # G = ∂u/∂Θ (eqs. 72–76)
+        g = g[..., free]  # (M, R, Z_free)
+        e, jm = problem.residual_and_jacobian(u)
+        m = jm.transpose(1, 2) @ jm  # (M, R, R)
+        H = torch.einsum("mrz,mrq,mqy->zy", g, m, g) / M
+        grad = torch.einsum("mrz,mr->z", g, (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)) / M
+        return objective(e).mean(), H, grad
+
+    f_old, H, grad = local(th)
+    eye = torch.eye(Z, dtype=th.dtype, device=th.device)
+    for it in range(iterations):
+        lam = mu * (torch.trace(H) / Z + damping_floor)
+        step = -torch.linalg.solve(H + lam * eye, grad)
+        cand = th.clone()
+        cand[0, free] += step
+        f_new = pooled_loss(controller, problem, c, cand)[0]
+        predicted = -(2.0 * grad @ step + step @ H @ step)
+        ratio = float((f_old - f_new) / predicted.clamp_min(1e-300))
+        accepted = bool(torch.isfinite(f_new)) and float(predicted) > 0 and ratio > 1e-4
+        rel = float((f_old - f_new) / f_old.clamp_min(1e-300)) if accepted else 0.0
+        if accepted:
+            th = cand
+            mu = max(mu * max(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3), 1e-10)
+            nu = 2.0
+            f_old, H, grad = local(th)
+        else:
+            mu, nu = min(mu * nu, 1e10), min(nu * 2.0, 1e6)
+        history.append({"loss": float(f_old), "mu": mu, "accepted": float(accepted), "ratio": ratio})
+        if callback is not None:
+            callback(it, history[-1])
+        small = small + 1 if accepted and rel < tol else (0 if accepted else small)
+        if small >= patience:
+            break
+    return FitResult(theta=th, history=history)
+
+
+# ---- early-phase metrics ----------------------------------------------------------------------
+def early_metrics(
+    traj: Trajectory, T_s: float, start: int = 0, ise_steps: int | None = None, du_steps: int = 50
+) -> dict:
+    """Per environment: ISE per output over ``ise_steps`` (default 10 % of the run) from ``start``
+    and δu share per input (mean |δu|/(|u_NN| + |δu|)) over ``du_steps`` from ``start``."""
+    T = traj.t.shape[0]
+    n_ise = ise_steps if ise_steps is not None else max(1, T // 10)
+    e = (traj.r - traj.y)[:, start : start + n_ise]
+    a = traj.u_nn[:, start : start + du_steps].abs()
+    d = traj.du[:, start : start + du_steps].abs()
+    share = d / (a + d).clamp_min(torch.finfo(a.dtype).tiny)
+    return {"ise": (e * e).sum(1) * T_s, "du_share": share.mean(1)}
+
+
+# ---- the entry point --------------------------------------------------------------------------
+def _plain(cfg: Any) -> dict:
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+    return dict(cfg)
+
+
+def validate_pretrain(plain: dict) -> None:
+    """Check the configuration before any work (the runs' checks plus the ``pretrain`` section)."""
+    from ..config import ConfigError
+    from .runner import validate
+    from .schema import RunConfig
+
+    base = OmegaConf.to_container(OmegaConf.structured(RunConfig), resolve=True)
+    run_like = {**base, **{k: plain[k] for k in ("plant", "case", "controller", "ekf", "estimator", "model")}}
+    run_like.update(seed=plain["seed"], dtype=plain["dtype"], device=plain["device"], batch=1)
+    run_like["reference"] = {**base["reference"], "kind": "constant"}
+    validate(run_like)
+    st = plain["pretrain"]
+    if plain["case"]["param_laws"] or plain["case"]["estimate"]:
+        raise ConfigError("case: pretraining runs on the nominal model; use case=nominal or case=noise")
+
+    def need(ok: bool, key: str, constraint: str) -> None:
+        if not ok:
+            raise ConfigError(f"pretrain.{key}: must be {constraint}, got {st[key]!r}")
+
+    need(st["batch"] >= 1, "batch", "≥ 1")
+    need(st["steps"] >= 1, "steps", "≥ 1")
+    need(1 <= st["hold_min"] <= st["hold_max"], "hold_min", f"in [1, hold_max = {st['hold_max']}]")
+    need(st["range_margin"] >= 0, "range_margin", "≥ 0")
+    need(st["max_jump"] >= 0, "max_jump", "≥ 0 (0 = anywhere in the range)")
+    for key in ("single_change", "nominal_start", "start_at_rest"):
+        need(0.0 <= st[key] <= 1.0, key, "in [0, 1]")
+    need(0.0 <= st["u_margin"] < 0.5, "u_margin", "in [0, 0.5)")
+    need(st["rounds"] >= 1, "rounds", "≥ 1")
+    need(st["fit_iterations"] >= 0, "fit_iterations", "≥ 0")
+    need(st["fit_mu0"] > 0, "fit_mu0", "> 0")
+    need(st["fit_start"] in ("cold", "best"), "fit_start", "'cold' or 'best'")
+    need(st["fit_samples"] >= 0, "fit_samples", "≥ 0 (0 = all)")
+    need(st["validate_batch"] >= 0, "validate_batch", "≥ 0")
+    need(st["validate_steps"] >= 1, "validate_steps", "≥ 1")
+    need(st["select_ise_tol"] >= 0, "select_ise_tol", "≥ 0")
+    n_y = make_plant(plain["plant"]["name"]).n_y
+    for key in ("r_min", "r_max"):
+        need(st[key] is None or len(st[key]) == n_y, key, f"null or {n_y} values")
+    if plain["controller"]["horizon"] > 63:
+        raise ConfigError("controller.horizon: pretraining supports K ≤ 63")
+
+
+def pretrain(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> Path:
+    """Pretrain Θ on the nominal model (module docstring); returns the checkpoint's path."""
+    plain = _plain(cfg)
+    validate_pretrain(plain)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    threads = torch.get_num_threads()
+    if plain.get("threads"):
+        torch.set_num_threads(int(plain["threads"]))
+    try:
+        return _pretrain(plain, out_dir, quiet)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
+    st = PretrainSettings(**plain["pretrain"])
+    plant = make_plant(plain["plant"]["name"])
+    seed = int(plain["seed"])
+    lo, hi = operating_range(plant, plain["plant"], st.range_margin)
+    lo = list(st.r_min) if st.r_min is not None else lo
+    hi = list(st.r_max) if st.r_max is not None else hi
+    log = plain["logger"]
+    writer = None
+    if log["tensorboard"]:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(log_dir=str(out_dir / "tb"))
+    bar = None
+    total = st.rounds * (st.steps + st.fit_iterations) + (st.validate_steps if st.validate_batch else 0)
+    if log["progress"] and not quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc=f"pretrain {plant.name}", unit="it", leave=False)
+
+    def tick(_=None) -> None:
+        if bar is not None:
+            bar.update(1)
+
+    wall = time.perf_counter()
+    env_ids = torch.arange(st.batch)
+    theta_start = None
+    if plain["controller"]["init"]:
+        feats = tuple(plain["controller"]["features"] or plant.controller_features())
+        ck = load_controller(
+            plain["controller"]["init"], plant.name, feats, plain["controller"]["neurons"], st.batch
+        )
+        theta_start = ck["theta"]
+    summary: dict[str, Any] = {"plant": plant.name, "range": {"lo": lo, "hi": hi}, "rounds": []}
+    theta = None
+    cold_theta = None
+    step_base, fit_base = 0, 0
+    for rnd in range(st.rounds):
+        if bar is not None:
+            bar.set_description(f"pretrain {plant.name}: collect {rnd + 1}/{st.rounds}")
+        scen = random_scenario(plant, lo, hi, st.steps, seed + 7919 * rnd, env_ids, st)
+        theta0 = theta_start if theta is None else theta.expand(st.batch, -1).clone()
+        loop = make_loop(plain, plant, scen, env_ids, theta0)
+        ctrl = loop.controller
+        if cold_theta is None:
+            cold_theta = run_cold_start(ctrl) if theta_start is None else theta_start[:1].clone()
+        tc = time.perf_counter()
+        traj, samples = collect(loop, st.steps, progress=tick)
+        t_collect = time.perf_counter() - tc
+        em = early_metrics(traj, plant.T_s, ise_steps=st.steps)
+        if writer is not None:
+            _log_collect(writer, traj, step_base)
+        step_base += st.steps
+        # the fit's samples (a random subsample) and its start: the best candidate on them
+        if bar is not None:
+            bar.set_description(f"pretrain {plant.name}: fit {rnd + 1}/{st.rounds}")
+        tf = time.perf_counter()
+        M = len(samples)
+        gen = torch.Generator().manual_seed(seed + rnd)
+        idx = torch.randperm(M, generator=gen)[: st.fit_samples] if 0 < st.fit_samples < M else None
+        prob, c = samples.problem(ctrl, idx)
+        # candidates: [each environment's final Θ (fit_start=best)], the cold start, the previous fit
+        finals = [ctrl.theta] if st.fit_start == "best" else []
+        cands = torch.cat([*finals, cold_theta.to(ctrl.theta)] + ([theta] if theta is not None else []))
+        n_fin = finals[0].shape[0] if finals else 0
+        scores = pooled_loss(ctrl.network, prob, c, cands)
+        scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, math.inf))
+        best = int(scores.argmin())
+
+        def fit_cb(it: int, h: dict, base=fit_base) -> None:
+            tick()
+            if writer is not None:
+                writer.add_scalar("fit/loss", h["loss"], base + it)
+                writer.add_scalar("fit/mu", h["mu"], base + it)
+                writer.add_scalar("fit/accepted", h["accepted"], base + it)
+
+        start_loss = float(scores[best])
+        fit = pooled_lm(
+            ctrl.network,
+            prob,
+            c,
+            cands[best : best + 1],
+            st.fit_iterations,
+            mu0=st.fit_mu0,
+            damping_floor=plain["controller"]["lm"]["damping_floor"],
+            tol=st.fit_tol,
+            callback=fit_cb,
+        )
+        if bar is not None:  # early stop: keep the bar's total honest
+            bar.update(st.fit_iterations - len(fit.history))
+        fit_base += st.fit_iterations
+        theta = fit.theta
+        final_loss = fit.history[-1]["loss"] if fit.history else start_loss
+        cold_loss = float(scores[n_fin])
+        summary["rounds"].append(
+            {
+                "collect_s": t_collect,
+                "fit_s": time.perf_counter() - tf,
+                "samples": M,
+                "fit_samples": int(c.shape[0]),
+                "start": "cold" if best == n_fin else ("previous" if best > n_fin else f"env {best}"),
+                "loss_cold": cold_loss,
+                "loss_start": start_loss,
+                "loss_final": final_loss,
+                "fit_iterations": len(fit.history),
+                "collect_ise_mean": em["ise"].mean(0).tolist(),
+                "nonfinite_steps": int(traj.counters["nonfinite_steps"].sum()),
+            }
+        )
+    assert theta is not None and cold_theta is not None
+    if st.validate_batch:
+        if bar is not None:
+            bar.set_description(f"pretrain {plant.name}: validate")
+        theta, summary["validation"] = _validate(
+            plain, plant, lo, hi, st, seed, cold_theta, theta, ctrl.network.layout, writer, tick
+        )
+    wall = time.perf_counter() - wall
+    if bar is not None:
+        bar.close()
+    summary["wall_s"] = wall
+    feats = tuple(plain["controller"]["features"] or plant.controller_features())
+    path = save_controller(
+        out_dir / "controller.pt",
+        theta,
+        plant.name,
+        feats,
+        plant.n_u,
+        plain["controller"]["neurons"],
+        plain["controller"]["T_c"],
+        config={**plain, "pretrain_summary": summary},
+    )
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
+    if writer is not None:
+        writer.add_text("summary", "```\n" + json.dumps(summary, indent=2) + "\n```")
+        writer.close()
+    if not quiet:
+        print(format_summary(summary, path))
+    return path
+
+
+def _log_collect(writer, traj: Trajectory, base: int) -> None:
+    """Per-step means over the collecting environments."""
+    e = traj.r - traj.y
+    a, d = traj.u_nn.abs(), traj.du.abs()
+    share = (d / (a + d).clamp_min(torch.finfo(a.dtype).tiny)).mean(-1)  # (B, T)
+    for n in range(traj.t.shape[0]):
+        writer.add_scalar("collect/objective_F", float(traj.F[:, n].mean()), base + n)
+        writer.add_scalar("collect/error_rms", float(e[:, n].pow(2).mean().sqrt()), base + n)
+        writer.add_scalar("collect/du_share", float(share[:, n].mean()), base + n)
+        writer.add_scalar("collect/lm_mu_median", float(traj.mu[:, n].median()), base + n)
+
+
+def scale_output_weights(theta: torch.Tensor, layout, alpha: float) -> torch.Tensor:
+    """Θ with its output weights W multiplied by ``alpha`` (centres and widths kept)."""
+    out = theta.clone()
+    out[..., : layout.R * layout.S] *= alpha
+    return out
+
+
+def validation_fitness(
+    ise: torch.Tensor, share: torch.Tensor, ise_tol: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rank candidates by early metrics ``ise (C, V, Q)``, ``share (C, V, R)`` (row 0 = the cold start).
+
+    Returns ``fitness (C,)`` = mean over inputs of (mean δu share ÷ the cold start's) — 1 for the
+    cold start, lower is better — ``ise_ratio (C, Q)`` = ΣISE ÷ the cold start's per output, and
+    ``eligible (C,)``: every output's ratio ≤ 1 + ``ise_tol`` (a candidate may not buy a lower δu
+    share with a larger tracking error).
+    """
+    tiny = torch.finfo(ise.dtype).tiny
+    ratio = ise.sum(1) / ise[0].sum(0).clamp_min(tiny)
+    fitness = (share.mean(1) / share[0].mean(0).clamp_min(tiny)).mean(-1)
+    eligible = (ratio <= 1.0 + ise_tol).all(-1) & torch.isfinite(fitness)
+    return fitness, ratio, eligible
+
+
+def _validate(
+    plain, plant, lo, hi, st, seed, cold_theta, theta, layout, writer, tick
+) -> tuple[torch.Tensor, dict]:
+    """Pick the checkpoint by closed loop on fresh random staircases (nominal-model truth).
+
+    The cold start and the candidates Θ_α (the fit with W·α, α in ``select_scales``) run side by
+    side on the same references and initial states (same environment ids, so the same noise); the
+    eligible one (early ISE of no output above the cold start's) with the lowest early δu share
+    (:func:`validation_fitness`) is kept — the cold start's own weights if no candidate beats them
+    (then a warm start changes nothing, and the summary says so).
+    """
+    n = st.validate_batch
+    scales = list(st.select_scales)
+    ids = torch.arange(n) + _VALIDATION_ENV_OFFSET
+    scen = random_scenario(plant, lo, hi, st.validate_steps, seed, ids, st)
+    C = 1 + len(scales)
+    rep = Scenario(reference=scen.reference.repeat(C, 1, 1), x0=scen.x0.repeat(C, 1), u0=scen.u0.repeat(C, 1))
+    cands = [cold_theta.to(theta)] + [scale_output_weights(theta, layout, a) for a in scales]
+    theta0 = torch.cat([c.expand(n, -1) for c in cands]).to(torch.float64)
+    loop = make_loop(plain, plant, rep, ids.repeat(C), theta0)
+    traj = loop.run(st.validate_steps, progress=tick)
+    em = early_metrics(traj, plant.T_s)
+    ise = em["ise"].reshape(C, n, -1)
+    share = em["du_share"].reshape(C, n, -1)
+    fit, ratio, eligible = validation_fitness(ise, share, st.select_ise_tol)
+    eligible[0] = True
+    ranked = torch.where(eligible, fit, torch.full_like(fit, math.inf))
+    best = int(ranked.argmin())  # the cold start (row 0) wins ties and is kept if nothing beats it
+    rows = []
+    for k in range(C):
+        rows.append(
+            {
+                "candidate": "cold" if k == 0 else f"fit, W x {scales[k - 1]:g}",
+                "fitness": float(fit[k]),
+                "ise_ratio": ratio[k].tolist(),
+                "eligible": bool(eligible[k]),
+                "ise": ise[k].mean(0).tolist(),
+                "du_share": share[k].mean(0).tolist(),
+            }
+        )
+        if writer is not None:
+            writer.add_scalar("validate/fitness", float(fit[k]), k)
+    alpha = scales[best - 1] if best > 0 else None
+    return cands[best], {"candidates": rows, "chosen": rows[best]["candidate"], "alpha": alpha}
+
+
+def format_summary(summary: dict, path: Path) -> str:
+    lines = [f"pretrain {summary['plant']}: {summary['wall_s']:.1f} s"]
+    for i, r in enumerate(summary["rounds"]):
+        lines.append(
+            f"  round {i + 1}: {r['samples']} samples (collect {r['collect_s']:.1f} s), fit on {r['fit_samples']} from {r['start']}: "
+            f"loss cold {r['loss_cold']:.4g} → start {r['loss_start']:.4g} → {r['loss_final']:.4g} "
+            f"({r['fit_iterations']} LM iterations, {r['fit_s']:.1f} s)"
+        )
+    v = summary.get("validation")
+    if v:
+        lines.append(
+            "  selection (closed loop on fresh random staircases; early ISE per output, δu share per input):"
+        )
+        for row in v["candidates"]:
+            mark = "*" if row["candidate"] == v["chosen"] else " "
+            ise = ", ".join(f"{x:.3g}" for x in row["ise"])
+            du = ", ".join(f"{x:.3g}" for x in row["du_share"])
+            rat = ", ".join(f"{x:.3f}" for x in row["ise_ratio"])
+            ok = "" if row["eligible"] else "  (early ISE above the cold start's: not eligible)"
+            lines.append(
+                f"   {mark} {row['candidate']:<14} δu share ÷ cold {row['fitness']:.3f}, ISE ÷ cold [{rat}]; "
+                f"ISE [{ise}], δu share [{du}]{ok}"
+            )
+    lines.append(f"  checkpoint: {os.fspath(path)}")
+    return "\n".join(lines)
+
+
+__all__ = [
+    "PretrainConfig",
+    "PretrainSettings",
+    "collect",
+    "early_metrics",
+    "make_loop",
+    "nominal_model_truth",
+    "operating_range",
+    "pooled_lm",
+    "pretrain",
+    "random_scenario",
+    "steady_states",
+]

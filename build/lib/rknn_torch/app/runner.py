@@ -1,0 +1,502 @@
+"""A run as a plain function: ``run(cfg, out_dir)`` — what ``scripts/run.py`` wraps.
+
+Tests call :func:`run` with a composed config and a temporary directory; nothing here needs
+Hydra's CLI or ``HydraConfig`` (the output directory is passed in).
+
+A run directory holds: ``metrics.json``, ``trajectory.pt`` (what report.py rebuilds figures
+from), ``controller.pt`` (final weights, a checkpoint), ``figures/*.png``, TensorBoard event
+files under ``tb/`` and, when started through Hydra, ``.hydra/``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+import typing
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from ..checkpoint import save_controller
+from ..config import (
+    ConfigError,
+    ControllerConfig,
+    EKFConfig,
+    EstimatorConfig,
+    LMConfig,
+    ModelConfig,
+    RKNNConfig,
+    SimConfig,
+    require,
+)
+from ..control import GRID_KEYS, OPERATIONS, Controller
+from ..plants import PLANTS, Plant, make_plant
+from ..scenarios.cases import Case, ParameterLaw
+from ..scenarios.references import make_reference
+from ..sim import Simulation, Trajectory, compute_metrics, flatten_metrics, slice_trajectory
+from ..sim.trajectory import RECORDED
+
+
+def _plain(cfg: Any) -> dict:
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+    if is_dataclass(cfg):
+        return asdict(cfg)
+    return dict(cfg)
+
+
+def check_keys(cfg: dict, schema: type | None = None, prefix: str = "") -> None:
+    """Raise :class:`ConfigError` for a key the schema does not know (e.g. added with ``+key=…``).
+
+    Hydra's structured config already rejects typos in overrides without ``+``; a ``+``-added key
+    would otherwise reach the dataclasses as an unexpected keyword or be silently ignored.
+    """
+
+    from .schema import RunConfig
+
+    schema = schema or RunConfig
+    hints = typing.get_type_hints(schema)
+    names = {f.name for f in dataclasses.fields(schema)}
+    for key, value in cfg.items():
+        full = f"{prefix}{key}"
+        if key not in names:
+            raise ConfigError(f"{full}: unknown key (not in the schema; known: {sorted(names)})")
+        sub = hints[key]
+        if dataclasses.is_dataclass(sub) and isinstance(value, dict):
+            check_keys(value, sub, full + ".")
+
+
+def rknn_config(cfg: dict) -> RKNNConfig:
+    """The controller's settings (controller, EKF, estimator, model) of a plain run config."""
+    c = dict(cfg["controller"])
+    c["lm"] = LMConfig(**c["lm"])
+    return RKNNConfig(
+        controller=ControllerConfig(**c),
+        ekf=EKFConfig(**cfg["ekf"]),
+        estimator=EstimatorConfig(**cfg["estimator"]),
+        model=ModelConfig(**cfg["model"]),
+    )
+
+
+def build_case(case: dict) -> Case:
+    """The :class:`~rknn_torch.scenarios.Case` of a plain ``case`` section."""
+    laws = {}
+    for n, law in case["param_laws"].items():
+        try:
+            laws[n] = ParameterLaw(**law)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"case.param_laws.{n}: {err}") from None
+    return Case(
+        name=case["name"],
+        noise_std=tuple(case["noise_std"]),
+        param_laws=laws,
+        estimate=tuple(case["estimate"]),
+    )
+
+
+def build_reference(ref: dict):
+    """The reference object of a plain ``reference`` section; :class:`ConfigError` naming the key."""
+    kind = ref["kind"]
+    require(
+        kind in ("staircase", "sinusoid", "constant"), "reference.kind", "staircase|sinusoid|constant", kind
+    )
+    try:
+        if kind == "staircase":
+            return make_reference(kind, times=ref["times"], levels=ref["levels"])
+        if kind == "sinusoid":
+            return make_reference(
+                kind, offset=ref["offset"], amplitude=ref["amplitude"], period=ref["period"]
+            )
+        return make_reference(kind, value=ref["value"])
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"reference: {err}") from None
+
+
+def operating_point(cfg: dict, plant: Plant) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """``plant.operating_point`` solved to a steady state ``(x0 (n_x,), u0 (n_u,))`` (physical), or
+    ``(None, None)`` for the plant's documented one; :class:`ConfigError` when there is none."""
+    op = cfg["plant"].get("operating_point")
+    if op is None:
+        return None, None
+    from ..plants.steady import operating_point as solve
+
+    require(len(op) == plant.n_y, "plant.operating_point", f"{plant.n_y} values (one per output)", op)
+    try:
+        x, u = solve(plant, torch.tensor([float(v) for v in op], dtype=torch.float64))
+    except ValueError as err:
+        raise ConfigError(f"plant.operating_point: {err}") from None
+    return x[0], u[0]
+
+
+def import_plant_module(cfg: dict) -> None:
+    """Import ``plant.module`` (a plant registered outside the package); :class:`ConfigError` if it
+    cannot be imported."""
+    import importlib
+
+    module = cfg["plant"].get("module")
+    if not module:
+        return
+    try:
+        importlib.import_module(module)
+    except ImportError as err:
+        raise ConfigError(
+            f"plant.module: cannot import {module!r} ({err}); put the directory that holds it on PYTHONPATH"
+        ) from None
+
+
+def validate(cfg: dict) -> None:
+    """Check every key and range constraint before any work starts (raises :class:`ConfigError`)."""
+    check_keys(cfg)
+    import_plant_module(cfg)
+    pname = cfg["plant"]["name"]
+    require(pname in PLANTS, "plant.name", f"one of {sorted(PLANTS)}", pname)
+    plant = make_plant(pname)
+    rknn_config(cfg).validate(plant)
+    SimConfig(**cfg["sim"]).validate()
+    case = cfg["case"]
+    ns = case["noise_std"]
+    require(all(s >= 0 for s in ns), "case.noise_std", "≥ 0 (no negative noise)", ns)
+    require(len(ns) in (0, plant.n_y), "case.noise_std", f"empty or {plant.n_y} values", ns)
+    for name in case["param_laws"]:
+        require(
+            name in plant.param_names, f"case.param_laws.{name}", f"one of {list(plant.param_names)}", name
+        )
+    build_case(case)
+    if cfg["estimator"]["params"] is None:
+        for name in case["estimate"]:
+            require(
+                name in plant.estimable,
+                "case.estimate",
+                f"an estimable parameter of {pname} {list(plant.estimable)} (unknown parameter name)",
+                name,
+            )
+    build_reference(cfg["reference"])
+    steps = cfg["steps"] if cfg["steps"] is not None else cfg["reference"]["steps"]
+    require(steps >= 1, "steps", "≥ 1", steps)
+    require(cfg["batch"] >= 1, "batch", "≥ 1", cfg["batch"])
+    from ..sim.faults import Fault
+
+    for i, f in enumerate(cfg.get("faults") or []):
+        try:
+            Fault(**f)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"faults[{i}]: {err}") from None
+    require(cfg.get("checkpoint_every", 0) >= 0, "checkpoint_every", "≥ 0", cfg.get("checkpoint_every"))
+    grid = active_grid(cfg)
+    for k, vals in grid.items():
+        require(
+            k in GRID_KEYS, f"grid.{k}", f"one of {list(GRID_KEYS)} (a per-environment hyperparameter)", k
+        )
+        require(len(vals) >= 1, f"grid.{k}", "a non-empty list", vals)
+        if k in ("sigma0",):
+            require(all(v > 1e-3 for v in vals), f"grid.{k}", "> σ_min = 1e-3", vals)
+        elif k in ("T_c", "mu0"):
+            require(all(v > 0 for v in vals), f"grid.{k}", "> 0", vals)
+        else:
+            require(all(v >= 0 for v in vals), f"grid.{k}", "≥ 0", vals)
+    if grid:
+        require(
+            cfg["batch"] == 1,
+            "batch",
+            "1 when a grid is given (one environment per grid point)",
+            cfg["batch"],
+        )
+    require(cfg["logger"]["log_every"] >= 1, "logger.log_every", "≥ 1", cfg["logger"]["log_every"])
+    require(cfg["dtype"] in ("float64", "float32"), "dtype", "'float64' or 'float32'", cfg["dtype"])
+    operating_point(cfg, plant)
+
+
+def active_grid(cfg: dict) -> dict[str, list[float]]:
+    """The swept hyperparameters of ``cfg["grid"]`` (those with a non-empty list)."""
+    return {k: list(v) for k, v in (cfg.get("grid") or {}).items() if v}
+
+
+def grid_points(grid: dict[str, list[float]]) -> list[dict[str, float]]:
+    """The cartesian product of a grid, in row-major order of its keys."""
+    import itertools
+
+    keys = list(grid)
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(grid[k] for k in keys))]
+
+
+def batch_and_envs(cfg: dict) -> tuple[int, torch.Tensor | None, dict[str, torch.Tensor] | None]:
+    """``(B, env_ids, per_env)``: with ``cfg["grid"]`` one environment per grid point, every one with
+    environment id 0 (so each sees exactly the noise a separate run with the same seed sees)."""
+    grid = active_grid(cfg)
+    if not grid:
+        return int(cfg["batch"]), None, None
+    points = grid_points(grid)
+    per_env = {k: torch.tensor([p[k] for p in points], dtype=torch.float64) for k in grid}
+    return len(points), torch.zeros(len(points), dtype=torch.long), per_env
+
+
+def build_simulation(
+    cfg: dict, controller: str = "rknn", settings: Any = None
+) -> tuple[Simulation, Plant, Any]:
+    """Validate a plain (resolved) run config and build ``(simulation, plant, reference)`` with the
+    named controller (:func:`rknn_torch.app.factory.build_controller`)."""
+    from .factory import build_controller
+
+    validate(cfg)
+    plant = make_plant(cfg["plant"]["name"])
+    reference = build_reference(cfg["reference"])
+    case = build_case(cfg["case"])
+    x0, u0 = operating_point(cfg, plant)
+    _, env_ids, _ = batch_and_envs(cfg)
+    ctrl: Controller = build_controller(controller, cfg, plant, settings=settings, x0=x0, u0=u0)
+    sim = Simulation(
+        ctrl,
+        case,
+        reference,
+        sim=SimConfig(**cfg["sim"]),
+        faults=[dict(f) for f in cfg.get("faults") or []],
+        seed=int(cfg["seed"]),
+        env_ids=env_ids,
+    )
+    return sim, plant, reference
+
+
+def trajectory_payload(traj: Trajectory, plant: Plant) -> dict:
+    """What a run saves for report.py: the trajectory tensors and the plant's signal metadata."""
+    data = {k: getattr(traj, k) for k in ("t", *RECORDED)}
+    data["times_ms"] = traj.times_ms
+    data["counters"] = traj.counters
+    meta = {
+        "plant": plant.name,
+        "time_unit": plant.time_unit,
+        "T_s": plant.T_s,
+        "outputs": [(s.name, s.unit) for s in plant.outputs],
+        "inputs": [(s.name, s.unit) for s in plant.inputs],
+        "estimated": list(traj.estimated),
+    }
+    return {"traj": data, "meta": meta}
+
+
+def _check_writable(out_dir: Path) -> None:
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / ".write_test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as err:
+        raise PermissionError(f"output directory {out_dir} is not writable: {err}") from None
+
+
+CHECKPOINT_VERSION = 3
+"""3: the state is the simulation's (true plant, last input and reading) with the controller's
+own inside it (observer, weights, LM); older checkpoints cannot be resumed exactly and are refused."""
+
+
+def save_checkpoint(path: Path, plain: dict, sim: Simulation, traj: Trajectory, wall: float) -> None:
+    """Write the whole simulation state and the trajectory so far, atomically (a kill leaves the old one)."""
+    data = {
+        "format_version": CHECKPOINT_VERSION,
+        "config": plain,
+        "state": sim.state_dict(),
+        "traj": {f.name: getattr(traj, f.name) for f in dataclasses.fields(Trajectory)},
+        "wall_s": wall,
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(data, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(run_dir: str | Path) -> dict:
+    """Read ``<run_dir>/checkpoint.pt``; clear errors for a missing or foreign file."""
+    path = Path(run_dir) / "checkpoint.pt"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"resume: no checkpoint at {path} (was the run started with checkpoint_every > 0?)"
+        )
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ck, dict) or "format_version" not in ck:
+        raise ValueError(f"resume: {path} is not an rknn-torch loop checkpoint")
+    if ck["format_version"] != CHECKPOINT_VERSION:
+        raise ValueError(
+            f"resume: {path} has format version {ck['format_version']}, this rknn-torch writes and "
+            f"resumes version {CHECKPOINT_VERSION} (the saved state changed); rerun it from the start"
+        )
+    return ck
+
+
+def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dict:
+    """Run one configuration and write its products into ``out_dir``; returns the metrics.
+
+    Validation, the checkpoint load and the output-directory check all happen before the
+    first step, so a bad input costs no simulation time. With ``checkpoint_every > 0`` the whole
+    loop state is saved to ``checkpoint.pt`` every that many steps; ``resume=<run dir>`` continues
+    such a run in its own directory, with its saved configuration, and gives exactly the
+    trajectory and metrics of the uninterrupted run.
+    """
+    plain = _plain(cfg)
+    prior, wall0, ck = None, 0.0, None
+    if plain.get("resume"):
+        ck = load_checkpoint(plain["resume"])
+        out_dir = Path(plain["resume"])
+        plain = ck["config"]
+        wall0 = float(ck["wall_s"])
+    out_dir = Path(out_dir)
+    _check_writable(out_dir)
+    if plain.get("threads"):
+        torch.set_num_threads(int(plain["threads"]))
+    sim, plant, reference = build_simulation(plain)
+    steps = int(plain["steps"] if plain["steps"] is not None else plain["reference"]["steps"])
+    if ck is not None:
+        sim.load_state_dict(ck["state"])
+        prior = Trajectory(**ck["traj"])
+        if not quiet:
+            print(f"resuming {plain['name']} at step {sim.n} of {steps} in {out_dir}")
+    log = plain["logger"]
+    every = int(plain.get("checkpoint_every") or 0)
+
+    bar = None
+    if log["progress"] and not quiet:
+        try:
+            from tqdm import tqdm
+
+            # disable=None: no bar when stdout is not a terminal (CI logs, job launchers)
+            bar = tqdm(total=steps, initial=sim.n, desc=plain["name"], unit="step", leave=False, disable=None)
+        except ImportError:  # pragma: no cover - tqdm is a dependency
+            bar = None
+    wall = time.perf_counter()
+
+    def on_checkpoint(s: Simulation, tr: Trajectory) -> None:
+        save_checkpoint(out_dir / "checkpoint.pt", plain, s, tr, wall0 + time.perf_counter() - wall)
+
+    traj = sim.run(
+        max(0, steps - sim.n),
+        progress=(lambda n: bar.update(1)) if bar is not None else None,
+        prior=prior,
+        checkpoint_every=every,
+        on_checkpoint=on_checkpoint,
+    )
+    wall = wall0 + time.perf_counter() - wall
+    if bar is not None:
+        bar.close()
+    if every:
+        save_checkpoint(out_dir / "checkpoint.pt", plain, sim, traj, wall)
+
+    t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
+    stretches = reference.stretches(t_grid)
+    amps = {n: law.amplitude for n, law in build_case(plain["case"]).param_laws.items()}
+    lead = int(plain["controller"]["horizon"])
+    metrics = compute_metrics(traj, plant, stretches, amps, lead=lead)
+    metrics["wall_s"] = wall
+    metrics["name"] = plain["name"]
+
+    if active_grid(plain):
+        rows = []
+        for i, point in enumerate(grid_points(active_grid(plain))):
+            mi = compute_metrics(slice_trajectory(traj, i), plant, stretches, amps, lead=lead)
+            flat = {k: v for k, v in flatten_metrics(mi).items() if k.endswith("/mean")}
+            rows.append({**{f"grid.{k}": v for k, v in point.items()}, **flat})
+        metrics["grid"] = rows
+        from .sweep import write_table
+
+        write_table(rows, out_dir / "grid")
+
+    payload = trajectory_payload(traj, plant)
+    torch.save(payload, out_dir / "trajectory.pt")
+    ctrl = sim.controller
+    save_controller(
+        out_dir / "controller.pt",
+        ctrl.theta,
+        plant.name,
+        ctrl.features.names,
+        plant.n_u,
+        ctrl.config.controller.neurons,
+        ctrl.config.controller.T_c,
+        config=plain,
+    )
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=True))
+    (out_dir / "config.json").write_text(json.dumps(plain, indent=2))
+
+    figs = {}
+    if log["figures"]:
+        from ..figures import close_all, make_figures
+
+        figs = make_figures(payload["traj"], payload["meta"], out_dir / "figures")
+    if log["tensorboard"]:
+        from .tensorboard import log_run
+
+        log_run(out_dir / "tb", payload, metrics, plain, figs, every=int(log["log_every"]))
+    if figs:
+        close_all(figs)
+    if not quiet:
+        print(summary(metrics, out_dir))
+    return metrics
+
+
+def _pct(v: float | None) -> str:
+    return "–" if v is None or not math.isfinite(v) else f"{100 * v:.3f} %"
+
+
+def summary(metrics: dict, out_dir: Path) -> str:
+    """A short human summary of a run's metrics, ending with a warning line for anything a user must
+    not miss (non-finite steps, inputs saturated for long, environments that never recovered)."""
+    lines = [
+        f"run {metrics.get('name', '')}: {metrics['steps']} steps × {metrics['batch']} env in {metrics['wall_s']:.1f} s"
+    ]
+    for name, m in metrics["outputs"].items():
+        sse = m.get("steady_state_rel_error", {}).get("worst")
+        lines.append(
+            f"  {name}: ISE {m['ise']['mean']:.4g}  IAE {m['iae']['mean']:.4g}  "
+            f"rmse_late {m['rmse_late']['mean']:.3g}  steady-state rel. error {_pct(sse)}"
+        )
+    for name, m in metrics["inputs"].items():
+        share = m.get("du_share_late", {}).get("mean")
+        sat = m.get("saturated_share", {}).get("mean")
+        lines.append(f"  {name}: δu share (2nd half) {_pct(share)}  at a bound {_pct(sat)} of the steps")
+    for name, m in metrics.get("params", {}).items():
+        rel = m.get("param_rel_rmse_late", {}).get("mean")
+        lines.append(
+            f"  {name}: estimate RMSE (2nd half) {m['rmse_late']['mean']:.4g} ({_pct(rel)} of amplitude)"
+        )
+    lm = metrics["loop_ms"]["total"]
+    lines.append(
+        f"  loop time per step: median {lm['median']:.2f} ms, max {lm['max']:.2f} ms; "
+        f"non-finite steps {metrics['nonfinite_steps']['worst']:.0f}, bound violations {metrics['bound_violations']['worst']:.0f}"
+    )
+    lines.extend(warnings(metrics))
+    lines.append(f"  files: {os.fspath(out_dir)}")
+    return "\n".join(lines)
+
+
+SATURATION_WARNING = 0.1
+"""An input at a bound for more than this fraction of the run gets a warning in the summary."""
+
+
+def warnings(metrics: dict) -> list[str]:
+    """``WARNING: …`` lines for what a user must not miss in a run's metrics (empty when all is well)."""
+    B = metrics["batch"]
+    out = []
+    nf = metrics["nonfinite_steps"]
+    if nf["worst"] > 0:
+        n_env = round(metrics.get("nonfinite_envs", {}).get("mean", 0.0) * B)
+        out.append(
+            f"  WARNING: non-finite steps (worst environment {nf['worst']:.0f} of {metrics['steps']}, "
+            f"{n_env} of {B} environments): the guard held the input; see counters in metrics.json"
+        )
+    for name, m in metrics["inputs"].items():
+        sat = m.get("saturated_share", {})
+        if sat.get("worst", 0.0) > SATURATION_WARNING:
+            out.append(
+                f"  WARNING: {name} sat at a bound for {100 * sat['worst']:.0f} % of the run (worst environment; "
+                f"mean {100 * sat['mean']:.0f} %): is the reference reachable within the input bounds?"
+            )
+    unrec = metrics.get("unrecovered", {})
+    if unrec.get("worst", 0.0) > 0:
+        out.append(
+            f"  WARNING: {round(unrec['mean'] * B)} of {B} environments never recovered (still failing in the "
+            "last 10 % of the run: non-finite, or parked at a bound more than 1 % off)"
+        )
+    return out
+
+
+__all__ = ["OPERATIONS", "ConfigError", "build_simulation", "run", "summary", "validate"]

@@ -1,0 +1,104 @@
+"""Sweep summaries: one table of config vs metrics over the job directories of a sweep.
+
+:class:`SweepSummaryCallback` is a Hydra callback (registered in ``conf/config.yaml``) that writes
+``summary.csv`` and ``summary.md`` into the sweep directory when a multirun ends. The same
+:func:`collect_runs`/:func:`write_table` serve ``report.py`` for any set of run directories.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+from hydra.experimental.callback import Callback
+
+from ..sim.metrics import flatten_metrics
+
+#: the metric columns of a summary (flattened keys; ``*`` = every output / input / parameter)
+SUMMARY_METRICS = (
+    "outputs/*/ise/mean",
+    "outputs/*/iae/mean",
+    "outputs/*/steady_state_rel_error/worst",
+    "outputs/*/rmse_late/mean",
+    "inputs/*/du_share_late/mean",
+    "params/*/param_rel_rmse_late/mean",
+    "nonfinite_steps/worst",
+    "bound_violations/worst",
+    "loop_ms/total/median",
+    "loop_ms/total/max",
+)
+
+
+def natural_key(path: Path) -> list:
+    """Sort key that orders job directories numerically: ``…/2`` before ``…/10``."""
+    return [int(t) if t.isdecimal() else t for t in re.split(r"(\d+)", str(path))]
+
+
+def _overrides(run_dir: Path) -> str:
+    f = run_dir / ".hydra" / "overrides.yaml"
+    if not f.is_file():
+        return ""
+    items = [ln.strip()[2:] for ln in f.read_text().splitlines() if ln.strip().startswith("- ")]
+    return " ".join(items)
+
+
+def collect_runs(dirs: list[Path]) -> list[dict[str, Any]]:
+    """One row per directory holding a ``metrics.json``: run name, overrides and metric columns."""
+    rows = []
+    for d in dirs:
+        mf = d / "metrics.json"
+        if not mf.is_file():
+            continue
+        m = json.loads(mf.read_text())
+        flat = flatten_metrics({k: v for k, v in m.items() if isinstance(v, dict)})
+        row: dict[str, Any] = {"run": m.get("name", d.name), "dir": str(d), "overrides": _overrides(d)}
+        for pattern in SUMMARY_METRICS:
+            head, _, tail = pattern.partition("*/")
+            if not tail:
+                if pattern in flat:
+                    row[pattern] = flat[pattern]
+                continue
+            for k, v in flat.items():
+                if k.startswith(head) and k.endswith("/" + tail):
+                    row[k] = v
+        rows.append(row)
+    return rows
+
+
+def write_table(rows: list[dict[str, Any]], out_base: Path) -> tuple[Path, Path]:
+    """Write ``<out_base>.csv`` and ``<out_base>.md``; returns both paths."""
+    cols: list[str] = []
+    for r in rows:
+        for k in r:
+            if k not in cols:
+                cols.append(k)
+    out_base.parent.mkdir(parents=True, exist_ok=True)
+    csv_path, md_path = out_base.with_suffix(".csv"), out_base.with_suffix(".md")
+    with csv_path.open("w", newline="") as fh:
+        wr = csv.DictWriter(fh, fieldnames=cols)
+        wr.writeheader()
+        wr.writerows(rows)
+
+    def fmt(v: Any) -> str:
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+    md_cols = [c for c in cols if c != "dir"]
+    lines = ["| " + " | ".join(md_cols) + " |", "|" + "---|" * len(md_cols)]
+    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in md_cols) + " |" for r in rows]
+    md_path.write_text("\n".join(lines) + "\n")
+    return csv_path, md_path
+
+
+class SweepSummaryCallback(Callback):
+    """Write ``summary.csv``/``summary.md`` of all jobs at the end of a multirun."""
+
+    def on_multirun_end(self, config, **kwargs: Any) -> None:
+        sweep_dir = Path(config.hydra.sweep.dir)
+        dirs = sorted((p for p in sweep_dir.iterdir() if p.is_dir()), key=natural_key)
+        rows = collect_runs(dirs)
+        if rows:
+            csv_path, md_path = write_table(rows, sweep_dir / "summary")
+            print(f"sweep summary ({len(rows)} runs): {md_path}")

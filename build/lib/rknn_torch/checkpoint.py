@@ -1,0 +1,83 @@
+"""Controller checkpoints: the weights plus everything that says what they fit.
+
+Format (``torch.save`` of a dict, version :data:`FORMAT_VERSION`): ``format_version``,
+``plant``, ``features`` (Ω names), ``n_u``, ``neurons`` S, ``Z``, ``T_c``, ``theta (B, Z)``,
+``config`` (plain dict, for the record). Loading checks plant, feature layout and neuron count
+against the run and refuses a mismatch with a message that says what differs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+FORMAT_VERSION = 1
+
+
+def save_controller(
+    path: str | Path,
+    theta: torch.Tensor,
+    plant: str,
+    features: tuple[str, ...],
+    n_u: int,
+    neurons: int,
+    T_c: float,
+    config: dict[str, Any] | None = None,
+) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(
+        {
+            "format_version": FORMAT_VERSION,
+            "plant": plant,
+            "features": list(features),
+            "n_u": int(n_u),
+            "neurons": int(neurons),
+            "Z": int(theta.shape[-1]),
+            "T_c": float(T_c),
+            "theta": theta.detach().cpu(),
+            "config": config or {},
+        },
+        path,
+    )
+    return path
+
+
+def load_controller(
+    path: str | Path, plant: str, features: tuple[str, ...], neurons: int, batch: int | None = None
+) -> dict[str, Any]:
+    """Load a checkpoint and check that it fits; ``theta`` is broadcast to ``batch`` if given.
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming every mismatch.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"controller.init: no checkpoint at {path}")
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ck, dict) or "format_version" not in ck:
+        raise ValueError(f"controller.init: {path} is not an rknn-torch controller checkpoint")
+    if ck["format_version"] != FORMAT_VERSION:
+        raise ValueError(
+            f"controller.init: checkpoint format {ck['format_version']}, this version reads {FORMAT_VERSION}"
+        )
+    diffs = []
+    if ck["plant"] != plant:
+        diffs.append(f"plant {ck['plant']!r} ≠ {plant!r}")
+    if tuple(ck["features"]) != tuple(features):
+        diffs.append(f"features {ck['features']} ≠ {list(features)}")
+    if ck["neurons"] != neurons:
+        diffs.append(f"neurons {ck['neurons']} ≠ {neurons}")
+    if diffs:
+        raise ValueError(f"controller.init: checkpoint {path} does not fit this run: " + "; ".join(diffs))
+    theta = ck["theta"]
+    if batch is not None:
+        if theta.shape[0] == 1:
+            theta = theta.expand(batch, -1).clone()
+        elif theta.shape[0] != batch:
+            raise ValueError(
+                f"controller.init: checkpoint holds {theta.shape[0]} environments' weights, run has {batch}"
+            )
+    ck["theta"] = theta
+    return ck

@@ -1,0 +1,22 @@
+# Three-tank system, paper section 5.1. Scenario data of the paper (section 5.1.1–5.1.3):
+name: three_tank
+noise_std: [0.05, 0.05]  # m, on y1 and y2 (section 5.1.2)
+uncertain:  # az13(t) = 0.52 + 0.28 sin(2πt/150), t in s (section 5.1.3)
+  az13: {offset: 0.52, amplitude: 0.28, period: 150.0}
+uncertain_estimate: [az13]
+uncertain_reference: [0.25, 0.2]  # m
+uncertain_steps: 600  # s (four periods of az13)
+# Shapes chosen to resemble Fig. 8 and Fig. 11 (the paper gives no formulas): r1 a staircase
+# over 0–800 s with r2 = 0.15 m; sinusoids on both levels.
+staircase:
+  times: [0, 160, 320, 480, 640]  # s
+  levels: [[0.15, 0.2, 0.25, 0.3, 0.2], [0.15]]  # m
+  steps: 800
+sinusoid:
+  offset: [0.2, 0.15]  # m
+  amplitude: [0.05, 0.03]  # m
+  period: [200.0, 300.0]  # s
+  steps: 800
+constant:
+  value: [0.25, 0.2]  # m
+  steps: 400

@@ -1,0 +1,3 @@
+kind: constant
+value: ${plant.constant.value}
+steps: ${plant.constant.steps}

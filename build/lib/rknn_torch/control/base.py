@@ -1,0 +1,341 @@
+"""What every controller of this package shares around its control law.
+
+A step of :class:`ControllerBase` (physical units at the boundary, the controller's scaled
+coordinates inside — u ∈ [0, 1] by its bounds, y by the plant's ``y_offset``/``y_scale``):
+
+    1. take the reading y[n] and, if given, the input really applied over the last period;
+    2. the reference window r[n..n+K] (held at r[n] unless ``controller.preview``), scaled;
+    3. observe: RK-EKF and parameter estimator (:class:`~rknn_torch.estimation.Observer`), unless
+       the controller reads the true state or the raw reading;
+    4. the control law of the subclass (:meth:`ControllerBase._law`) proposes u*[n] ∈ [0, 1];
+    5. guard: an environment whose u* (or new weights) is non-finite gets u*[n−1] again, counted
+       in ``nonfinite_steps``; the step's :class:`~.protocol.StepInfo` is kept in ``info``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+from .._checks import check_shape
+from ..config import ConfigError, RKNNConfig, model_substeps, resolve_dtype
+from ..estimation.observer import Observer, load_attrs
+from ..model import RKModel
+from ..ops import finite_rows
+from ..plants import Plant, make_plant
+from .protocol import Reference, StepInfo
+
+
+def as_batch(name: str, v, width: int, batch: int, like: torch.Tensor) -> torch.Tensor:
+    """``v`` (tensor, array or sequence) as a ``(batch, width)`` tensor of ``like``'s dtype and device;
+    a 1-D ``(width,)`` value is broadcast over the batch."""
+    t = torch.as_tensor(v, dtype=like.dtype, device=like.device)
+    if t.dim() == 1:
+        check_shape(name, t, (width,))
+        return t.unsqueeze(0).expand(batch, width)
+    check_shape(name, t, (batch, width))
+    return t
+
+
+def reference_window(
+    r: Reference, n: int, T_s: float, batch: int, n_y: int, length: int, like: torch.Tensor
+) -> torch.Tensor:
+    """r[n..n+length−1] as ``(batch, length, n_y)`` from any :data:`~.protocol.Reference` form."""
+    if callable(r):
+        t = torch.arange(n, n + length, dtype=like.dtype, device=like.device) * T_s
+        r = torch.as_tensor(r(t), dtype=like.dtype, device=like.device)
+        if r.dim() == 2:  # (H, Q): the same reference for every environment
+            r = r.unsqueeze(0)
+    r = torch.as_tensor(r, dtype=like.dtype, device=like.device)
+    if r.dim() == 1:
+        r = r.reshape(1, 1, -1)
+    elif r.dim() == 2:
+        r = r.unsqueeze(1)  # (B, Q): a set-point per environment, held
+    if r.dim() != 3 or r.shape[0] not in (1, batch) or r.shape[2] != n_y or r.shape[1] < 1:
+        raise ValueError(
+            f"reference: expected (Q,), (B, Q) or (B, H, Q) with B = {batch}, Q = {n_y}, got {tuple(r.shape)}"
+        )
+    if r.shape[1] >= length:
+        r = r[:, :length]
+    else:  # a shorter window: the last value is held over the rest of the horizon
+        r = torch.cat([r, r[:, -1:].expand(-1, length - r.shape[1], -1)], dim=1)
+    return r if r.shape[0] == batch else r.expand(batch, -1, -1)
+
+
+@dataclass
+class StepContext:
+    """What the control law of step n works from.
+
+    Attributes:
+        y: the reading y[n] ``(B, Q)``; r: the reference as given (:data:`~.protocol.Reference`);
+        r_s: r[n..n+K] scaled ``(B, K+1, Q)`` (held at r[n] unless ``controller.preview``);
+        u_prev_phys: u*[n−1] ``(B, R)``; x_hat: x̃[n] ``(B, n_x)`` (the true state for a
+        ``needs_state`` controller, None without an observer); reading_ok: ``(B,)`` y[n] finite;
+        meas_used: ``(B,)`` the EKF corrected with y[n] (False: missing, non-finite or gated).
+    """
+
+    y: torch.Tensor
+    r: Reference
+    r_s: torch.Tensor
+    u_prev_phys: torch.Tensor
+    x_hat: torch.Tensor | None
+    reading_ok: torch.Tensor
+    meas_used: torch.Tensor
+
+
+@dataclass
+class LawOutput:
+    """A control law's proposal (scaled): ``u`` = u*[n] ∈ [0, 1] ``(B, R)``, ``u_nn`` the law's own
+    output, ``du`` its correction, ``F`` the objective, ``theta`` the new weights, ``caught``
+    non-finite values the law caught itself (counted), ``mu`` the LM damping, times (ms)."""
+
+    u: torch.Tensor
+    u_nn: torch.Tensor
+    du: torch.Tensor
+    F: torch.Tensor | None = None
+    theta: torch.Tensor | None = None
+    caught: torch.Tensor | None = None
+    mu: torch.Tensor | None = None
+    times: dict[str, float] = field(default_factory=dict)
+
+
+class ControllerBase:
+    """Observer, reference window, guard and bookkeeping around a control law (module docstring).
+
+    Args:
+        plant: plant name or instance.
+        config: controller (horizon K, preview, λ, κ), EKF, estimator and model settings.
+        batch: B; x0, u0: the operating point (physical; default the documented steady state):
+            where :meth:`reset` starts and what the relative EKF covariances scale with.
+        noise_std: the expected measurement noise σ per output (sets the EKF's R where
+            ``config.ekf.r_std`` is None); estimate: parameters to estimate online where
+            ``config.estimator.params`` is None.
+        observe: run the RK-EKF and the estimator (False: the law reads the raw y, or the true
+            state when ``needs_state``).
+        dtype, device: numerics.
+    """
+
+    needs_state = False
+    name = "controller"
+
+    def __init__(
+        self,
+        plant: str | Plant,
+        config: RKNNConfig | None = None,
+        *,
+        batch: int = 1,
+        x0: torch.Tensor | Sequence[float] | None = None,
+        u0: torch.Tensor | Sequence[float] | None = None,
+        noise_std: Sequence[float] | None = None,
+        estimate: Sequence[str] = (),
+        observe: bool = True,
+        dtype: str | torch.dtype = "float64",
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self.plant = pl = make_plant(plant) if isinstance(plant, str) else plant
+        self.config = cfg = config if config is not None else RKNNConfig()
+        cfg.validate(pl)
+        if int(batch) < 1:
+            raise ConfigError(f"batch: must be ≥ 1, got {batch}")
+        self.batch = B = int(batch)
+        self.dtype = dt = resolve_dtype(dtype)
+        self.device = dev = torch.device(device)
+        like = torch.empty(0, dtype=dt, device=dev)
+        xs, us = pl.steady_state(B, dt, dev)
+        self.x_ref = xs if x0 is None else as_batch("x0", x0, pl.n_x, B, like)
+        self.u_ref = us if u0 is None else as_batch("u0", u0, pl.n_u, B, like)
+        model_plant = pl
+        if cfg.ekf.disturbance == "output":  # offset-free: y = g(x) + d, d estimated with x
+            from ..estimation.disturbance import OutputDisturbance
+
+            model_plant = OutputDisturbance(pl)
+        self.model = RKModel(model_plant, tableau=cfg.model.tableau, substeps=model_substeps(cfg.model, pl))
+        self._span = pl.as_tensor(pl.u_max, like) - pl.as_tensor(pl.u_min, like)  # physical per scaled u
+        self.observer: Observer | None = None
+        if observe:
+            self.observer = Observer(
+                self.model,
+                cfg.ekf,
+                cfg.estimator,
+                self.x_ref,
+                batch=B,
+                dtype=dt,
+                device=dev,
+                derivatives=cfg.model.derivatives,
+                noise_std=noise_std,
+                estimate=estimate,
+            )
+        self.estimated: tuple[str, ...] = self.observer.estimated if self.observer is not None else ()
+        self.info: StepInfo | None = None
+
+    @property
+    def lookahead(self) -> int:
+        """Steps of reference beyond the current one that :meth:`step` reads (the horizon K)."""
+        return self.config.controller.horizon
+
+    # ---- the step interface ------------------------------------------------------------------
+    def reset(self, x0: torch.Tensor | None = None, u0: torch.Tensor | None = None) -> None:
+        """Start over: belief x̂[0] = ``x0 (B, n_x)``, previous input u[−1] = ``u0 (B, n_u)``
+        (physical; default the operating point), the law's own state, counters 0."""
+        pl, B = self.plant, self.batch
+        x0 = self.x_ref if x0 is None else as_batch("x0", x0, pl.n_x, B, self.x_ref)
+        u0 = self.u_ref if u0 is None else as_batch("u0", u0, pl.n_u, B, self.x_ref)
+        if self.observer is not None:
+            if self.model.plant is not pl:  # the disturbance states start at 0
+                x0 = torch.cat([x0, torch.zeros(B, pl.n_y, dtype=x0.dtype, device=x0.device)], dim=1)
+            self.observer.reset(x0)
+        self.u_prev = pl.scale_u(u0)  # u*[n−1] applied, scaled
+        zeros = torch.zeros(B, dtype=torch.long, device=self.device)
+        self.nonfinite, self.meas_faults = zeros.clone(), zeros.clone()
+        self.n = 0
+        self.info = None
+        self._reset_law()
+
+    def step(
+        self,
+        y: torch.Tensor,
+        r: Reference,
+        *,
+        u_applied: torch.Tensor | None = None,
+        state: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """One sampling step: ``u[n]`` (physical, ``(B, n_u)``; ``(n_u,)`` for a 1-D ``y``).
+
+        Args:
+            y: the reading y[n], ``(B, n_y)`` or ``(n_y,)`` for B = 1 (NaN/Inf = missing).
+            r: the reference (:data:`~.protocol.Reference`): a set-point, a window r[n..] or a
+                callable of time.
+            u_applied: what the actuators really applied over the last period ``(B, n_u)``, when it
+                differs from the last returned u (an actuator fault, a readback).
+            state: the true state x[n] ``(B, n_x)``, read only by ``needs_state`` controllers.
+        """
+        pl, cc = self.plant, self.config.controller
+        clock = time.perf_counter
+        t0 = clock()
+        flat = torch.as_tensor(y).dim() == 1
+        y = as_batch("y", y, pl.n_y, self.batch, self.x_ref)
+        if u_applied is not None:
+            self.u_prev = pl.scale_u(as_batch("u_applied", u_applied, pl.n_u, self.batch, self.x_ref))
+        K, n = cc.horizon, self.n
+        u_prev_phys = pl.unscale_u(self.u_prev)
+        r_s = pl.scale_y(reference_window(r, n, pl.T_s, self.batch, pl.n_y, K + 1, self.x_ref))
+        if not cc.preview:  # the controller knows only the current set-point
+            r_s = r_s[:, :1].expand(-1, K + 1, -1)
+        reading_ok = finite_rows(y)
+        self.meas_faults += (~reading_ok).long()
+        t1 = clock()
+        times = {"ekf": 0.0, "estimator": 0.0}
+        if self.observer is not None:
+            x_hat, times = self.observer.observe(y, u_prev_phys, n)
+            meas_used = self.observer.measurement_used
+        else:
+            if self.needs_state:
+                if state is None:
+                    raise ValueError(f"{self.name}: step() needs the true state (state=x[n], (B, n_x))")
+                x_hat = as_batch("state", state, pl.n_x, self.batch, self.x_ref)
+            else:
+                x_hat = None
+            meas_used = torch.ones(self.batch, dtype=torch.bool, device=self.device)
+        t2 = clock()
+        out = self._law(StepContext(y, r, r_s, u_prev_phys, x_hat, reading_ok, meas_used))
+        t3 = clock()
+        # step 9's guard: a non-finite u* (or Θ) keeps u*[n−1] (and the previous weights)
+        ok = finite_rows(out.u)
+        if out.theta is not None:
+            ok = ok & finite_rows(out.theta)
+        bad = ~ok if out.caught is None else ~ok | out.caught
+        self.nonfinite += bad.long()
+        u_star = torch.where(ok.unsqueeze(-1), out.u, self.u_prev)
+        self._accept(ok, out)
+        self.u_prev = u_star
+        self.n += 1
+        u_phys = pl.unscale_u(u_star)
+        law_ms = sum(out.times.values())
+        misc = (t1 - t0) * 1e3 + (clock() - t3) * 1e3 + max(0.0, (t3 - t2) * 1e3 - law_ms)
+        self.info = StepInfo(
+            u=u_phys,
+            u_nn=pl.unscale_u(out.u_nn),
+            du=out.du * self._span,
+            x_hat=x_hat if x_hat is None or x_hat.shape[1] == pl.n_x else x_hat[:, : pl.n_x],
+            p_hat=self.observer.p_hat if self.observer is not None else None,
+            F=out.F,
+            mu=out.mu,
+            theta=getattr(self, "theta", None),
+            times={**times, **out.times, "misc": misc},
+        )
+        return u_phys[0] if flat else u_phys
+
+    # ---- what a subclass provides --------------------------------------------------------------
+    def _reset_law(self) -> None:
+        """Reset the law's own state (called by :meth:`reset`)."""
+
+    def _law(self, ctx: StepContext) -> LawOutput:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _accept(self, ok: torch.Tensor, out: LawOutput) -> None:
+        """Keep the law's new state where the guard passed (``ok (B,)``)."""
+
+    # ---- bookkeeping -------------------------------------------------------------------------
+    @property
+    def p_hat(self) -> torch.Tensor | None:
+        """θ̂[n], the full parameter vector of the model ``(B, n_p)`` (None without an observer)."""
+        return self.observer.p_hat if self.observer is not None else None
+
+    @property
+    def x_hat(self) -> torch.Tensor | None:
+        """x̃[n], the EKF's current belief of the plant's state ``(B, n_x)`` (None without an observer)."""
+        return self.observer.ekf.x[:, : self.plant.n_x] if self.observer is not None else None
+
+    @property
+    def d_hat(self) -> torch.Tensor | None:
+        """The estimated output disturbance ``(B, n_y)`` (``ekf.disturbance="output"``), else None."""
+        if self.observer is None or self.model.plant is self.plant:
+            return None
+        return self.observer.ekf.x[:, self.plant.n_x :]
+
+    def counters(self) -> dict[str, torch.Tensor]:
+        """Per-environment fault and event counters ``(B,)``."""
+        out = {"nonfinite_steps": self.nonfinite.clone(), "measurement_faults": self.meas_faults.clone()}
+        if self.observer is not None:
+            out.update(self.observer.counters())
+        return out
+
+    _STATE: tuple[str, ...] = ("n", "u_prev", "nonfinite", "meas_faults")
+    """Attributes :meth:`state_dict` saves; a subclass extends the tuple with its own."""
+
+    def state_dict(self) -> dict:
+        """Everything the next step depends on (tensors cloned)."""
+        out = {a: _clone(getattr(self, a)) for a in self._STATE}
+        if self.observer is not None:
+            out["observer"] = self.observer.state_dict()
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict`; ``ValueError`` naming a missing part or a shape mismatch,
+        and then the controller is as it was (nothing half-loaded)."""
+        backup = self.state_dict()
+        try:
+            self._load_state(state)
+        except (ValueError, KeyError, TypeError):
+            self._load_state(backup)
+            raise
+
+    def _load_state(self, state: dict) -> None:
+        load_attrs(self, state, self._STATE, "controller")
+        if self.observer is not None:
+            if "observer" not in state:
+                raise ValueError("controller state: no 'observer' section")
+            self.observer.load_state_dict(state["observer"])
+
+
+def _clone(v):
+    if isinstance(v, torch.Tensor):
+        return v.clone()
+    if isinstance(v, dict):
+        return {k: _clone(x) for k, x in v.items()}
+    if isinstance(v, tuple | list):
+        return type(v)(_clone(x) for x in v)
+    return v

@@ -1,0 +1,208 @@
+"""The observer of a model-based controller: the RK-EKF and the RK parameter estimator together.
+
+One sampling step n (pseudocode steps 3 and 10 of the paper's section 4.3):
+
+    3   EKF        predict with u*[n−1] (n > 0), correct with y[n]              → x̃[n]   (27–36)
+    10  estimator  θ̂ from (x̃[n−1], u*[n−1], x̃[n]) (n > 0)                     → θ̂[n]   (37–44)
+
+The paper runs step 10 after applying u[n]; running it at the start of step n+1 uses the same
+data and makes θ̂[n+1] available to that step's prediction. The RK-NN controller and the
+RK-model NMPC share this class, so both see exactly the same estimates.
+
+Defaults where the configuration leaves a value open (``None``), relative to the operating
+point ``x_ref`` (the documented steady state unless the caller sets another): process noise
+σ_q = 1e-4·(|x_ref| + 0.01) per state and period, initial σ = 1e-2·(|x_ref| + 0.01), measurement
+σ_r = the expected sensor noise floored at ``r_floor``·y_scale (an isotropic relative Q: a larger
+Q on the unmeasured tank level alone made the az13 estimate fail). Posterior means are kept inside
+the plant's physical state bounds (``clip_state``); an innovation gate rejects outliers.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import torch
+
+from ..config import EKFConfig, EstimatorConfig
+from ..model import RKModel
+from .ekf import RKEKF
+from .param_estimator import RKParameterEstimator
+
+_EKF_STATE = (
+    "x",
+    "P",
+    "x_prior",
+    "P_prior",
+    "x_post",
+    "P_post",
+    "skipped_updates",
+    "failed_updates",
+    "failed_predicts",
+    "gated_updates",
+    "gated_run",
+    "_u_last",
+)
+_ESTIMATOR_STATE = ("p", "skipped_updates")
+
+
+class Observer:
+    """RK-EKF + RK parameter estimator over B environments (see the module docstring).
+
+    Args:
+        model: the RK model both run on.
+        ekf, estimator: their settings.
+        x_ref: the operating point the relative covariances scale with, ``(n_x,)`` or ``(B, n_x)``
+            (row 0 is used).
+        batch, dtype, device: B and the numerics.
+        noise_std: the expected measurement noise σ per output (physical), if known; used where
+            ``ekf.r_std`` is None.
+        estimate: the parameters to estimate where ``estimator.params`` is None (empty: none).
+    """
+
+    def __init__(
+        self,
+        model: RKModel,
+        ekf: EKFConfig,
+        estimator: EstimatorConfig,
+        x_ref: torch.Tensor,
+        *,
+        batch: int,
+        dtype: torch.dtype,
+        device: torch.device,
+        derivatives: str = "analytic",
+        noise_std: Sequence[float] | None = None,
+        estimate: Sequence[str] = (),
+    ) -> None:
+        self.model, self.plant = model, model.plant
+        self.ekf_cfg, self.est_cfg = ekf, estimator
+        self.batch, self.dtype, self.device = batch, dtype, device
+        self.derivatives = derivatives
+        pl, dt = self.plant, dtype
+        base = getattr(pl, "base", pl)  # the plant itself, or the plant inside a disturbance model
+        xs = x_ref.reshape(-1, base.n_x)[0].to(dt).abs().cpu() + 1e-2
+        self.q_std = torch.tensor(ekf.q_std, dtype=dt) if ekf.q_std is not None else 1e-4 * xs
+        self.p0_std = torch.tensor(ekf.p0_std, dtype=dt) if ekf.p0_std is not None else 1e-2 * xs
+        if base is not pl:  # the output disturbances: a random walk of disturbance_std·y_scale per period
+            ys = torch.tensor(base.y_scale, dtype=dt)
+            self.q_std = torch.cat([self.q_std, ekf.disturbance_std * ys])
+            self.p0_std = torch.cat([self.p0_std, 10.0 * ekf.disturbance_std * ys])
+        if ekf.r_std is not None:
+            self.r_std = torch.tensor(ekf.r_std, dtype=dt)
+        else:
+            noise = torch.tensor(list(noise_std or ()) or [0.0] * pl.n_y, dtype=dt)
+            self.r_std = torch.maximum(noise, ekf.r_floor * torch.tensor(pl.y_scale, dtype=dt))
+        self.x0_error = (
+            torch.tensor(ekf.x0_error, dtype=dt, device=device) if ekf.x0_error is not None else 0.0
+        )
+        if base is not pl and ekf.x0_error is not None:  # no initial error on the disturbances
+            self.x0_error = torch.cat([self.x0_error, torch.zeros(base.n_y, dtype=dt, device=device)])
+        names = estimator.params if estimator.params is not None else list(estimate)
+        self.estimated: tuple[str, ...] = tuple(names)
+        self.ekf: RKEKF
+        self.estimator: RKParameterEstimator | None = None
+
+    def reset(self, x0: torch.Tensor) -> None:
+        """A fresh filter with the belief x̂[0] = ``x0 (B, n_x)`` (+ ``ekf.x0_error``) and θ̂ = nominal."""
+        ec, dev = self.ekf_cfg, self.device
+        self.ekf = RKEKF(
+            self.model,
+            Q=torch.diag(self.q_std**2).to(dev),
+            R=torch.diag(self.r_std**2).to(dev),
+            x0=x0 + self.x0_error,
+            P0=torch.diag(self.p0_std**2).to(dev),
+            clip_state=True,
+            gate=ec.gate,
+            gate_patience=ec.gate_patience,
+            derivatives=self.derivatives,
+        )
+        self.p_hat = self.plant.nominal_params(self.batch, self.dtype, dev)
+        self.estimator = None
+        if self.estimated:
+            self.estimator = RKParameterEstimator(
+                self.model,
+                self.estimated,
+                self.p_hat,
+                gain=self.est_cfg.gain,
+                min_curvature=self.est_cfg.min_curvature,
+                derivatives=self.derivatives,
+            )
+        self.x_hat_prev = self.ekf.x.clone()
+
+    def observe(self, y: torch.Tensor, u_prev: torch.Tensor, n: int) -> tuple[torch.Tensor, dict[str, float]]:
+        """Steps 3 and 10 at sample ``n``: ``x̃[n] (B, n_x)`` from ``y[n] (B, n_y)`` and the input
+        ``u*[n−1] (B, n_u)`` applied over the last period (physical); θ̂[n] is in :attr:`p_hat`,
+        whether y[n] was used in :attr:`measurement_used`. Returns the times (ms) of both."""
+        clock = time.perf_counter
+        t0 = clock()
+        if n > 0:
+            self.ekf.predict(u_prev, self.p_hat)
+        x_hat = self.ekf.update(y, u_prev)
+        t1 = clock()
+        if self.estimator is not None and n > 0:
+            self.p_hat = self.estimator.update(self.x_hat_prev, u_prev, x_hat)
+        self.x_hat_prev = x_hat.clone()
+        return x_hat, {"ekf": (t1 - t0) * 1e3, "estimator": (clock() - t1) * 1e3}
+
+    @property
+    def measurement_used(self) -> torch.Tensor:
+        """``(B,)`` bool: the EKF corrected with the last reading (False: missing, non-finite, gated)."""
+        return self.ekf.updated
+
+    @property
+    def estimated_index(self) -> list[int]:
+        return self.plant.param_index(list(self.estimated)) if self.estimated else []
+
+    def counters(self) -> dict[str, torch.Tensor]:
+        out = {
+            "ekf_skipped_updates": self.ekf.skipped_updates.clone(),
+            "ekf_gated_updates": self.ekf.gated_updates.clone(),
+        }
+        if self.estimator is not None:
+            out["estimator_skipped"] = self.estimator.skipped_updates.clone()
+        return out
+
+    def state_dict(self) -> dict:
+        out = {
+            "ekf": {a: getattr(self.ekf, a) for a in _EKF_STATE},
+            "p_hat": self.p_hat,
+            "x_hat_prev": self.x_hat_prev,
+        }
+        if self.estimator is not None:
+            out["estimator"] = {a: getattr(self.estimator, a) for a in _ESTIMATOR_STATE}
+        return _cloned(out)
+
+    def load_state_dict(self, state: dict) -> None:
+        load_attrs(self.ekf, state["ekf"], _EKF_STATE, "observer.ekf")
+        if self.estimator is not None:
+            if "estimator" not in state:
+                raise ValueError("controller state: no 'observer.estimator' section")
+            load_attrs(self.estimator, state["estimator"], _ESTIMATOR_STATE, "observer.estimator")
+        load_attrs(self, state, ("p_hat", "x_hat_prev"), "observer")
+
+
+def _cloned(d):
+    if isinstance(d, dict):
+        return {k: _cloned(v) for k, v in d.items()}
+    return d.clone() if isinstance(d, torch.Tensor) else d
+
+
+def load_attrs(obj: object, state: dict, names: Sequence[str], where: str) -> None:
+    """Set ``obj.<name> = state[name]`` for each name; ``ValueError`` naming a missing entry or a
+    shape that differs from the current one (a checkpoint of another batch or plant). Every entry
+    is checked before any is set, so a refused state leaves ``obj`` as it was."""
+    new_values = {}
+    for a in names:
+        if a not in state:
+            raise ValueError(f"controller state: no {where}.{a}")
+        cur, new = getattr(obj, a), state[a]
+        if isinstance(cur, torch.Tensor):
+            if not isinstance(new, torch.Tensor) or new.shape != cur.shape:
+                got = tuple(new.shape) if isinstance(new, torch.Tensor) else type(new).__name__
+                raise ValueError(
+                    f"controller state: {where}.{a} expected shape {tuple(cur.shape)}, got {got}"
+                )
+            new = new.to(cur.device)
+        new_values[a] = new.clone() if isinstance(new, torch.Tensor) else new
+    for a, v in new_values.items():
+        setattr(obj, a, v)
