@@ -1,1 +1,0 @@
-"""The Hydra configuration of rknn-torch, importable as ``rknn_torch.conf`` (see pyproject.toml)."""

@@ -1,3 +1,0 @@
-kind: constant
-value: ${plant.constant.value}
-steps: ${plant.constant.steps}
