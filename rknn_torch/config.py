@@ -107,7 +107,9 @@ class ControllerConfig:
     lam: Any = None
     bound_penalty: float = 100.0  # κ: penalty on scaled inputs outside [0, 1] (0 = eq. 2 exactly)
     features: list[str] | None = None  # Ω[n] names; None → the plant's list (Plant.features)
-    preview: bool = False  # True: r[n+1..n+K] known ahead (eq. 2 literally); False: r[n] held
+    preview: bool = (
+        True  # True: r[n+1..n+K] known ahead (eq. 2 as written); False: r[n] held over the horizon
+    )
     u_prev_source: str = "network"  # u[n−1] in C[n] and Δu: "network" u⁺[n−1] or "applied" u*[n−1]
     feature_source: str = "filtered"  # y in Ω: "filtered" g(x̃[n]) or "measured" y[n]
     sigma0: float = 4.0  # initial RBF width (scaled units); chosen by a sweep (docs/defaults.md)
@@ -118,10 +120,14 @@ class ControllerConfig:
     correction_order: str = "paper"  # "paper": δu at u⁻ added to u⁺; "post": δu at u⁺
     # "project": δu minimises the linearised objective inside the input box (saturated inputs held at
     # their bounds, the others re-optimised); "clip": the paper's unconstrained δu, clipped with u*
-    correction_bounds: str = "clip"
-    # the K-step prediction with the input the plant will get, clip(u, bounds), instead of the
-    # network's unclipped output (the bound penalty rows still see the unclipped u)
-    predict_clipped: bool = False
+    correction_bounds: str = "project"
+    # m ≥ 0: the model predicts with u clamped to [−m, 1 + m] (scaled; 0: with what the plant gets),
+    # the bound rows still seeing the unclamped u; null: the paper's unclamped prediction. Measured
+    # (docs/robustness.md): neither 0 nor 0.25 beats null on the stress study, 0 costs the CSTR 27 %
+    prediction_margin: float | None = None
+    # w of the terminal rows √w·(r − y_ss(u)): the error of the steady state the held input leads to
+    # (the model's; Newton, warm-started), which the K-step horizon alone does not see (0 = the paper's eq. 2)
+    terminal_weight: float = 0.0
     init: str | None = None  # checkpoint to warm-start Θ from (None = cold start)
     lm: LMConfig = field(default_factory=LMConfig)
 
@@ -130,7 +136,12 @@ class ControllerConfig:
         return per_input(self.lam, n_u, f"{prefix}.lam", 1e-2)
 
     def validate(self, plant: Plant | None = None, prefix: str = "controller") -> None:
-        require(self.horizon >= 1, f"{prefix}.horizon", "≥ 1 (K)", self.horizon)
+        # K = 1: the one-step prediction ŷ[n+1] hardly depends on u[n] (on a non-minimum-phase plant
+        # it even answers the wrong way): δu and the LM step are then huge (measured on the Van de
+        # Vusse reactor: a first δu of +100 1/h, and a 3 % offset on its staircase)
+        require(
+            self.horizon >= 2, f"{prefix}.horizon", "≥ 2 (K: a one-step horizon cannot steer)", self.horizon
+        )
         require(self.neurons >= 1, f"{prefix}.neurons", "≥ 1 (S)", self.neurons)
         require(self.sigma0 > 1e-3, f"{prefix}.sigma0", "> σ_min = 1e-3 (σ₀ > 0)", self.sigma0)
         require(self.T_c > 0, f"{prefix}.T_c", "> 0", self.T_c)
@@ -138,6 +149,13 @@ class ControllerConfig:
         require(self.weight_scale >= 0, f"{prefix}.weight_scale", "≥ 0", self.weight_scale)
         require(self.bound_penalty >= 0, f"{prefix}.bound_penalty", "≥ 0", self.bound_penalty)
         require(self.correction_reg >= 0, f"{prefix}.correction_reg", "≥ 0", self.correction_reg)
+        require(self.terminal_weight >= 0, f"{prefix}.terminal_weight", "≥ 0", self.terminal_weight)
+        require(
+            self.prediction_margin is None or self.prediction_margin >= 0,
+            f"{prefix}.prediction_margin",
+            "≥ 0 or null",
+            self.prediction_margin,
+        )
         _one_of(self.feature_source, f"{prefix}.feature_source", ("filtered", "measured"))
         _one_of(self.u_prev_source, f"{prefix}.u_prev_source", ("network", "applied"))
         _one_of(self.correction_order, f"{prefix}.correction_order", ("paper", "post"))

@@ -87,8 +87,9 @@ def test_a_reference_may_be_a_set_point_per_environment_a_window_or_a_callable()
 
 def test_preview_reads_the_future_reference_of_a_window():
     """With ``preview`` the prediction is scored against r[n+1..n+K]: a window whose future steps
-    differs from the held set-point changes u[n]; without preview it does not."""
-    cfg = rk.RKNNConfig(controller=rk.ControllerConfig(preview=True))
+    differs from the held set-point changes u[n]; without preview it does not. Preview is the default."""
+    cfg = rk.RKNNConfig()
+    assert cfg.controller.preview
     y = torch.tensor([0.2, 0.15], dtype=torch.float64)
     now = torch.tensor([0.2, 0.15], dtype=torch.float64)
     later = torch.tensor([0.25, 0.15], dtype=torch.float64)
@@ -96,8 +97,9 @@ def test_preview_reads_the_future_reference_of_a_window():
     held, ahead = rk.RKNNController("three_tank", cfg), rk.RKNNController("three_tank", cfg)
     u_held, u_ahead = held.step(y, now), ahead.step(y, window)
     assert float(u_ahead[0] - u_held[0]) > 1e-6, "a coming rise of r1 should open pump 1 earlier"
-    blind = rk.RKNNController("three_tank")
-    assert torch.equal(blind.step(y, window), rk.RKNNController("three_tank").step(y, now))
+    off = rk.RKNNConfig(controller=rk.ControllerConfig(preview=False))
+    blind = rk.RKNNController("three_tank", off)
+    assert torch.equal(blind.step(y, window), rk.RKNNController("three_tank", off).step(y, now))
 
 
 def test_state_dict_continues_a_controller_exactly():
@@ -127,7 +129,10 @@ def test_weights_saved_by_one_controller_warm_start_another(tmp_path):
 
 
 def test_a_bad_setting_through_the_api_names_its_key():
-    with pytest.raises(rk.ConfigError, match=r"^controller\.horizon: must be ≥ 1 \(K\), got 0$"):
+    with pytest.raises(
+        rk.ConfigError,
+        match=r"^controller\.horizon: must be ≥ 2 \(K: a one-step horizon cannot steer\), got 0$",
+    ):
         rk.RKNNController("three_tank", rk.RKNNConfig(controller=rk.ControllerConfig(horizon=0)))
     with pytest.raises(rk.ConfigError, match=r"^controller\.lm\.mu0: "):
         rk.RKNNController(

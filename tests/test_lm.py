@@ -383,3 +383,83 @@ def test_unknown_derivatives_setting_is_refused():
     _, problem, _, _ = make_case("three_tank", batch=1)
     with pytest.raises(ValueError, match="derivatives"):
         dataclasses.replace(problem, derivatives="symbolic")
+
+
+# ---- the model's input margin and the terminal steady-state rows -----------------------------
+def test_the_model_predicts_with_the_input_clamped_to_its_margin_and_its_jacobian_is_cut_there():
+    """Past [−m, 1 + m] the prediction is that of the clamped input (reference: predicting at the
+    clamped input directly) and its rows of J_m are zero; inside, J_m equals torch.func's."""
+    _, problem, _, _ = make_case("three_tank", batch=3, seed=2)
+    m = 0.1
+    prob = dataclasses.replace(problem, input_margin=m)
+    u = torch.tensor([[0.4, 0.6], [1.3, 0.5], [0.3, -0.2]], dtype=DT)
+    clamped = torch.tensor([[0.4, 0.6], [1.1, 0.5], [0.3, -0.1]], dtype=DT)
+    unclamped = dataclasses.replace(problem, input_margin=None)
+    torch.testing.assert_close(prob.predict(u), unclamped.predict(clamped), rtol=0, atol=0)
+    e, jm = prob.residual_and_jacobian(u)
+    K, Q = problem.r.shape[1], problem.r.shape[2]
+    pred = jm[:, : Q * K]
+    assert float(pred[1, :, 0].abs().max()) == 0.0, "u₁ of env 1 lies past 1 + m: no prediction rows"
+    assert float(pred[2, :, 1].abs().max()) == 0.0, "u₂ of env 2 lies below −m: no prediction rows"
+    assert float(pred[0].abs().min(dim=0).values.min()) > 0, "env 0 is inside: its rows stay"
+    e_ref, jm_ref = dataclasses.replace(prob, derivatives="autograd").residual_and_jacobian(u)
+    torch.testing.assert_close(e, e_ref, rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(jm, jm_ref, rtol=1e-10, atol=1e-13)
+
+
+@pytest.mark.parametrize("plant_name", PLANTS)
+def test_terminal_rows_hold_the_steady_state_error_and_their_implicit_derivative(plant_name):
+    """The steady state the terminal rows use solves f(x, u, θ) = 0 (reference: scipy's fsolve on
+    the plant's numpy right-hand side), and their J_m rows — the implicit-function derivative
+    ∂g/∂u − H f_x⁻¹ f_u — match central differences of the residual itself."""
+    from scipy.optimize import fsolve
+
+    _, problem, _, _ = make_case(plant_name, batch=2, seed=4)
+    plant = problem.model.plant
+    w = 4.0
+    u = problem.u_prev + torch.tensor([[0.02, -0.01], [-0.01, 0.02]], dtype=DT)
+    prob = dataclasses.replace(problem, sqrt_terminal=w**0.5)
+    x_ss, ok = prob.steady(u, iterations=8)
+    assert bool(ok.all()), "Newton from the current state converges this close to the steady state"
+    u_phys = plant.unscale_u(u)
+    for b in range(2):
+
+        def rhs(x, b=b):
+            xt = torch.tensor(x, dtype=DT).unsqueeze(0)
+            return plant.f(xt, u_phys[b : b + 1], problem.p[b : b + 1])[0].numpy()
+
+        ref = fsolve(rhs, problem.x[b].numpy(), xtol=1e-13)
+        np.testing.assert_allclose(x_ss[b].numpy(), ref, rtol=1e-8)
+    # the rows: r_K − y_ss, scaled, times √w
+    Q, K = problem.r.shape[2], problem.r.shape[1]
+    e, jm = prob.residual_and_jacobian(u)
+    y_ss = plant.scale_y(plant.g(x_ss, u_phys))
+    rows = e[:, -Q:]
+    torch.testing.assert_close(rows, w**0.5 * (problem.r[:, -1] - y_ss), rtol=1e-8, atol=1e-10)
+    assert e.shape[1] == Q * K + 2 + Q
+    h = 1e-7
+    fd = torch.zeros(2, Q, 2, dtype=DT)
+    for k in range(2):
+        up, um = u.clone(), u.clone()
+        up[:, k] += h
+        um[:, k] -= h
+        fd[:, :, k] = (prob.residual(up)[:, -Q:] - prob.residual(um)[:, -Q:]) / (2 * h)
+    err = float((jm[:, -Q:] - fd).abs().max() / fd.abs().max())
+    assert err < 1e-5, f"{plant_name}: terminal J_m rows vs central differences, relative error {err:.1e}"
+
+
+def test_terminal_rows_are_zero_where_the_steady_state_is_not_found():
+    """An environment whose Newton does not converge in its 3 iterations (started at twice the
+    concentration) gets zero terminal rows and zero J_m rows instead of a wrong steady state; the
+    converged environment keeps its rows."""
+    _, problem, _, _ = make_case("van_de_vusse", batch=2, seed=4)
+    far = problem.x.clone()
+    far[1] = far[1] * torch.tensor([2.0, 0.5, 1.1], dtype=DT)
+    prob = dataclasses.replace(problem, x=far, sqrt_terminal=1.0)
+    _, ok = prob.steady(problem.u_prev)
+    assert ok.tolist() == [True, False], "fixture: env 0 converges in 3 iterations, env 1 does not"
+    e, jm = prob.residual_and_jacobian(problem.u_prev)
+    Q = problem.r.shape[2]
+    assert bool(torch.isfinite(e).all()) and bool(torch.isfinite(jm).all())
+    assert float(e[1, -Q:].abs().max()) == 0.0 and float(jm[1, -Q:].abs().max()) == 0.0
+    assert float(e[0, -Q:].abs().max()) > 0 and float(jm[0, -Q:].abs().max()) > 0

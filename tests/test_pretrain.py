@@ -36,6 +36,8 @@ CONF = ROOT / "conf"
 #: kept as is (no closed-loop selection). Measured: the effect is fragile — the same fit started
 #: from the cold start (fit_start=cold) gives early ISE y1 2.9e-4 and δu share u1 0.82 (worse
 #: than cold), seeds 2 and 3 lower the ISE (−2…−6 %) but raise the u2 share (+40–50 %)
+#: measured with the paper's control law (no preview, δu clipped), the setting this fit was tuned on
+PAPER_LAW = ["controller.preview=false", "controller.correction_bounds=clip"]
 SMALL = [
     "plant=three_tank",
     "logger=none",
@@ -48,6 +50,7 @@ SMALL = [
     "pretrain.fit_samples=1024",
     "pretrain.fit_iterations=60",
     "pretrain.fit_start=best",
+    *PAPER_LAW,
 ]
 #: the short run it is measured on: from the documented steady state (0.2, 0.15) m, a small
 #: staircase r1 = 0.21 → 0.19 m at 40 s, r2 = 0.155 m; 80 steps
@@ -58,6 +61,7 @@ SHORT_RUN = [
     "steps=80",
     "plant.staircase.times=[0,40]",
     "plant.staircase.levels=[[0.21,0.19],[0.155]]",
+    *PAPER_LAW,
 ]
 
 

@@ -64,10 +64,34 @@ class PredictionProblem:
     sqrt_lam: torch.Tensor
     sqrt_bound: float | torch.Tensor = 0.0
     derivatives: str = "analytic"
-    clip_inputs: bool = False
+    input_margin: float | None = None
+    sqrt_terminal: float = 0.0
+    x_ss: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         check_method(self.derivatives)
+
+    @property
+    def has_terminal_rows(self) -> bool:
+        return self.sqrt_terminal > 0
+
+    def steady(self, u_s: torch.Tensor, iterations: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(x_ss (B, n_x), ok (B,))``: the model's steady state under the held input ``u_s`` —
+        Newton on f(x, u, θ̂) = 0 from the warm start ``x_ss`` (the last step's); ``ok`` where it
+        converged (|f| T_s below 1e-6 of the state's scale), the terminal rows are 0 elsewhere."""
+        plant = self.model.plant
+        u = plant.unscale_u(self.model_input(u_s))
+        x = self.x_ss if self.x_ss is not None else self.x
+        for _ in range(iterations):
+            f, fx, _ = plant.f_jac(x, u, self.p, "x")
+            dx, info = torch.linalg.solve_ex(fx, -f.unsqueeze(-1))  # no raise on a singular ∂f/∂x
+            dx = dx.squeeze(-1)
+            good = (info == 0).unsqueeze(-1) & torch.isfinite(dx).all(-1, keepdim=True)
+            x = torch.where(good, plant.clip_x(x + torch.where(good, dx, torch.zeros_like(dx))), x)
+        f = plant.f(x, u, self.p)
+        scale = self.x.abs() + 1e-2
+        ok = (f.abs() * self.model.T_s / scale).amax(-1) < 1e-6
+        return x, ok
 
     @property
     def has_bound_rows(self) -> bool:
@@ -77,27 +101,47 @@ class PredictionProblem:
     def horizon(self) -> int:
         return self.r.shape[1]
 
+    def model_input(self, u_s: torch.Tensor) -> torch.Tensor:
+        """The scaled input the model predicts with: ``u_s`` clamped to [−m, 1 + m] with
+        m = ``input_margin`` (m = 0: what the plant will get; None: ``u_s`` as it is)."""
+        if self.input_margin is None:
+            return u_s
+        return torch.clamp(u_s, -self.input_margin, 1.0 + self.input_margin)
+
+    def _inside_margin(self, u_s: torch.Tensor) -> torch.Tensor:
+        """∂(model_input)/∂u_s: 1 inside the clamp's range, 0 outside (the bound rows take over)."""
+        m = self.input_margin
+        return ((u_s >= -m) & (u_s <= 1.0 + m)).to(u_s.dtype)
+
     def predict(self, u_s: torch.Tensor) -> torch.Tensor:
-        """ŷ[n+1..n+K] scaled, ``(B, K, Q)``, for the held scaled control ``u_s (B, R)`` (eq. 45);
-        with ``clip_inputs`` the model gets the input the plant would get, clip(u_s, 0, 1)."""
+        """ŷ[n+1..n+K] scaled, ``(B, K, Q)``, for the held scaled control ``u_s (B, R)`` (eq. 45),
+        the model fed :meth:`model_input`."""
         plant = self.model.plant
-        if self.clip_inputs:
-            u_s = torch.clamp(u_s, 0.0, 1.0)
-        _, y = self.model.rollout(self.x, plant.unscale_u(u_s), self.p, self.horizon)
+        _, y = self.model.rollout(self.x, plant.unscale_u(self.model_input(u_s)), self.p, self.horizon)
         return plant.scale_y(y)
 
     def residual(self, u_s: torch.Tensor) -> torch.Tensor:
-        """ê ``(B, QK + R [+ R])`` in the paper's order (5): output-major errors, then √λ Δu, then
-        (when ``sqrt_bound > 0``) √κ times the bound violation of each scaled input."""
-        return self._assemble(self.predict(u_s), u_s)
+        """ê ``(B, QK + R [+ R] [+ Q])`` in the paper's order (5): output-major errors, then √λ Δu,
+        then (when ``sqrt_bound > 0``) √κ times the bound violation of each scaled input, then
+        (when ``sqrt_terminal > 0``) √w times the error of the steady state the held input leads to."""
+        y_ss = None
+        if self.has_terminal_rows:
+            x_ss, ok = self.steady(u_s)
+            plant = self.model.plant
+            y_ss = (plant.scale_y(plant.g(x_ss, plant.unscale_u(u_s))), ok)
+        return self._assemble(self.predict(u_s), u_s, y_ss)
 
-    def _assemble(self, y_s: torch.Tensor, u_s: torch.Tensor) -> torch.Tensor:
+    def _assemble(self, y_s: torch.Tensor, u_s: torch.Tensor, y_ss=None) -> torch.Tensor:
         """ê from the scaled prediction ``y_s (B, K, Q)`` at ``u_s`` — eq. (5), (71)."""
         e = self.r - y_s  # (B, K, Q)
         e = e.transpose(1, 2).reshape(e.shape[0], -1)  # q-major: e_1[n+1..n+K], e_2[…]
         parts = [e, self.sqrt_lam * (u_s - self.u_prev)]
         if self.has_bound_rows:
             parts.append(self.sqrt_bound * bound_violation(u_s))
+        if y_ss is not None:
+            ys, ok = y_ss
+            rows = self.sqrt_terminal * (self.r[:, -1] - ys)
+            parts.append(torch.where(ok.unsqueeze(-1), rows, torch.zeros_like(rows)))
         return torch.cat(parts, dim=1)
 
     def residual_and_jacobian(self, u_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -107,19 +151,36 @@ class PredictionProblem:
             return e, jm
         plant = self.model.plant
         B, R = u_s.shape
-        u_m = torch.clamp(u_s, 0.0, 1.0) if self.clip_inputs else u_s  # what the model gets
+        u_m = self.model_input(u_s)  # what the model gets
         _, y, dy = self.model.rollout_sensitivity(self.x, plant.unscale_u(u_m), self.p, self.horizon)
         lo, hi = plant.u_bounds(u_s)
         y_scale = plant.as_tensor(plant.y_scale, u_s)
         # ∂ŷ_s/∂u_s = diag(1/y_scale) ∂y/∂u diag(u_max − u_min); the residual is r − ŷ
         jp = dy * ((hi - lo) / y_scale.unsqueeze(-1))  # (B, K, Q, R)
-        if self.clip_inputs:  # ∂clip/∂u: 1 inside the box, 0 outside (the bound rows take over there)
-            jp = jp * ((u_s >= 0.0) & (u_s <= 1.0)).to(u_s.dtype).view(B, 1, 1, R)
+        if self.input_margin is not None:
+            jp = jp * self._inside_margin(u_s).view(B, 1, 1, R)
         j_parts = [-jp.transpose(1, 2).reshape(B, -1, R), torch.diag_embed(self.sqrt_lam.expand(B, R))]
         if self.has_bound_rows:
             outside = ((u_s > 1.0) | (u_s < 0.0)).to(u_s.dtype)
             j_parts.append(torch.diag_embed(self.sqrt_bound * outside))
-        return self._assemble(plant.scale_y(y), u_s), torch.cat(j_parts, dim=1)
+        y_ss = None
+        if self.has_terminal_rows:  # ∂y_ss/∂u = ∂g/∂u − H f_x⁻¹ f_u at the steady state (implicit function)
+            x_ss, ok = self.steady(u_s)
+            u_m = plant.unscale_u(self.model_input(u_s))
+            _, fx, fu = plant.f_jac(x_ss, u_m, self.p, "u")
+            ys, H, gu = plant.g_jac(x_ss, u_m)
+            sens, info = torch.linalg.solve_ex(fx, fu)
+            ok = ok & (info == 0) & torch.isfinite(sens).flatten(1).all(-1)
+            dys = -H @ torch.where(ok.view(B, 1, 1), sens, torch.zeros_like(sens))
+            if gu is not None:
+                dys = dys + gu
+            dys = dys * ((hi - lo) / y_scale.unsqueeze(-1))
+            if self.input_margin is not None:
+                dys = dys * self._inside_margin(u_s).view(B, 1, R)
+            rows = -self.sqrt_terminal * dys
+            j_parts.append(torch.where(ok.view(B, 1, 1), rows, torch.zeros_like(rows)))
+            y_ss = (plant.scale_y(ys), ok)
+        return self._assemble(plant.scale_y(y), u_s, y_ss), torch.cat(j_parts, dim=1)
 
 
 def bound_violation(u_s: torch.Tensor) -> torch.Tensor:

@@ -199,6 +199,7 @@ class RKNNController(ControllerBase):
         self.u_good = self.u_prev.clone()  # the last applied u* whose prediction was finite
         self.nonfinite_run = torch.zeros(B, dtype=torch.long, device=dev)  # consecutive non-finite F
         self.recoveries = torch.zeros(B, dtype=torch.long, device=dev)
+        self.x_ss = None  # the terminal rows' steady state under the last input (warm start)
 
     def _accept(self, ok: torch.Tensor, out: LawOutput) -> None:
         self.theta = torch.where(ok.unsqueeze(-1), out.theta, self.theta)
@@ -240,7 +241,9 @@ class RKNNController(ControllerBase):
             self.sqrt_lam,
             self.sqrt_bound,
             self.config.model.derivatives,
-            clip_inputs=cc.predict_clipped,
+            input_margin=cc.prediction_margin,
+            sqrt_terminal=cc.terminal_weight**0.5,
+            x_ss=self.x_ss,
         )
         e, jm = problem.residual_and_jacobian(u_minus)
         F = objective(e)
@@ -267,6 +270,9 @@ class RKNNController(ControllerBase):
             g=g,
         )
         t6 = clock()
+        if problem.has_terminal_rows:  # the next step's Newton starts where this one's ended
+            x_ss, ok = problem.steady(res.u)
+            self.x_ss = torch.where(ok.unsqueeze(-1), x_ss, x_hat if self.x_ss is None else self.x_ss)
         if cc.correction and cc.correction_order == "post":
             e2, jm2 = problem.residual_and_jacobian(res.u)
             du = self._correction(e2, jm2, res.u)

@@ -1,0 +1,133 @@
+"""Off the paper's scenarios: offset-free tracking under an unmodelled drift, recovery from a
+non-finite prediction, the bound-aware correction, and settings refused with a reason."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import rknn_torch as rk
+import rknn_torch.control.objective as objective_mod
+from rknn_torch.config import ControllerConfig, EKFConfig, LMConfig, RKNNConfig
+
+DRIFT = {
+    # three tanks: the outflow coefficient az32 (not estimated) falls by 10 % over 200 s
+    "three_tank": ("az32", 0.55, (0.25, 0.2), 800),
+    # Van de Vusse: the collision factor k10 (not estimated) rises by 10 % over 2 h
+    "van_de_vusse": ("k10", 1.287e12, (0.95, 407.25), 600),
+}
+
+
+@pytest.mark.parametrize("plant", sorted(DRIFT))
+def test_the_output_disturbance_model_makes_an_unmodelled_drift_offset_free(plant):
+    name, nominal, r, steps = DRIFT[plant]
+    T_s = rk.make_plant(plant).T_s
+    law = rk.ParameterLaw(
+        nominal,
+        0.1 * nominal * (1 if plant == "van_de_vusse" else -1),
+        kind="ramp",
+        start=20 * T_s,
+        duration=200 * T_s,
+    )
+    case = rk.Case(name="drift", param_laws={name: law})
+    err = {}
+    for dist in ("none", "output"):
+        ctrl = rk.RKNNController(plant, RKNNConfig(ekf=EKFConfig(disturbance=dist)))
+        tr = rk.Simulation(ctrl, case, rk.Constant(r)).run(steps)
+        err[dist] = float(((tr.y - tr.r).abs() / tr.r.abs())[0, -50:].mean(0).max())
+        assert tr.counters["nonfinite_steps"].sum() == 0
+    # measured (worst output, last 50 steps): three tanks 0.15 % → 0.0000 %; Van de Vusse 4.36 % (and
+    # 473 readings gated by the EKF) → 0.0000 % (none gated); the aim: ≤ 0.1 %
+    assert err["output"] <= 1e-3, f"{plant}: offset {100 * err['output']:.3f} % with the disturbance model"
+    assert err["none"] > 2 * err["output"], f"{plant}: the drift should leave an offset without it: {err}"
+
+
+def test_a_prediction_that_turns_non_finite_is_recovered_from_and_counted(monkeypatch):
+    """The K-step prediction of environment 1 is NaN for 10 steps: the LM cannot run, and without
+    recovery the input would be held there for good. After lm.nonfinite_patience (3) non-finite
+    objectives the environment goes back to its last input with a finite prediction and its network
+    restarts; it then tracks again."""
+    original = objective_mod.PredictionProblem.predict
+    state = {"n": 0}
+
+    def poisoned(self, u_s):
+        y = original(self, u_s)
+        if 40 <= state["n"] < 50:
+            y = y.clone()
+            y[1] = float("nan")
+        return y
+
+    monkeypatch.setattr(objective_mod.PredictionProblem, "predict", poisoned)
+    monkeypatch.setattr(
+        objective_mod.PredictionProblem, "residual_and_jacobian", lambda self, u: _rj(self, u, state)
+    )
+    ctrl = rk.RKNNController("three_tank", batch=2)
+    sim = rk.Simulation(ctrl, rk.Case(), rk.Constant((0.25, 0.2)))
+    for n in range(120):
+        state["n"] = n
+        sim.run(1)
+    c = ctrl.counters()
+    assert int(c["recoveries"][1]) >= 1 and int(c["recoveries"][0]) == 0, c["recoveries"]
+    assert int(c["nonfinite_steps"][1]) >= 3
+    y = sim.measure()[0]
+    assert float((y[1] - torch.tensor([0.25, 0.2], dtype=torch.float64)).abs().max()) < 1e-3, "tracking again"
+
+
+def _rj(problem, u, state):
+    e = problem.residual(u)
+    from rknn_torch.jacobians import batched_jacobian
+
+    jm, _ = batched_jacobian(problem.residual, u)
+    return e, jm
+
+
+def test_the_projected_correction_keeps_u_star_in_the_box_without_clipping_it():
+    """With correction_bounds=project, u⁻ + δu lies in the input box by construction (the clip of
+    u* = clip(u⁺ + δu) then only trims the LM's own move)."""
+    from rknn_torch.control.objective import bounded_correction
+
+    g = torch.Generator().manual_seed(1)
+    jm = torch.randn(64, 12, 2, generator=g, dtype=torch.float64)
+    e = 5 * torch.randn(64, 12, generator=g, dtype=torch.float64)
+    u = torch.rand(64, 2, generator=g, dtype=torch.float64)
+    d = bounded_correction(e, jm, u)
+    v = u + d
+    assert bool(((v >= -1e-12) & (v <= 1 + 1e-12)).all())
+    free = -torch.linalg.solve(jm.transpose(1, 2) @ jm, (jm.transpose(1, 2) @ e.unsqueeze(-1))).squeeze(-1)
+    inside = ((u + free >= 0) & (u + free <= 1)).all(-1)
+    assert bool(inside.any()) and bool((~inside).any()), "the sample has steps inside and outside the box"
+    torch.testing.assert_close(
+        d[inside], free[inside], rtol=1e-7, atol=1e-9
+    )  # the unconstrained step where feasible
+
+
+def test_a_one_step_horizon_is_refused_with_its_reason():
+    with pytest.raises(
+        rk.ConfigError, match=r"controller\.horizon: must be ≥ 2 \(K: a one-step horizon cannot steer\)"
+    ):
+        rk.RKNNController("van_de_vusse", RKNNConfig(controller=ControllerConfig(horizon=1)))
+
+
+def test_no_metric_is_nan_for_a_sinusoid_or_a_baseline():
+    sc = rk.paper("tts_nominal_sinusoid")
+    traj = sc.simulate(rk.PIDController("three_tank")).run(20)
+    m = sc.metrics(traj)
+    from rknn_torch.sim.metrics import flatten_metrics
+
+    flat = flatten_metrics(m)
+    assert all(v == v for v in flat.values()), [k for k, v in flat.items() if v != v]
+    assert "steady_state_rel_error" not in m["outputs"]["y1"], "a sinusoid has no steady state"
+    traj.u_nn.zero_()
+    traj.du.zero_()
+    m = sc.metrics(traj)
+    assert m["inputs"]["u1"]["du_share_late"]["mean"] == 0.0, "nothing to share: 0, not NaN"
+    from rknn_torch.app.runner import summary
+
+    assert "steady-state rel. error –" in summary({**m, "wall_s": 0.0}, sc.name), "the summary prints –"
+
+
+def test_recovery_can_be_switched_off():
+    cfg = RKNNConfig(controller=ControllerConfig(lm=LMConfig(nonfinite_patience=0)))
+    ctrl = rk.RKNNController("three_tank", cfg)
+    rk.Simulation(ctrl, rk.Case(), rk.Constant((0.2, 0.15))).run(3)
+    assert int(ctrl.counters()["recoveries"].sum()) == 0
