@@ -20,9 +20,13 @@ hydra:
     dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S-%f}_${name}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S-%f}
-    subdir: ${hydra.job.num}
+    # job directories (and TensorBoard runs) named by their number and what the command line set
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [launcher, logger, logger.tensorboard, logger.figures, logger.progress, hydra.sweep.dir]
   callbacks:
     sweep_summary:
       _target_: rknn_torch.app.sweep.SweepSummaryCallback

@@ -13,6 +13,8 @@ from typing import Any
 
 import torch
 
+from .config import ConfigError
+
 FORMAT_VERSION = 1
 
 
@@ -57,9 +59,9 @@ def load_controller(
         raise FileNotFoundError(f"controller.init: no checkpoint at {path}")
     ck = torch.load(path, map_location="cpu", weights_only=False)
     if not isinstance(ck, dict) or "format_version" not in ck:
-        raise ValueError(f"controller.init: {path} is not an rknn-torch controller checkpoint")
+        raise ConfigError(f"controller.init: {path} is not an rknn-torch controller checkpoint")
     if ck["format_version"] != FORMAT_VERSION:
-        raise ValueError(
+        raise ConfigError(
             f"controller.init: checkpoint format {ck['format_version']}, this version reads {FORMAT_VERSION}"
         )
     diffs = []
@@ -70,13 +72,13 @@ def load_controller(
     if ck["neurons"] != neurons:
         diffs.append(f"neurons {ck['neurons']} ≠ {neurons}")
     if diffs:
-        raise ValueError(f"controller.init: checkpoint {path} does not fit this run: " + "; ".join(diffs))
+        raise ConfigError(f"controller.init: checkpoint {path} does not fit this run: " + "; ".join(diffs))
     theta = ck["theta"]
     if batch is not None:
         if theta.shape[0] == 1:
             theta = theta.expand(batch, -1).clone()
         elif theta.shape[0] != batch:
-            raise ValueError(
+            raise ConfigError(
                 f"controller.init: checkpoint holds {theta.shape[0]} environments' weights, run has {batch}"
             )
     ck["theta"] = theta

@@ -255,4 +255,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from rknn_torch.app.cli import run_script
+
+    run_script(main)

@@ -28,4 +28,6 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from rknn_torch.app.cli import run_script
+
+    run_script(main)

@@ -13,7 +13,8 @@ Per plant and case, B environments, each with its own (counter-based, B-independ
 - a staircase of ``--levels`` further set-points drawn the same way, every output changing at
   every switch (simultaneous multi-output steps);
 - hold times of ``--hold-factor`` (4) × the slowest open-loop time constant of the plant over the
-  environments' operating points (1/min |Re λ| of ∂f/∂x), at least 20 steps.
+  environments' operating points (1/min |Re λ| of ∂f/∂x), at least ``--min-hold`` (100) steps —
+  the closed loop, which adapts its network after each switch, needs longer than the plant.
 
 The controller is the default RK-NN controller with the Hydra overrides given (``--override``,
 the same keys as ``scripts/run.py``); the case is the plant's own (``conf/plant/<plant>.yaml``:
@@ -41,6 +42,7 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
 
 from rknn_torch.app.compose import compose_config  # noqa: E402
 from rknn_torch.app.runner import build_case, rknn_config  # noqa: E402
+from rknn_torch.baselines import NMPCController, PIDController  # noqa: E402
 from rknn_torch.control import RKNNController  # noqa: E402
 from rknn_torch.noise import counter_normal  # noqa: E402
 from rknn_torch.plants import PLANTS, make_plant  # noqa: E402
@@ -94,12 +96,14 @@ def slowest_time_constant(plant, x: torch.Tensor, u: torch.Tensor) -> float:
     return float(1.0 / re.min())
 
 
-def scenario(plant, batch: int, levels: int, margin: float, hold_factor: float, seed: int):
+def scenario(
+    plant, batch: int, levels: int, margin: float, hold_factor: float, seed: int, min_hold: int = 100
+):
     """Random operating points and staircases: ``(x0, u0, reference (B, T, Q), holds [(a, b)], hold)``."""
     ids = torch.arange(batch)
     y0, x0, u0 = feasible_levels(plant, ids, 0, margin, seed)
     tau = slowest_time_constant(plant, x0, u0)
-    hold = max(20, math.ceil(hold_factor * tau / plant.T_s))
+    hold = max(min_hold, math.ceil(hold_factor * tau / plant.T_s))
     stairs = [y0] + [feasible_levels(plant, ids, k, margin, seed)[0] for k in range(1, levels + 1)]
     T = hold * (levels + 1)
     ref = torch.cat([lv.unsqueeze(1).expand(-1, hold, -1) for lv in stairs], dim=1)  # (B, T, Q)
@@ -114,19 +118,22 @@ def run_case(plant_name: str, case_name: str, args, overrides: list[str]) -> dic
     cfg = compose_config([f"plant={plant_name}", f"case={case_name}", "logger=none", *overrides])
     case = build_case(cfg["case"])
     x0, u0, ref, holds, hold, tau = scenario(
-        plant, args.batch, args.levels, args.margin, args.hold_factor, args.seed
+        plant, args.batch, args.levels, args.margin, args.hold_factor, args.seed, args.min_hold
     )
     K = int(cfg["controller"]["horizon"])
-    ctrl = RKNNController(
-        plant,
-        rknn_config(cfg),
-        batch=args.batch,
-        x0=x0,
-        u0=u0,
-        noise_std=tuple(case.noise_std),
-        estimate=tuple(case.estimate),
-        seed=args.seed,
-    )
+    common = {
+        "batch": args.batch,
+        "x0": x0,
+        "u0": u0,
+        "noise_std": tuple(case.noise_std),
+        "estimate": tuple(case.estimate),
+    }
+    if args.controller == "rknn":
+        ctrl = RKNNController(plant, rknn_config(cfg), seed=args.seed, **common)
+    elif args.controller == "nmpc_rk":
+        ctrl = NMPCController(plant, rknn_config(cfg), **common)
+    else:
+        ctrl = PIDController(plant, None, rknn_config(cfg), **common)
     sim = Simulation(ctrl, case, ref, seed=args.seed, x0=x0, u0=u0)
     t0 = time.perf_counter()
     traj = sim.run(ref.shape[1])
@@ -156,7 +163,8 @@ def run_case(plant_name: str, case_name: str, args, overrides: list[str]) -> dic
         "nonfinite_steps": int(nonfinite.sum()),
         "nonfinite_envs": int((nonfinite > 0).sum()),
         "saturated_share": float(sat.any(-1).double().mean()),
-        "lm_resets": int(c["lm_resets"].sum()),
+        "controller": args.controller,
+        "lm_resets": int(c.get("lm_resets", torch.zeros(1)).sum()),
         "recoveries": int(c.get("recoveries", torch.zeros(1)).sum()),
         "wall_s": wall,
         "failed_envs": (~reached_t.all(1)).nonzero().flatten().tolist()[:20],
@@ -166,12 +174,12 @@ def run_case(plant_name: str, case_name: str, args, overrides: list[str]) -> dic
 
 def table(rows: list[dict]) -> str:
     head = (
-        "| plant | case | B | set-points | hold (steps) | reach every set-point | reach each (min) | "
+        "| controller | plant | case | B | set-points | hold (steps) | reach every set-point | reach each (min) | "
         "permanent failures | non-finite steps | steps with an input at a bound | LM restarts | recoveries |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = [
-        f"| {r['plant']} | {r['case']} | {r['batch']} | {r['levels']} | {r['hold_steps']} | "
+        f"| {r['controller']} | {r['plant']} | {r['case']} | {r['batch']} | {r['levels']} | {r['hold_steps']} | "
         f"{100 * r['reach_all']:.1f} % | {100 * min(r['reach_each']):.1f} % | {r['permanent_failures']} | "
         f"{r['nonfinite_steps']} | {100 * r['saturated_share']:.1f} % | {r['lm_resets']} | {r['recoveries']} |"
         for r in rows
@@ -189,7 +197,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
         "--margin", type=float, default=0.05, help="steady inputs inside their range by this fraction"
     )
     ap.add_argument("--hold-factor", type=float, default=4.0, help="hold = factor × slowest time constant")
+    ap.add_argument("--min-hold", type=int, default=100, help="but at least this many steps")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--controller", default="rknn", choices=["rknn", "nmpc_rk", "pid"], help="the controller under test"
+    )
     ap.add_argument(
         "--override", nargs="*", default=[], help="Hydra overrides of the controller (run.py keys)"
     )
@@ -224,4 +236,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    from rknn_torch.app.cli import run_script
+
+    run_script(main)

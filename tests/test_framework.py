@@ -139,6 +139,9 @@ def test_experiment_composes_and_runs_end_to_end_writing_every_product(name, exp
 
     figs = {p.stem for p in (out / "figures").glob("*.png")}
     expected = set(BASE_FIGURES) | ({"params"} if uncertain else set())
+    traj_r = torch.load(out / "trajectory.pt", weights_only=False)["traj"]["r"][0]
+    if not sinusoid and bool((traj_r[1:] != traj_r[:-1]).any()):
+        expected.add("switches")  # a set-point change within the run: its zoomed panel
     assert figs == expected, f"figures: expected {sorted(expected)}, got {sorted(figs)}"
     for f in expected:
         assert (out / "figures" / f"{f}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", f"{f}.png is no PNG"

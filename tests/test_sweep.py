@@ -27,6 +27,12 @@ JOBS = {  # job number → (horizon, case), in the basic launcher's order
 }
 
 
+def job_dir(j: int) -> str:
+    """Hydra's override_dirname (keys sorted; launcher, logger keys and the sweep directory excluded in conf/config.yaml) after the number."""
+    horizon, case = JOBS[j]
+    return f"{j}_case={case},controller.horizon={horizon},steps=4"
+
+
 def _run(args: list[str], timeout: float = 300) -> subprocess.CompletedProcess:
     proc = subprocess.run(
         [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=False
@@ -49,6 +55,7 @@ def sweep(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
             "case=nominal,noise",
             "steps=4",
             "logger=none",
+            "logger.figures=false",  # logger keys stay out of the job directory's name
             f"hydra.sweep.dir={sweep_dir}",
         ]
     )
@@ -58,11 +65,12 @@ def sweep(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
 def test_a_2x2_multirun_writes_four_job_dirs_and_a_summary(sweep):
     sweep_dir, proc = sweep
     jobs = sorted(p.name for p in sweep_dir.iterdir() if p.is_dir())
-    assert jobs == ["0", "1", "2", "3"], f"expected job dirs 0..3, got {jobs}"
+    # job directories are named by their number and overrides (TensorBoard shows these names)
+    assert jobs == [job_dir(j) for j in JOBS], f"expected job dirs named by their overrides, got {jobs}"
     for j in JOBS:
-        assert (sweep_dir / str(j) / "metrics.json").is_file(), f"job {j}: no metrics.json"
-        assert (sweep_dir / str(j) / ".hydra" / "overrides.yaml").is_file()
-        assert not (sweep_dir / str(j) / "tb").exists(), "logger=none writes no TensorBoard files"
+        assert (sweep_dir / job_dir(j) / "metrics.json").is_file(), f"job {j}: no metrics.json"
+        assert (sweep_dir / job_dir(j) / ".hydra" / "overrides.yaml").is_file()
+        assert not (sweep_dir / job_dir(j) / "tb").exists(), "logger=none writes no TensorBoard files"
     assert "sweep summary (4 runs)" in proc.stdout
 
     with (sweep_dir / "summary.csv").open(newline="") as fh:
@@ -70,7 +78,7 @@ def test_a_2x2_multirun_writes_four_job_dirs_and_a_summary(sweep):
     assert len(rows) == 4, f"expected 4 data rows in summary.csv, got {len(rows)}"
     for j, row in enumerate(rows):
         horizon, case = JOBS[j]
-        assert Path(row["dir"]) == sweep_dir / str(j)
+        assert Path(row["dir"]) == sweep_dir / job_dir(j)
         ov = row["overrides"].split()
         assert f"controller.horizon={horizon}" in ov and f"case={case}" in ov, (j, row["overrides"])
         assert row["run"] == f"three_tank_{case}_staircase"

@@ -48,13 +48,13 @@ class QuadrupleTank(Plant):
     inputs = (Signal("v1", "V", "pump 1 voltage"), Signal("v2", "V", "pump 2 voltage"))
     outputs = (Signal("h1", "cm", "level of tank 1"), Signal("h2", "cm", "level of tank 2"))
     params = (
-        *(Signal(f"A{i}", "cm^2", f"cross-section of tank {i}") for i in range(1, 5)),
-        *(Signal(f"a{i}", "cm^2", f"outlet of tank {i}") for i in range(1, 5)),
-        Signal("k1", "cm^3/(V s)", "pump 1 gain"),
-        Signal("k2", "cm^3/(V s)", "pump 2 gain"),
+        *(Signal(f"A{i}", "cm²", f"cross-section of tank {i}") for i in range(1, 5)),
+        *(Signal(f"a{i}", "cm²", f"outlet of tank {i}") for i in range(1, 5)),
+        Signal("k1", "cm³/(V s)", "pump 1 gain"),
+        Signal("k2", "cm³/(V s)", "pump 2 gain"),
         Signal("gamma1", "-", "valve 1 split"),
         Signal("gamma2", "-", "valve 2 split"),
-        Signal("g", "cm/s^2", "gravity"),
+        Signal("g", "cm/s²", "gravity"),
     )
     nominal = QuadrupleTankParams()
     estimable = ("gamma1", "gamma2")

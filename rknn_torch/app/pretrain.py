@@ -572,13 +572,19 @@ def _plain(cfg: Any) -> dict:
 def validate_pretrain(plain: dict) -> None:
     """Check the configuration before any work (the runs' checks plus the ``pretrain`` section)."""
     from ..config import ConfigError
-    from .runner import validate
+    from .runner import import_plant_module, validate
     from .schema import RunConfig
 
     base = OmegaConf.to_container(OmegaConf.structured(RunConfig), resolve=True)
     run_like = {**base, **{k: plain[k] for k in ("plant", "case", "controller", "ekf", "estimator", "model")}}
     run_like.update(seed=plain["seed"], dtype=plain["dtype"], device=plain["device"], batch=1)
-    run_like["reference"] = {**base["reference"], "kind": "constant"}
+    import_plant_module(run_like)
+    try:  # the reference is not used by pretraining: the plant's steady output stands in for it
+        plant = make_plant(plain["plant"]["name"])
+        y0 = plant.g(*plant.steady_state(1, torch.float64))[0].tolist()
+    except (KeyError, ValueError):  # an unknown plant: validate() names it
+        y0 = []
+    run_like["reference"] = {**base["reference"], "kind": "constant", "value": y0}
     validate(run_like)
     st = plain["pretrain"]
     if plain["case"]["param_laws"] or plain["case"]["estimate"]:

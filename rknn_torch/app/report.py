@@ -34,15 +34,28 @@ def report(paths: list[str | Path], out: str | Path, figures: bool = True) -> Pa
     out = Path(out)
     rows = collect_runs(runs)
     if figures:
-        from ..figures import close_all, make_figures
+        from ..figures import close_all, make_figures, overlay
 
+        by_plant: dict[str, list] = {}
         for row, d in zip(rows, runs, strict=True):
             tf = d / "trajectory.pt"
             if tf.is_file():
                 payload = torch.load(tf, map_location="cpu", weights_only=False)
+                label = f"{row['run']} {row['overrides']}".strip()
                 close_all(
-                    make_figures(payload["traj"], payload["meta"], out / "figures" / f"{row['run']}_{d.name}")
+                    make_figures(
+                        payload["traj"],
+                        payload["meta"],
+                        out / "figures" / f"{row['run']}_{d.name}",
+                        title=label,
+                    )
                 )
+                by_plant.setdefault(payload["meta"]["plant"], []).append(
+                    (label, payload["traj"], payload["meta"])
+                )
+        for plant, group in by_plant.items():  # every reported run of a plant on one figure
+            if len(group) > 1:
+                close_all({"overlay": overlay(group, out / "figures" / f"overlay_{plant}.png")})
     _, md = write_table(rows, out / "report")
     return md
 

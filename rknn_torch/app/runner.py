@@ -14,6 +14,9 @@ import dataclasses
 import json
 import math
 import os
+import signal
+import sys
+import threading
 import time
 import typing
 from dataclasses import asdict, is_dataclass
@@ -23,7 +26,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..checkpoint import save_controller
+from ..checkpoint import load_controller, save_controller
 from ..config import (
     ConfigError,
     ControllerConfig,
@@ -150,6 +153,106 @@ def import_plant_module(cfg: dict) -> None:
         ) from None
 
 
+def check_device(device: str) -> None:
+    """``cpu`` or an existing ``cuda[:i]``; :class:`ConfigError` saying what to use otherwise."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ConfigError(f"device: must be 'cpu' or 'cuda' (or 'cuda:<i>'), got {device!r}") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(
+                f"device: {device!r} asked for, but this torch build or machine has no CUDA device "
+                "(torch.cuda.is_available() is False); use device=cpu"
+            )
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError(f"device: {device!r}, but only {torch.cuda.device_count()} CUDA device(s)")
+    elif dev.type != "cpu":
+        raise ConfigError(f"device: must be 'cpu' or 'cuda', got {device!r}")
+
+
+def _numbers(key: str, values, nested: bool = False) -> list:
+    """``values`` as floats (lists of floats for ``nested``); :class:`ConfigError` naming ``key`` for
+    anything non-numeric or non-finite."""
+    out = []
+    for v in values:
+        if nested:
+            out.append(_numbers(key, v))
+            continue
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        require(ok, key, "finite numbers", list(values))
+        out.append(float(v))
+    return out
+
+
+def reference_setpoints(ref: dict) -> list[list[float]]:
+    """The constant set-points a reference asks for (physical): each stretch of a staircase, the
+    constant, the extremes of a sinusoid (every combination of each output's min and max)."""
+    import itertools
+
+    kind = ref["kind"]
+    if kind == "staircase":
+        levels = ref["levels"]
+        return [[lv[i] if len(lv) > 1 else lv[0] for lv in levels] for i in range(len(ref["times"]))]
+    if kind == "constant":
+        return [list(ref["value"])]
+    ext = [(o - abs(a), o + abs(a)) for o, a in zip(ref["offset"], ref["amplitude"], strict=False)]
+    return [list(c) for c in itertools.product(*ext)]
+
+
+def check_reference(ref: dict, plant: Plant) -> None:
+    """Finite numbers of the right length, and set-points inside the physical bounds of the states
+    the outputs measure (a level below 0 m cannot be held); :class:`ConfigError` naming the key."""
+    kind = ref["kind"]
+    fields = {
+        "staircase": ("times", "levels"),
+        "sinusoid": ("offset", "amplitude", "period"),
+        "constant": ("value",),
+    }
+    for f in fields.get(kind, ()):
+        _numbers(f"reference.{f}", ref[f], nested=f == "levels")
+        if f != "times":
+            n = len(ref[f])
+            require(n == plant.n_y, f"reference.{f}", f"{plant.n_y} entries (one per output)", ref[f])
+    if plant.output_states is None:
+        return
+    for sp in reference_setpoints(ref):
+        for q, v in enumerate(sp):
+            i = plant.output_states[q]
+            lo, hi = plant.x_min[i], plant.x_max[i]
+            sig = plant.outputs[q]
+            require(
+                (lo is None or v >= lo) and (hi is None or v <= hi),
+                f"reference ({kind})",
+                f"within the physical range of {sig.name} [{lo if lo is not None else '−∞'}, "
+                f"{hi if hi is not None else '∞'}] {sig.unit}",
+                v,
+            )
+
+
+def reference_warnings(ref: dict, plant: Plant) -> list[str]:
+    """One line per set-point of the reference with no steady state whose inputs are inside their
+    bounds (nominal parameters): the outputs cannot settle there; the run goes on."""
+    from ..plants.steady import solve_steady_state
+
+    if plant.n_u != plant.n_y:
+        return []
+    pts = reference_setpoints(ref)
+    ss = solve_steady_state(plant, torch.tensor(pts, dtype=torch.float64))
+    out = []
+    for k in (~(ss.ok & ss.inside)).nonzero().flatten().tolist():
+        sp = ", ".join(f"{s.name} = {v:g} {s.unit}" for s, v in zip(plant.outputs, pts[k], strict=True))
+        if bool(ss.ok[k]):
+            need = ", ".join(
+                f"{s.name} = {v:.4g} {s.unit} (bounds [{lo:g}, {hi:g}])"
+                for s, v, lo, hi in zip(plant.inputs, ss.u[k].tolist(), plant.u_min, plant.u_max, strict=True)
+            )
+            out.append(f"reference: the set-point ({sp}) needs inputs outside their bounds: {need}")
+        else:
+            out.append(f"reference: no steady state of {plant.name} found for the set-point ({sp})")
+    return out
+
+
 def validate(cfg: dict) -> None:
     """Check every key and range constraint before any work starts (raises :class:`ConfigError`)."""
     check_keys(cfg)
@@ -176,6 +279,7 @@ def validate(cfg: dict) -> None:
                 f"an estimable parameter of {pname} {list(plant.estimable)} (unknown parameter name)",
                 name,
             )
+    check_reference(cfg["reference"], plant)
     build_reference(cfg["reference"])
     steps = cfg["steps"] if cfg["steps"] is not None else cfg["reference"]["steps"]
     require(steps >= 1, "steps", "≥ 1", steps)
@@ -209,7 +313,22 @@ def validate(cfg: dict) -> None:
         )
     require(cfg["logger"]["log_every"] >= 1, "logger.log_every", "≥ 1", cfg["logger"]["log_every"])
     require(cfg["dtype"] in ("float64", "float32"), "dtype", "'float64' or 'float32'", cfg["dtype"])
+    check_device(cfg["device"])
     operating_point(cfg, plant)
+    init = cfg["controller"].get("init")
+    if init:  # the warm start exists and fits (load_controller names what differs)
+        feats = tuple(cfg["controller"]["features"] or plant.controller_features())
+        load_controller(init, plant.name, feats, cfg["controller"]["neurons"])
+
+
+def check_before_run(cfg: dict) -> None:
+    """What :func:`run` checks before its first step: the configuration, or for ``resume=`` the
+    checkpoint and the configuration saved in it."""
+    plain = _plain(cfg)
+    if plain.get("resume"):
+        validate(load_checkpoint(plain["resume"])["config"])
+    else:
+        validate(plain)
 
 
 def active_grid(cfg: dict) -> dict[str, list[float]]:
@@ -273,6 +392,8 @@ def trajectory_payload(traj: Trajectory, plant: Plant) -> dict:
         "T_s": plant.T_s,
         "outputs": [(s.name, s.unit) for s in plant.outputs],
         "inputs": [(s.name, s.unit) for s in plant.inputs],
+        "u_bounds": [(float(lo), float(hi)) for lo, hi in zip(plant.u_min, plant.u_max, strict=True)],
+        "params": [(s.name, s.unit) for s in plant.params],
         "estimated": list(traj.estimated),
     }
     return {"traj": data, "meta": meta}
@@ -316,24 +437,72 @@ def load_checkpoint(run_dir: str | Path) -> dict:
         )
     ck = torch.load(path, map_location="cpu", weights_only=False)
     if not isinstance(ck, dict) or "format_version" not in ck:
-        raise ValueError(f"resume: {path} is not an rknn-torch loop checkpoint")
+        raise ConfigError(f"resume: {path} is not an rknn-torch loop checkpoint")
     if ck["format_version"] != CHECKPOINT_VERSION:
-        raise ValueError(
+        raise ConfigError(
             f"resume: {path} has format version {ck['format_version']}, this rknn-torch writes and "
             f"resumes version {CHECKPOINT_VERSION} (the saved state changed); rerun it from the start"
         )
     return ck
 
 
-def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dict:
+class _Tee:
+    """Everything :func:`run` prints, also appended to ``<run dir>/run.log``."""
+
+    def __init__(self, path: Path, quiet: bool) -> None:
+        self.path, self.quiet = path, quiet
+
+    def __call__(self, msg: str, err: bool = False, echo: bool = True) -> None:
+        if echo and not self.quiet:
+            print(msg, file=sys.stderr if err else sys.stdout, flush=True)
+        with self.path.open("a") as fh:
+            fh.write(msg + "\n")
+
+
+class _StopOnSignal:
+    """SIGINT/SIGTERM during a run: the next step does not start (the state stays consistent),
+    the run saves a checkpoint and says how to resume. A second signal interrupts at once."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, object] = {}
+
+    def __enter__(self) -> _StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:  # asked twice: stop now
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __exit__(self, *exc) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+
+def run(
+    cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False, overrides: list[str] | None = None
+) -> dict:
     """Run one configuration and write its products into ``out_dir``; returns the metrics.
 
     Validation, the checkpoint load and the output-directory check all happen before the
     first step, so a bad input costs no simulation time. With ``checkpoint_every > 0`` the whole
-    loop state is saved to ``checkpoint.pt`` every that many steps; ``resume=<run dir>`` continues
-    such a run in its own directory, with its saved configuration, and gives exactly the
-    trajectory and metrics of the uninterrupted run.
+    simulation state is saved to ``checkpoint.pt`` every that many steps; ``resume=<run dir>``
+    continues such a run in its own directory, with its saved configuration, and gives exactly
+    the trajectory and metrics of the uninterrupted run. SIGINT/SIGTERM (Ctrl-C) stops between two
+    steps, saves ``checkpoint.pt`` with the trajectory so far and raises
+    :class:`~rknn_torch.app.cli.Interrupted` with the ``resume=`` command. Everything printed is
+    also appended to ``run.log``; TensorBoard's scalars are written as the run goes
+    (``overrides``: the command line's, for the HParams columns).
     """
+    from .cli import Interrupted
+
     plain = _plain(cfg)
     prior, wall0, ck = None, 0.0, None
     if plain.get("resume"):
@@ -343,6 +512,7 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
         wall0 = float(ck["wall_s"])
     out_dir = Path(out_dir)
     _check_writable(out_dir)
+    say = _Tee(out_dir / "run.log", quiet)
     if plain.get("threads"):
         torch.set_num_threads(int(plain["threads"]))
     sim, plant, reference = build_simulation(plain)
@@ -350,10 +520,25 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
     if ck is not None:
         sim.load_state_dict(ck["state"])
         prior = Trajectory(**ck["traj"])
-        if not quiet:
-            print(f"resuming {plain['name']} at step {sim.n} of {steps} in {out_dir}")
+        say(f"resuming {plain['name']} at step {sim.n} of {steps} in {out_dir}")
+    ref_warnings = reference_warnings(plain["reference"], plant)
+    for w in ref_warnings:
+        say(f"WARNING: {w}", err=True)
     log = plain["logger"]
     every = int(plain.get("checkpoint_every") or 0)
+    tb = None
+    if log["tensorboard"]:
+        from .tensorboard import RunLogger
+
+        tb = RunLogger(
+            out_dir / "tb",
+            [(s.name, s.unit) for s in plant.outputs],
+            [(s.name, s.unit) for s in plant.inputs],
+            list(sim.estimated),
+            every=int(log["log_every"]),
+            flush_every=int(log["flush_every"]),
+            purge_step=sim.n if ck is not None else None,
+        )
 
     bar = None
     if log["progress"] and not quiet:
@@ -369,16 +554,36 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
     def on_checkpoint(s: Simulation, tr: Trajectory) -> None:
         save_checkpoint(out_dir / "checkpoint.pt", plain, s, tr, wall0 + time.perf_counter() - wall)
 
-    traj = sim.run(
-        max(0, steps - sim.n),
-        progress=(lambda n: bar.update(1)) if bar is not None else None,
-        prior=prior,
-        checkpoint_every=every,
-        on_checkpoint=on_checkpoint,
-    )
+    try:
+        with _StopOnSignal() as stop:
+            traj = sim.run(
+                max(0, steps - sim.n),
+                progress=(lambda n: bar.update(1)) if bar is not None else None,
+                prior=prior,
+                checkpoint_every=every,
+                on_checkpoint=on_checkpoint,
+                stop=stop,
+                on_step=tb.step if tb is not None else None,
+            )
+    except BaseException:
+        if tb is not None:
+            tb.close()
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
     wall = wall0 + time.perf_counter() - wall
-    if bar is not None:
-        bar.close()
+    if stop.signum is not None and sim.n < steps:
+        save_checkpoint(out_dir / "checkpoint.pt", plain, sim, traj, wall)
+        if tb is not None:
+            tb.close()
+        name = signal.Signals(stop.signum).name
+        msg = (
+            f"{name}: stopped {plain['name']} at step {sim.n} of {steps}; its state and trajectory are in "
+            f"{out_dir / 'checkpoint.pt'}.\nresume with: python scripts/run.py resume={out_dir}"
+        )
+        say(msg, echo=False)  # the caller shows it (the command line prints it and exits)
+        raise Interrupted(msg)
     if every:
         save_checkpoint(out_dir / "checkpoint.pt", plain, sim, traj, wall)
 
@@ -389,6 +594,8 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
     metrics = compute_metrics(traj, plant, stretches, amps, lead=lead)
     metrics["wall_s"] = wall
     metrics["name"] = plain["name"]
+    if ref_warnings:
+        metrics["warnings"] = ref_warnings
 
     if active_grid(plain):
         rows = []
@@ -421,16 +628,18 @@ def run(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> dic
     if log["figures"]:
         from ..figures import close_all, make_figures
 
-        figs = make_figures(payload["traj"], payload["meta"], out_dir / "figures")
-    if log["tensorboard"]:
-        from .tensorboard import log_run
-
-        log_run(out_dir / "tb", payload, metrics, plain, figs, every=int(log["log_every"]))
+        figs = make_figures(payload["traj"], payload["meta"], out_dir / "figures", title=figure_title(plain))
+    if tb is not None:
+        tb.finish(metrics, plain, figs, last_step=steps - 1, overrides=overrides)
     if figs:
         close_all(figs)
-    if not quiet:
-        print(summary(metrics, out_dir))
+    say(summary(metrics, out_dir))
     return metrics
+
+
+def figure_title(plain: dict) -> str:
+    """The figures' title: the run's name, plant, case and reference."""
+    return f"{plain['name']} — {plain['plant']['name']}, {plain['case']['name']} case, {plain['reference']['kind']} reference"
 
 
 def _pct(v: float | None) -> str:

@@ -65,6 +65,7 @@ class LoggerConfig:
     tensorboard: bool = True
     figures: bool = True
     log_every: int = 1  # per-step scalars every n steps
+    flush_every: int = 50  # write TensorBoard's events to disk every n steps (live view)
     progress: bool = True
 
 

@@ -46,15 +46,26 @@ def _overrides(run_dir: Path) -> str:
 
 
 def collect_runs(dirs: list[Path]) -> list[dict[str, Any]]:
-    """One row per directory holding a ``metrics.json``: run name, overrides and metric columns."""
+    """One row per run directory: run name, overrides, status and metric columns. A directory with
+    ``metrics.json`` is a finished run (status ``ok``); one with ``error.txt`` a failed job, which
+    gets a row with its error (so a sweep's summary shows every job)."""
     rows = []
     for d in dirs:
         mf = d / "metrics.json"
         if not mf.is_file():
+            ef = d / "error.txt"
+            if ef.is_file():
+                first = ef.read_text().splitlines()[0] if ef.read_text() else "error"
+                rows.append({"run": d.name, "dir": str(d), "overrides": _overrides(d), "status": first})
             continue
         m = json.loads(mf.read_text())
         flat = flatten_metrics({k: v for k, v in m.items() if isinstance(v, dict)})
-        row: dict[str, Any] = {"run": m.get("name", d.name), "dir": str(d), "overrides": _overrides(d)}
+        row: dict[str, Any] = {
+            "run": m.get("name", d.name),
+            "dir": str(d),
+            "overrides": _overrides(d),
+            "status": "ok",
+        }
         for pattern in SUMMARY_METRICS:
             head, _, tail = pattern.partition("*/")
             if not tail:

@@ -190,11 +190,11 @@ class CSTR(Plant):
         Signal("rho", "kg/l", "density"),
         Signal("cp", "kJ/(kg K)", "heat capacity of the reactor contents"),
         Signal("cp_k", "kJ/(kg K)", "heat capacity of the coolant"),
-        Signal("A_R", "m^2", "area of the reactor wall"),
+        Signal("A_R", "m²", "area of the reactor wall"),
         Signal("V_R", "l", "reactor volume"),
         Signal("m_k", "kg", "coolant mass"),
         Signal("T_in", "degC", "feed temperature"),
-        Signal("K_w", "kJ/(h m^2 K)", "heat-transfer coefficient of the wall"),
+        Signal("K_w", "kJ/(h m² K)", "heat-transfer coefficient of the wall"),
         Signal("C_A0", "mol/l", "feed concentration of A"),
     )
     nominal = CSTRParams()

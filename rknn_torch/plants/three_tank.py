@@ -148,7 +148,7 @@ class ThreeTank(Plant):
         Signal("h2", "m", "level of tank 2"),
         Signal("h3", "m", "level of tank 3 (unmeasured)"),
     )
-    inputs = (Signal("u1", "m^3/s", "pump 1 flow"), Signal("u2", "m^3/s", "pump 2 flow"))
+    inputs = (Signal("u1", "m³/s", "pump 1 flow"), Signal("u2", "m³/s", "pump 2 flow"))
     outputs = (Signal("y1", "m", "level of tank 1"), Signal("y2", "m", "level of tank 2"))
     params = (
         Signal("az13", "-", "outflow coefficient tank 1 -> 3"),
@@ -156,9 +156,9 @@ class ThreeTank(Plant):
         Signal("az10", "-", "outflow coefficient tank 1 -> reservoir"),
         Signal("az20", "-", "outflow coefficient tank 2 -> reservoir"),
         Signal("az30", "-", "outflow coefficient tank 3 -> reservoir"),
-        Signal("A", "m^2", "cross-section of the cylinders"),
-        Signal("Sn", "m^2", "section of the connection pipes"),
-        Signal("g", "m/s^2", "gravitational acceleration"),
+        Signal("A", "m²", "cross-section of the cylinders"),
+        Signal("Sn", "m²", "section of the connection pipes"),
+        Signal("g", "m/s²", "gravitational acceleration"),
     )
     nominal = ThreeTankParams()
     estimable = ("az13", "az32", "az10", "az20", "az30")

@@ -202,6 +202,8 @@ class Simulation:
         prior: Trajectory | None = None,
         checkpoint_every: int = 0,
         on_checkpoint: Callable[[Simulation, Trajectory], None] | None = None,
+        stop: Callable[[], bool] | None = None,
+        on_step: Callable[[int, dict, dict], None] | None = None,
     ) -> Trajectory:
         """Run ``steps`` sampling steps and return the recorded :class:`Trajectory`.
 
@@ -211,18 +213,25 @@ class Simulation:
                 ``prior`` and the new steps.
             checkpoint_every: call ``on_checkpoint(simulation, trajectory_so_far)`` every that many
                 steps (counted by the global step counter ``n``); 0 = never.
+            stop: asked before every step; True ends the run there, between two steps (the state is
+                then consistent: what a signal handler sets to stop a run it can resume).
+            on_step: called after every step with its index, its record and its times (live logging).
         """
         r_grid = self.reference_grid(self.n + steps)
         recs: dict[str, list[torch.Tensor]] = {k: [] for k in RECORDED}
         times: dict[str, list[float]] = {k: [] for k in (*OPERATIONS, "plant")}
         t_start = self.n
         for _ in range(steps):
+            if stop is not None and stop():
+                break
             tm: dict[str, float] = {}
             rec = self.step(r_grid, tm)
             for k, v in rec.items():
                 recs[k].append(v)
             for k, v in tm.items():
                 times[k].append(v)
+            if on_step is not None:
+                on_step(self.n - 1, rec, tm)
             if progress is not None:
                 progress(self.n)
             if checkpoint_every and on_checkpoint is not None and self.n % checkpoint_every == 0:

@@ -170,6 +170,7 @@ def flatten_metrics(m: Mapping, prefix: str = "") -> dict[str, float]:
         key = f"{prefix}{k}"
         if isinstance(v, Mapping):
             flat.update(flatten_metrics(v, key + "/"))
-        else:
+        elif isinstance(v, int | float) and not isinstance(v, bool):
             flat[key] = float(v)
+        # lists (a grid's rows, warnings) and strings (the run's name) are no scalar metrics
     return flat

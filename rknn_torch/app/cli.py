@@ -1,0 +1,249 @@
+"""The command line around the Hydra jobs: checks before any work, and errors as one line.
+
+``scripts/run.py`` and ``scripts/pretrain.py`` call :func:`main`: it checks the configuration of
+every job the command line asks for — every point of a sweep — before Hydra starts the first one
+(composition, every range, the plant's references, the device, the checkpoint to warm-start or
+resume from, the output directory), prints ``error: <what is wrong>`` and exits with status 2 when
+something is off, with no traceback (``--debug`` or ``HYDRA_FULL_ERROR=1`` shows it), and only
+then hands the command line to Hydra.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from ..config import ConfigError
+
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    ConfigError,
+    FileNotFoundError,
+    PermissionError,
+    NotADirectoryError,
+)
+"""Errors of the user's input, shown as one ``error:`` line; anything else is a bug and keeps its traceback."""
+
+_HYDRA_FLAGS = {"-m", "--multirun"}
+_PASS_THROUGH = (
+    "--help",
+    "-h",
+    "--hydra-help",
+    "--cfg",
+    "-c",
+    "--info",
+    "-i",
+    "--shell-completion",
+    "-sc",
+    "--version",
+)
+
+
+class Interrupted(Exception):
+    """A run stopped by SIGINT/SIGTERM after saving its state (the message says how to resume)."""
+
+
+def debug_requested(argv: list[str]) -> bool:
+    return "--debug" in argv or os.environ.get("HYDRA_FULL_ERROR") == "1"
+
+
+def describe(err: BaseException) -> str:
+    """One readable line (or a few) for a user error, including Hydra's composition errors."""
+    from hydra.errors import ConfigCompositionException, HydraException
+
+    if isinstance(err, ConfigCompositionException | HydraException):
+        text = f"{err}\n{err.__cause__ or ''}"
+        key = re.search(r"full_key: ([\w.\[\]]+)", text)
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        if key and ("not in struct" in text or re.search(r"Key .* not in .*Config", text)):
+            return (
+                f"{key.group(1)}: unknown key (no such setting; see docs/configuration.md or "
+                "`python scripts/run.py --cfg job` for every key)"
+            )
+        if key:
+            cause = str(err.__cause__ or err).splitlines()[0]
+            return f"{key.group(1)}: {cause}"
+        return first
+    return str(err)
+
+
+def job_overrides(argv: list[str]) -> tuple[bool, list[list[str]], list[str]] | None:
+    """``(multirun, jobs, hydra_overrides)`` for a command line, or None when it is not a plain
+    (multi)run (``--help``, ``--cfg``, an unknown flag: left to Hydra). ``jobs`` holds each job's
+    own overrides (a sweep expanded as Hydra's basic sweeper does)."""
+    if any(a in _PASS_THROUGH or a.startswith("--cfg") for a in argv):
+        return None
+    multirun = any(a in _HYDRA_FLAGS for a in argv)
+    args = [a for a in argv if a not in _HYDRA_FLAGS and a != "--debug"]
+    if any(a.startswith("-") for a in args):
+        return None
+    hydra_ov = [a for a in args if a.startswith(("hydra.", "hydra/", "+hydra.", "++hydra."))]
+    task = [a for a in args if a not in hydra_ov]
+    if not multirun:
+        return False, [task], hydra_ov
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(task)
+    batches = BasicSweeper.split_arguments(parsed, None)
+    return True, [list(job) for batch in batches for job in batch], hydra_ov
+
+
+def _searchpath(hydra_ov: list[str]) -> list[str]:
+    return [o for o in hydra_ov if o.startswith("hydra.searchpath")]
+
+
+def _run_dir(hydra_ov: list[str], multirun: bool) -> Path:
+    """The directory the job(s) will write into (before Hydra's ``${now:…}`` is resolved)."""
+    key = "hydra.sweep.dir=" if multirun else "hydra.run.dir="
+    for o in hydra_ov:
+        if o.startswith(key):
+            return Path(o[len(key) :])
+    return Path("outputs") / ("multirun" if multirun else "runs")
+
+
+def check_output_dir(path: Path, key: str) -> None:
+    """The nearest existing ancestor of ``path`` must be a writable directory (nothing on the way a file)."""
+    p = path
+    while not p.exists():
+        if p.parent == p:
+            break
+        p = p.parent
+    if p.exists() and not p.is_dir():
+        raise ConfigError(
+            f"{key}: {path} is not writable ({p} is a file); choose another directory with {key}=…"
+        )
+    if p.exists() and not os.access(p, os.W_OK | os.X_OK):
+        raise ConfigError(
+            f"{key}: {path} is not writable (no permission in {p}); choose another with {key}=…"
+        )
+
+
+def preflight(argv: list[str], config_name: str, check: Callable[[dict], None]) -> int:
+    """Compose and ``check`` every job of the command line; raise the first user error, naming
+    the sweep point. Returns the number of jobs checked (0 when the line is left to Hydra)."""
+    from .compose import compose_config
+
+    plan = job_overrides(argv)
+    if plan is None:
+        return 0
+    multirun, jobs, hydra_ov = plan
+    key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
+    check_output_dir(_run_dir(hydra_ov, multirun), key)
+    extra = _searchpath(hydra_ov)
+    for i, job in enumerate(jobs):
+        try:
+            cfg = compose_config([*job, *extra], config_name=config_name)
+            check(cfg)
+        except Exception as err:  # noqa: BLE001 - re-raised as a user error naming the job, or as is
+            from hydra.errors import HydraException
+
+            if not isinstance(err, USER_ERRORS + (HydraException,)):
+                raise
+            where = f"sweep point {i} ({' '.join(job)}): " if multirun and len(jobs) > 1 else ""
+            raise ConfigError(where + describe(err)) from err
+    return len(jobs)
+
+
+def main(hydra_main: Callable[[], object], config_name: str, check: Callable[[dict], None]) -> None:
+    """Preflight, then Hydra; user errors as ``error: …`` with exit status 2, an interrupted run
+    with status 130 after its resume hint."""
+    argv = sys.argv[1:]
+    debug = debug_requested(argv)
+    if debug:
+        os.environ["HYDRA_FULL_ERROR"] = "1"  # the jobs' own errors with their traceback too
+    if "--debug" in sys.argv:
+        sys.argv.remove("--debug")
+    resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
+    if (
+        resume
+        and not any(a in _HYDRA_FLAGS for a in argv)
+        and not any(a.startswith("hydra.run.dir=") for a in argv)
+    ):
+        # a resumed run continues in its own directory; Hydra writes no second .hydra/ there
+        sys.argv += [f"hydra.run.dir={resume[0]}", "hydra.output_subdir=null"]
+    try:
+        preflight(argv, config_name, check)
+        hydra_main()
+    except Interrupted as err:
+        print(str(err), file=sys.stderr)
+        sys.exit(130)
+    except USER_ERRORS as err:
+        if debug:
+            raise
+        print(f"error: {describe(err)}", file=sys.stderr)
+        sys.exit(2)
+
+
+def check_run(cfg: dict) -> None:
+    """Everything :func:`rknn_torch.app.runner.run` checks before its first step, for one job."""
+    from .runner import check_before_run
+
+    check_before_run(cfg)
+
+
+def check_pretrain(cfg: dict) -> None:
+    from .pretrain import validate_pretrain
+
+    validate_pretrain(cfg)
+
+
+class record_failure:  # noqa: N801 - a context manager used like a function
+    """Inside a Hydra job: a run that fails leaves its error in its directory (``error.txt``, the
+    traceback too for anything but a user error), so no failed run is an empty directory and a
+    sweep's summary has a row for it. A single run then ends the process: ``error: …`` with status
+    2 for a user error, the resume hint with status 130 for an interrupted run (Hydra would
+    otherwise print a traceback); a sweep's job raises on, and the sweep goes on with the others."""
+
+    def __init__(self, out_dir, single: bool | None = None) -> None:
+        self.out_dir = Path(out_dir)
+        if single is None:
+            from hydra.core.hydra_config import HydraConfig
+            from hydra.types import RunMode
+
+            single = HydraConfig.get().mode == RunMode.RUN
+        self.single = single
+
+    def __enter__(self) -> record_failure:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc is None:
+            return False
+        if isinstance(exc, Interrupted):
+            if self.single:
+                print(str(exc), file=sys.stderr)
+                sys.exit(130)
+            return False
+        if isinstance(exc, KeyboardInterrupt):
+            return False
+        import traceback
+
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        text = f"error: {describe(exc)}\n"
+        if not isinstance(exc, USER_ERRORS):
+            text += "".join(traceback.format_exception(exc_type, exc, tb))
+        (self.out_dir / "error.txt").write_text(text)
+        with (self.out_dir / "run.log").open("a") as fh:
+            fh.write(text)
+        if self.single and isinstance(exc, USER_ERRORS) and not debug_requested(sys.argv):
+            print(f"error: {describe(exc)}", file=sys.stderr)
+            sys.exit(2)
+        return False
+
+
+def run_script(fn: Callable[[], object]) -> None:
+    """Run an argparse script's ``main`` with the same user-error handling as :func:`main`:
+    ``error: …`` and exit status 2 (``--debug`` or HYDRA_FULL_ERROR=1 for the traceback)."""
+    debug = debug_requested(sys.argv)
+    if "--debug" in sys.argv:
+        sys.argv.remove("--debug")
+    try:
+        fn()
+    except USER_ERRORS as err:
+        if debug:
+            raise
+        print(f"error: {describe(err)}", file=sys.stderr)
+        sys.exit(2)
