@@ -123,7 +123,7 @@ class ControllerConfig:
     correction_bounds: str = "project"
     # m ≥ 0: the model predicts with u clamped to [−m, 1 + m] (scaled; 0: with what the plant gets),
     # the bound rows still seeing the unclamped u; null: the paper's unclamped prediction. Measured
-    # (docs/robustness.md): neither 0 nor 0.25 beats null on the stress study, 0 costs the CSTR 27 %
+    # (docs/robustness.md): neither 0 nor 0.25 beats null on the stress study; 0 costs the CSTR 26.5 points
     prediction_margin: float | None = None
     # w of the terminal rows √w·(r − y_ss(u)): the error of the steady state the held input leads to
     # (the model's; Newton, warm-started), which the K-step horizon alone does not see (0 = the paper's eq. 2)
@@ -188,8 +188,10 @@ class EKFConfig:
     # offset-free estimation: "output" adds a constant disturbance per output to the model
     # (y = g(x) + d, estimated with x: rknn_torch/estimation/disturbance.py); "none" = the paper's model
     disturbance: str = "none"
-    # the disturbance's random walk σ per sampling period, as a fraction of each output's y_scale
-    disturbance_std: float = 1e-2
+    # the disturbance's random walk σ per sampling period, as a fraction of each output's y_scale.
+    # Measured (docs/robustness.md): 1e-2 lets d absorb the noise of the three-tank noise case
+    # (worst steady-state error 26.6 %); 1e-4 is too slow to cancel a 10 % drift in 600 steps
+    disturbance_std: float = 1e-3
 
     def validate(self, plant: Plant | None = None, prefix: str = "ekf") -> None:
         require(self.r_floor >= 0, f"{prefix}.r_floor", "≥ 0", self.r_floor)

@@ -25,8 +25,11 @@ from rknn_torch.app.runner import run
 def job(cfg: DictConfig) -> float:
     hc = HydraConfig.get()
     out_dir = hc.runtime.output_dir
-    with record_failure(out_dir):
+    metrics = None
+    with record_failure(out_dir):  # a failed sweep job: error.txt, and the sweep goes on
         metrics = run(cfg, out_dir, overrides=list(hc.overrides.task))
+    if metrics is None:
+        return float("nan")
     # The return value is what Hydra's sweepers optimise: the worst output's ISE.
     return max(m["ise"]["mean"] for m in metrics["outputs"].values())
 

@@ -17,7 +17,10 @@ Per plant and case, B environments, each with its own (counter-based, B-independ
   the closed loop, which adapts its network after each switch, needs longer than the plant.
 
 The controller is the default RK-NN controller with the Hydra overrides given (``--override``,
-the same keys as ``scripts/run.py``); the case is the plant's own (``conf/plant/<plant>.yaml``:
+the same keys as ``scripts/run.py``), or a baseline (``--controller nmpc_rk`` or ``pid``), or
+``feedforward``: each set-point's exact steady-state input (nominal parameters), applied open
+loop from the switch on — it knows the plant and the draws, so it is no controller but a check
+that every set-point of the study can be reached in its hold at all. The case is the plant's own (``conf/plant/<plant>.yaml``:
 ``nominal`` or its ``noise`` levels). Reported per plant and case (``stress.md``, ``stress.json``):
 the share of environments that reach each set-point (steady-state error ≤ 1 % of the set-point on
 every output over the last 20 % of the hold) and every set-point, permanent failures (environments
@@ -44,6 +47,7 @@ from rknn_torch.app.compose import compose_config  # noqa: E402
 from rknn_torch.app.runner import build_case, rknn_config  # noqa: E402
 from rknn_torch.baselines import NMPCController, PIDController  # noqa: E402
 from rknn_torch.control import RKNNController  # noqa: E402
+from rknn_torch.control.base import ControllerBase, LawOutput  # noqa: E402
 from rknn_torch.noise import counter_normal  # noqa: E402
 from rknn_torch.plants import PLANTS, make_plant  # noqa: E402
 from rknn_torch.plants.steady import linearise, solve_steady_state  # noqa: E402
@@ -96,20 +100,41 @@ def slowest_time_constant(plant, x: torch.Tensor, u: torch.Tensor) -> float:
     return float(1.0 / re.min())
 
 
+class Feedforward(ControllerBase):
+    """Open loop: during hold k, the steady-state input of set-point k (module docstring)."""
+
+    name = "feedforward"
+
+    def __init__(self, plant, config, u_levels: torch.Tensor, hold: int, **kw) -> None:
+        super().__init__(plant, config, observe=False, **kw)
+        self.u_levels = self.plant.scale_u(u_levels)  # (levels + 1, B, R)
+        self.hold = hold
+
+    def _reset_law(self) -> None:
+        pass
+
+    def _law(self, ctx) -> LawOutput:
+        u = self.u_levels[min(self.n // self.hold, self.u_levels.shape[0] - 1)]
+        return LawOutput(u=u, u_nn=u, du=torch.zeros_like(u))
+
+
 def scenario(
     plant, batch: int, levels: int, margin: float, hold_factor: float, seed: int, min_hold: int = 100
 ):
-    """Random operating points and staircases: ``(x0, u0, reference (B, T, Q), holds [(a, b)], hold)``."""
+    """Random operating points and staircases: ``(x0, u0, reference (B, T, Q), holds [(a, b)], hold,
+    slowest time constant, steady inputs (levels + 1, B, R))``."""
     ids = torch.arange(batch)
     y0, x0, u0 = feasible_levels(plant, ids, 0, margin, seed)
     tau = slowest_time_constant(plant, x0, u0)
     hold = max(min_hold, math.ceil(hold_factor * tau / plant.T_s))
-    stairs = [y0] + [feasible_levels(plant, ids, k, margin, seed)[0] for k in range(1, levels + 1)]
+    draws = [feasible_levels(plant, ids, k, margin, seed) for k in range(1, levels + 1)]
+    stairs = [y0] + [d[0] for d in draws]
+    u_levels = torch.stack([u0] + [d[2] for d in draws])
     T = hold * (levels + 1)
     ref = torch.cat([lv.unsqueeze(1).expand(-1, hold, -1) for lv in stairs], dim=1)  # (B, T, Q)
     holds = [(k * hold, (k + 1) * hold) for k in range(levels + 1)]
     assert ref.shape[1] == T
-    return x0, u0, ref, holds, hold, tau
+    return x0, u0, ref, holds, hold, tau, u_levels
 
 
 def run_case(plant_name: str, case_name: str, args, overrides: list[str]) -> dict:
@@ -117,7 +142,7 @@ def run_case(plant_name: str, case_name: str, args, overrides: list[str]) -> dic
     plant = make_plant(plant_name)
     cfg = compose_config([f"plant={plant_name}", f"case={case_name}", "logger=none", *overrides])
     case = build_case(cfg["case"])
-    x0, u0, ref, holds, hold, tau = scenario(
+    x0, u0, ref, holds, hold, tau, u_levels = scenario(
         plant, args.batch, args.levels, args.margin, args.hold_factor, args.seed, args.min_hold
     )
     K = int(cfg["controller"]["horizon"])
@@ -132,6 +157,8 @@ def run_case(plant_name: str, case_name: str, args, overrides: list[str]) -> dic
         ctrl = RKNNController(plant, rknn_config(cfg), seed=args.seed, **common)
     elif args.controller == "nmpc_rk":
         ctrl = NMPCController(plant, rknn_config(cfg), **common)
+    elif args.controller == "feedforward":
+        ctrl = Feedforward(plant, rknn_config(cfg), u_levels, hold, batch=args.batch, x0=x0, u0=u0)
     else:
         ctrl = PIDController(plant, None, rknn_config(cfg), **common)
     sim = Simulation(ctrl, case, ref, seed=args.seed, x0=x0, u0=u0)
@@ -200,7 +227,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--min-hold", type=int, default=100, help="but at least this many steps")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
-        "--controller", default="rknn", choices=["rknn", "nmpc_rk", "pid"], help="the controller under test"
+        "--controller",
+        default="rknn",
+        choices=["rknn", "nmpc_rk", "pid", "feedforward"],
+        help="the controller under test",
     )
     ap.add_argument(
         "--override", nargs="*", default=[], help="Hydra overrides of the controller (run.py keys)"

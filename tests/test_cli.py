@@ -108,6 +108,7 @@ def test_an_unreachable_set_point_is_warned_about_by_name_and_value(tmp_path):
     )
     m = json.loads((out / "metrics.json").read_text())
     assert m["warnings"] and "y1 = 0.9 m" in m["warnings"][0]
+    assert "WARNING: reference: the set-point (y1 = 0.9 m" in res.stdout, "the summary repeats it at the end"
     assert "WARNING: reference" in (out / "run.log").read_text(), "everything printed goes to run.log too"
 
 
@@ -163,12 +164,63 @@ def test_ctrl_c_saves_the_step_prints_the_resume_command_and_the_resumed_run_is_
     assert not stray, f"resume should not make another run directory: {stray}"
 
 
-def test_a_failed_job_leaves_its_error_and_gets_a_row_in_the_summary(tmp_path):
-    job = tmp_path / "3_controller.horizon=5"
-    with pytest.raises(RuntimeError), record_failure(job, single=False):
-        raise RuntimeError("the plant model broke")
-    text = (job / "error.txt").read_text()
+BROKEN_PLANT = """
+import torch
+from rknn_torch.plants import register_plant
+from rknn_torch.plants.three_tank import ThreeTank
+
+
+@register_plant
+class BrokenTank(ThreeTank):
+    name = "broken_tank"
+
+    def f(self, x, u, p):  # fails in a run of 7 environments, and only there
+        if x.shape[0] == 7:
+            raise RuntimeError("the plant model broke")
+        return super().f(x, u, p)
+
+    def hold(self, u, p):
+        if u.shape[0] == 7:
+            raise RuntimeError("the plant model broke")
+        return super().hold(u, p)
+"""
+
+
+def test_a_failed_sweep_job_leaves_its_error_gets_a_summary_row_and_the_sweep_ends_with_status_1(tmp_path):
+    """A job that fails while it runs (not a bad setting: those stop the sweep before it starts)
+    writes error.txt, the other jobs run, summary.md has its row, and the command exits 1."""
+    (tmp_path / "broken_tank.py").write_text(BROKEN_PLANT)
+    sweep = tmp_path / "sweep"
+    res = cli(
+        "-m",
+        "plant.module=broken_tank",
+        "plant.name=broken_tank",
+        "batch=1,7",
+        "steps=3",
+        "logger=none",
+        f"hydra.sweep.dir={sweep}",
+        env={"PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"},
+    )
+    assert res.returncode == 1, res.stderr[-2000:]
+    assert "error: 1 of 2 jobs failed" in res.stderr, res.stderr[-2000:]
+    jobs = sorted(p for p in sweep.iterdir() if p.is_dir())
+    assert [p.name.split("_")[0] for p in jobs] == ["0", "1"]
+    assert (jobs[0] / "metrics.json").exists()
+    text = (jobs[1] / "error.txt").read_text()
     assert text.startswith("error: the plant model broke") and "Traceback" in text
-    assert "the plant model broke" in (job / "run.log").read_text()
-    (rows,) = collect_runs([job])
-    assert rows["status"] == "error: the plant model broke" and rows["run"] == job.name
+    assert "the plant model broke" in (jobs[1] / "run.log").read_text()
+    rows = collect_runs(jobs)
+    assert [r["status"] for r in rows] == ["ok", "error: the plant model broke"]
+    summary = (sweep / "summary.md").read_text()
+    assert "error: the plant model broke" in summary and summary.count("\n| ") == 2  # one row per job
+
+
+def test_a_failed_job_in_a_sweep_is_recorded_and_swallowed_a_single_run_re_raises(tmp_path):
+    job = tmp_path / "3_controller.horizon=5"
+    with record_failure(job, single=False) as rec:
+        raise RuntimeError("the plant model broke")
+    assert rec.failed
+    assert (job / "error.txt").read_text().startswith("error: the plant model broke")
+    with pytest.raises(RuntimeError), record_failure(tmp_path / "single", single=True):
+        raise RuntimeError("the plant model broke")
+    assert (tmp_path / "single" / "error.txt").exists()

@@ -15,6 +15,8 @@ DRIFT = {
     "three_tank": ("az32", 0.55, (0.25, 0.2), 800),
     # Van de Vusse: the collision factor k10 (not estimated) rises by 10 % over 2 h
     "van_de_vusse": ("k10", 1.287e12, (0.95, 407.25), 600),
+    # CSTR: the pre-exponential factor k0_ab of A → B (not estimated) rises by 10 % over 1 h
+    "cstr": ("k0_ab", 1.287e12, (0.8, 138.0), 600),
 }
 
 
@@ -24,7 +26,7 @@ def test_the_output_disturbance_model_makes_an_unmodelled_drift_offset_free(plan
     T_s = rk.make_plant(plant).T_s
     law = rk.ParameterLaw(
         nominal,
-        0.1 * nominal * (1 if plant == "van_de_vusse" else -1),
+        0.1 * nominal * (-1 if plant == "three_tank" else 1),
         kind="ramp",
         start=20 * T_s,
         duration=200 * T_s,
@@ -36,8 +38,9 @@ def test_the_output_disturbance_model_makes_an_unmodelled_drift_offset_free(plan
         tr = rk.Simulation(ctrl, case, rk.Constant(r)).run(steps)
         err[dist] = float(((tr.y - tr.r).abs() / tr.r.abs())[0, -50:].mean(0).max())
         assert tr.counters["nonfinite_steps"].sum() == 0
-    # measured (worst output, last 50 steps): three tanks 0.15 % → 0.0000 %; Van de Vusse 4.36 % (and
-    # 473 readings gated by the EKF) → 0.0000 % (none gated); the aim: ≤ 0.1 %
+    # measured (worst output, last 50 steps, ekf.disturbance_std = 1e-3): three tanks 0.15 % → 0.00003 %;
+    # Van de Vusse 4.36 % (and 473 readings gated by the EKF) → 0.061 % (none gated); CSTR 2.31 %
+    # (474 gated) → 0.021 %; the aim: ≤ 0.1 %
     assert err["output"] <= 1e-3, f"{plant}: offset {100 * err['output']:.3f} % with the disturbance model"
     assert err["none"] > 2 * err["output"], f"{plant}: the drift should leave an offset without it: {err}"
 

@@ -167,6 +167,14 @@ def main(hydra_main: Callable[[], object], config_name: str, check: Callable[[di
     try:
         preflight(argv, config_name, check)
         hydra_main()
+        from .sweep import LAST_SWEEP
+
+        if LAST_SWEEP.get("failed"):  # set by the summary callback: some job of the sweep failed
+            print(
+                f"error: {LAST_SWEEP['failed']} of {LAST_SWEEP['jobs']} jobs failed: {LAST_SWEEP['summary']}",
+                file=sys.stderr,
+            )
+            sys.exit(1)
     except Interrupted as err:
         print(str(err), file=sys.stderr)
         sys.exit(130)
@@ -195,10 +203,13 @@ class record_failure:  # noqa: N801 - a context manager used like a function
     traceback too for anything but a user error), so no failed run is an empty directory and a
     sweep's summary has a row for it. A single run then ends the process: ``error: …`` with status
     2 for a user error, the resume hint with status 130 for an interrupted run (Hydra would
-    otherwise print a traceback); a sweep's job raises on, and the sweep goes on with the others."""
+    otherwise print a traceback). In a sweep the error is printed as ``error: job <dir>: …`` and
+    swallowed (``failed`` is set; the job function returns without a result), so the other jobs
+    run, the sweep's summary gets a row for this one, and :func:`main` ends with status 1."""
 
     def __init__(self, out_dir, single: bool | None = None) -> None:
         self.out_dir = Path(out_dir)
+        self.failed = False
         if single is None:
             from hydra.core.hydra_config import HydraConfig
             from hydra.types import RunMode
@@ -228,10 +239,16 @@ class record_failure:  # noqa: N801 - a context manager used like a function
         (self.out_dir / "error.txt").write_text(text)
         with (self.out_dir / "run.log").open("a") as fh:
             fh.write(text)
-        if self.single and isinstance(exc, USER_ERRORS) and not debug_requested(sys.argv):
-            print(f"error: {describe(exc)}", file=sys.stderr)
-            sys.exit(2)
-        return False
+        if self.single:
+            if isinstance(exc, USER_ERRORS) and not debug_requested(sys.argv):
+                print(f"error: {describe(exc)}", file=sys.stderr)
+                sys.exit(2)
+            return False
+        if debug_requested(sys.argv):
+            return False
+        print(f"error: job {self.out_dir}: {describe(exc)}", file=sys.stderr)
+        self.failed = True
+        return True
 
 
 def run_script(fn: Callable[[], object]) -> None:

@@ -684,7 +684,7 @@ SATURATION_WARNING = 0.1
 def warnings(metrics: dict) -> list[str]:
     """``WARNING: …`` lines for what a user must not miss in a run's metrics (empty when all is well)."""
     B = metrics["batch"]
-    out = []
+    out = [f"  WARNING: {w}" for w in metrics.get("warnings", [])]  # the reference's, said at the start too
     nf = metrics["nonfinite_steps"]
     if nf["worst"] > 0:
         n_env = round(metrics.get("nonfinite_envs", {}).get("mean", 0.0) * B)

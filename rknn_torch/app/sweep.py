@@ -103,13 +103,21 @@ def write_table(rows: list[dict[str, Any]], out_base: Path) -> tuple[Path, Path]
     return csv_path, md_path
 
 
+#: what the last multirun of this process ended with (the command line's exit status reads it)
+LAST_SWEEP: dict[str, Any] = {}
+
+
 class SweepSummaryCallback(Callback):
-    """Write ``summary.csv``/``summary.md`` of all jobs at the end of a multirun."""
+    """Write ``summary.csv``/``summary.md`` of all jobs at the end of a multirun (a failed job's
+    row holds its error) and record how many failed in :data:`LAST_SWEEP`."""
 
     def on_multirun_end(self, config, **kwargs: Any) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
         dirs = sorted((p for p in sweep_dir.iterdir() if p.is_dir()), key=natural_key)
         rows = collect_runs(dirs)
+        LAST_SWEEP.clear()
         if rows:
             csv_path, md_path = write_table(rows, sweep_dir / "summary")
-            print(f"sweep summary ({len(rows)} runs): {md_path}")
+            failed = sum(r["status"] != "ok" for r in rows)
+            LAST_SWEEP.update(jobs=len(rows), failed=failed, summary=str(md_path))
+            print(f"sweep summary ({len(rows)} runs{f', {failed} failed' if failed else ''}): {md_path}")

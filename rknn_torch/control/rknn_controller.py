@@ -5,9 +5,9 @@ One sampling step n, at t = n T_s (the numbers are the pseudocode's steps):
     3, 10  observe  x̃[n], θ̂[n] from y[n] and u*[n−1] (:class:`~rknn_torch.estimation.Observer`)
     2      law      C[n] = [u[n−1]; Ω[n]],  u⁻[n] = f_NN(Θ⁻, C[n])                       (61–63)
     5      predict  ŷ[n+1..n+K] from x̃[n], θ̂[n] with u⁻ held; ê, F, J_m              (45–55, 71)
-                    against r[n+1..n+K] (``preview=True``, eq. 2 read literally: the future reference
-                    is known) or r[n] held over the horizon (``preview=False``, the default: the
-                    controller is told only the current set-point)
+                    against r[n+1..n+K] (``preview=True``, the default, eq. 2 as written: the
+                    future reference is known) or r[n] held over the horizon (``preview=False``:
+                    the controller is told only the current set-point)
     5.2             environments with F ≤ ε keep Θ and get δu = 0
     5.4    δu       δu = −(J_mᵀJ_m)⁻¹J_mᵀê at u⁻                                          (10–13)
     6–7    LM       Θ⁻ → Θ⁺                                                              (69–70)
