@@ -50,7 +50,12 @@ def parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--plants", nargs="+", default=d.plants, choices=PLANT_NAMES)
     ap.add_argument("--device", default=d.device, help="cpu, cuda or cuda:N")
-    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch.set_num_threads (default: the usable CPUs less those the load average says are busy, printed)",
+    )
     ap.add_argument("--seed", type=int, default=d.seed)
     g = ap.add_argument_group("Table 3")
     g.add_argument("--cases", nargs="+", default=d.cases, choices=CASES)

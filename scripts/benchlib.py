@@ -274,12 +274,38 @@ def load_average() -> list[float] | None:
         return None
 
 
+def usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def default_threads(load: list[float] | None = None, cpus: int | None = None) -> int:
+    """Intra-op threads that do not oversubscribe a shared machine: the usable CPUs less the ones
+    the other processes keep busy (the 1-minute load average, rounded up), at least 1."""
+    cpus = usable_cpus() if cpus is None else cpus
+    load = load_average() if load is None else load
+    busy = math.ceil(load[0] - 0.25) if load else 0  # a load of 0.2 is an idle machine's noise
+    return max(1, min(cpus, cpus - max(0, busy)))
+
+
+def load_warning(machine: dict, threads: int) -> str | None:
+    """A warning when other processes held more CPUs at the start than the benchmark left free."""
+    load = machine.get("load_average_start")
+    cpus = machine.get("cpu_usable") or 1
+    if load and load[0] + threads > cpus + 0.5:
+        return (
+            f"WARNING: load average {load[0]:.2f} at the start with {threads} thread(s) on {cpus} usable "
+            "CPUs: other processes shared the cores, so the absolute times are not to be trusted "
+            "(compare ratios measured in this run, or rerun on an idle machine)"
+        )
+    return None
+
+
 def machine_info(device: str = "cpu") -> dict:
     """Platform, CPU, memory, torch build and threads, load average now."""
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        usable = os.cpu_count()
+    usable = usable_cpus()
     info = {
         "platform": platform.platform(),
         "python": platform.python_version(),
@@ -958,6 +984,9 @@ def markdown_report(results: dict) -> str:
         f"- date {m['date']}; wall {results.get('wall_s', math.nan):.0f} s; smoke mode: {s['smoke']}",
         "",
     ]
+    warn = load_warning(m, int(s.get("threads") or m["torch_threads"]))
+    if warn:
+        lines += [f"**{warn}**", ""]
     t3 = results.get("table3") or {}
     if t3:
         lines += [
@@ -1190,8 +1219,14 @@ def run_benchmark(
     stopped part-way keeps what it measured.
     """
     opts.validate()
-    if opts.threads:
-        torch.set_num_threads(int(opts.threads))
+    if not opts.threads:  # chosen, not torch's default (every core, even the busy ones)
+        opts.threads = default_threads()
+        print(
+            f"threads: {opts.threads} (chosen from {usable_cpus()} usable CPUs and the load average "
+            f"{load_average()}; --threads N to set it)",
+            file=sys.stderr,
+        )
+    torch.set_num_threads(int(opts.threads))
     t_start = time.perf_counter()
     results: dict[str, Any] = {
         "machine": machine_info(opts.device),

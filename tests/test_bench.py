@@ -183,3 +183,15 @@ def test_options_reject_unknown_values():
         bench.BenchOptions(isolate="threads").validate()
     with pytest.raises(ValueError, match="plant"):
         bench.BenchOptions(plants=["nope"]).validate()
+
+
+def test_default_threads_leave_the_busy_cores_to_the_other_processes_and_the_report_warns():
+    default_threads, load_warning = bench.default_threads, bench.load_warning
+    assert default_threads([0.1, 0.1, 0.1], cpus=2) == 2  # idle: every usable CPU
+    assert default_threads([1.1, 1.0, 1.0], cpus=2) == 1  # one core busy
+    assert default_threads([3.9, 3.0, 2.0], cpus=2) == 1  # oversubscribed: at least one
+    assert default_threads([5.0, 5.0, 5.0], cpus=16) == 11
+    assert default_threads(None, cpus=4) >= 1  # the real load average
+    busy = {"load_average_start": [1.6, 1.0, 1.0], "cpu_usable": 2}
+    assert "not to be trusted" in load_warning(busy, 1)
+    assert load_warning({"load_average_start": [0.3, 0.2, 0.2], "cpu_usable": 2}, 1) is None
