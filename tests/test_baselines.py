@@ -242,7 +242,10 @@ def test_every_controller_builds_from_a_composed_config_and_reports_comparable_m
         m = compute_metrics(tr, plant, ref.stretches(tr.t))
         if name != "rknn":
             baseline_metrics(m)
-            assert all("du_share_late" not in v for v in m["inputs"].values()), "no δu share for a baseline"
+            assert all(
+                "du_share_late" not in v and "du_share_early_unsaturated" not in v
+                for v in m["inputs"].values()
+            ), "no δu share for a baseline"
         assert set(m["outputs"]) == {"y1", "y2"} and set(m["loop_ms"]) >= {"total", "ekf", "prediction"}
         assert m["bound_violations"]["worst"] == 0
     with pytest.raises(ValueError, match="unknown controller"):

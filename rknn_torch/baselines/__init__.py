@@ -36,6 +36,7 @@ def baseline_metrics(metrics: dict) -> dict:
     """Drop the δu duty share from a baseline's metrics: it has no network to share the control with."""
     for entry in metrics.get("inputs", {}).values():
         entry.pop("du_share_late", None)
+        entry.pop("du_share_early_unsaturated", None)
     return metrics
 
 

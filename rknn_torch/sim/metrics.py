@@ -9,10 +9,17 @@ Per output q (physical units), each as ``{"mean": …, "worst": …}`` over the 
                             controller with preview moves K steps early), worst stretch; absent for
                             references without constant stretches (sinusoids)
     rmse_late               RMS of r − y over the second half of the run
+    ise_per_stretch         [ise of stretch 0, 1, …]: the ISE over each constant stretch of the
+                            reference separately (stretch k ≥ 1 starts at the k-th set-point change);
+                            absent for references without constant stretches
 Per input r:
     du_share_late           mean of |δu| / (|u_NN| + |δu|) over the second half (0 where both are
                             0; steps with a non-finite value left out); absent for a controller
                             without a network (a baseline)
+    du_share_early_unsaturated
+                            the same share over the first 20 % of the run, counted only over the
+                            steps where no input is at a bound (a saturated step's δu pushes past
+                            the bound and says nothing about the network); 0 if there is none
     saturated_share         fraction of the steps with the applied input at one of its bounds
 Per estimated parameter (uncertain cases):
     param_rel_rmse_late     RMS of θ̂ − θ_true over the second half ÷ the parameter's amplitude
@@ -76,6 +83,15 @@ def at_bound(u: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tenso
     return (u <= lo + tol) | (u >= hi - tol)
 
 
+def du_share(u_nn: torch.Tensor, du: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
+    """``(B,)`` mean of |δu| / (|u_NN| + |δu|) over the steps of ``(B, T)`` where it is finite
+    (and ``keep (B, T)`` is true); 0 where both are 0 or no step counts."""
+    a, d = u_nn.abs(), du.abs()
+    share = d / (a + d).clamp_min(torch.finfo(a.dtype).tiny)
+    use = torch.isfinite(share) if keep is None else torch.isfinite(share) & keep
+    return torch.where(use, share, torch.zeros_like(share)).sum(1) / use.sum(1).clamp_min(1)
+
+
 def compute_metrics(
     traj: Trajectory,
     plant: Plant,
@@ -107,17 +123,23 @@ def compute_metrics(
             m["steady_state_rel_error"] = _agg(
                 steady_state_rel_error(e, traj.r[..., q], stretches, lead=lead)
             )
+            per = [(e[:, a:b] ** 2).sum(1) * dt for a, b in stretches]
+            m["ise_per_stretch"] = {
+                "mean": [float(v.mean()) for v in per],
+                "worst": [float(v.max()) for v in per],
+            }
         out["outputs"][sig.name] = m
     lo = torch.tensor(plant.u_min, dtype=traj.u.dtype)
     hi = torch.tensor(plant.u_max, dtype=traj.u.dtype)
     sat = at_bound(traj.u, lo, hi)  # (B, T, R)
+    early = max(1, T // 5)
+    free = ~sat[:, :early].any(-1)  # (B, early): no input at a bound
     for j, sig in enumerate(plant.inputs):
-        a, d = traj.u_nn[:, half:, j].abs(), traj.du[:, half:, j].abs()
-        share = d / (a + d).clamp_min(torch.finfo(a.dtype).tiny)
-        finite = torch.isfinite(share)
-        mean_share = torch.where(finite, share, torch.zeros_like(share)).sum(1) / finite.sum(1).clamp_min(1)
         out["inputs"][sig.name] = {
-            "du_share_late": _agg(mean_share),
+            "du_share_late": _agg(du_share(traj.u_nn[:, half:, j], traj.du[:, half:, j])),
+            "du_share_early_unsaturated": _agg(
+                du_share(traj.u_nn[:, :early, j], traj.du[:, :early, j], free)
+            ),
             "saturated_share": _agg(sat[..., j].to(torch.float64).mean(1)),
         }
     if traj.estimated:
