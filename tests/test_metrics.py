@@ -15,7 +15,6 @@ DT = torch.float64
 
 def trajectory(y, r, u, u_nn, du) -> Trajectory:
     B, T, Q = y.shape
-    R = u.shape[-1]
     z = torch.zeros(B, T, 0, dtype=DT)
     return Trajectory(
         t=torch.arange(T, dtype=DT),
