@@ -81,7 +81,7 @@ def short(cmd: str, tmp: Path) -> list[str]:
         env_prefix.append(argv.pop(0))
     assert argv[0] in ("python", "python3"), f"a documented command should start with python: {cmd}"
     script = argv[1]
-    rest = argv[2:]
+    rest = [stand_in_checkpoints(a, argv) for a in argv[2:]]
     if script == "scripts/run.py":
         multirun = "-m" in rest or "--multirun" in rest
         if not any(a.startswith("resume=") for a in rest):
@@ -94,7 +94,8 @@ def short(cmd: str, tmp: Path) -> list[str]:
     elif script == "scripts/compare.py":
         rest = [a for a in rest if a != "--reuse"] + ["--steps", "5", "--out", str(tmp / "out")]
     elif script == "scripts/bench.py":
-        rest = ["--smoke", "--out", str(tmp / "out")] + [a for a in rest if a in ("--threads", "1")]
+        threads = rest[rest.index("--threads") : rest.index("--threads") + 2] if "--threads" in rest else []
+        rest = ["--smoke", "--out", str(tmp / "out"), *threads]
     elif script == "scripts/stress.py":
         rest += [
             "--batch",
@@ -119,11 +120,47 @@ def short(cmd: str, tmp: Path) -> list[str]:
         ]
         rest += ["--out", str(tmp / "out")]
     elif script == "scripts/warmstart_compare.py":
-        rest += ["steps=20"]
+        rest = [*rest, "--steps", "20", "--pretrain", *TINY_PRETRAIN]
+        rest = rest if "--out" not in rest else rest[: rest.index("--out")] + rest[rest.index("--out") + 2 :]
     elif script == "scripts/report.py":  # reports need finished runs: a small one of this session
         flags = [a for a in rest if a in ("--aims", "--no-figures")]
         rest = [str(finished_runs()), "--out", str(tmp / "out"), *flags]
     return [*env_prefix, sys.executable, script, *rest]
+
+
+PLANTS = {"tts": "three_tank", "vdv": "van_de_vusse", "cstr": "cstr"}
+_CHECKPOINTS: dict[str, Path] = {}
+
+
+def stand_in_checkpoints(arg: str, argv: list[str]) -> str:
+    """``arg`` with a checkpoint path the docs make with an earlier command (``controller.init=P``,
+    ``--checkpoint plant=P``) replaced, when ``P`` does not exist, by a tiny pretraining's
+    checkpoint of the same plant (made once per session): each command runs on its own here."""
+    m = re.fullmatch(r"(controller\.init=|[a-z_]+=)?(\S+\.pt)", arg)
+    if m is None or (ROOT / m.group(2)).exists():
+        return arg
+    prefix = m.group(1) or ""
+    names = set(PLANTS.values())
+    plant = prefix[:-1] if prefix[:-1] in names else None
+    plant = plant or next((n for n in names if n in m.group(2)), None)
+    for a in argv:
+        if plant is None and a.startswith("plant="):
+            plant = a.split("=", 1)[1]
+        if plant is None and a.startswith("experiment="):
+            plant = PLANTS[a.split("=", 1)[1].split("_")[0]]
+    assert plant is not None, f"which plant's checkpoint is {arg}?"
+    return prefix + str(tiny_checkpoint(plant))
+
+
+def tiny_checkpoint(plant: str) -> Path:
+    if plant not in _CHECKPOINTS:
+        import tempfile
+
+        out = Path(tempfile.mkdtemp(prefix=f"rknn_docs_ckpt_{plant}_"))
+        cmd = [sys.executable, "scripts/pretrain.py", f"plant={plant}", *TINY_PRETRAIN, "logger=none"]
+        subprocess.run([*cmd, f"hydra.run.dir={out}"], cwd=ROOT, check=True, capture_output=True, timeout=600)
+        _CHECKPOINTS[plant] = out / "controller.pt"
+    return _CHECKPOINTS[plant]
 
 
 _RUNS: list[Path] = []
