@@ -47,13 +47,9 @@ def save_controller(
     return path
 
 
-def load_controller(
-    path: str | Path, plant: str, features: tuple[str, ...], neurons: int, batch: int | None = None
-) -> dict[str, Any]:
-    """Load a checkpoint and check that it fits; ``theta`` is broadcast to ``batch`` if given.
-
-    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming every mismatch.
-    """
+def read_controller(path: str | Path) -> dict[str, Any]:
+    """A controller checkpoint as saved (no fit checks): ``FileNotFoundError`` if missing,
+    :class:`ConfigError` if it is no checkpoint of this format."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"controller.init: no checkpoint at {path}")
@@ -64,6 +60,18 @@ def load_controller(
         raise ConfigError(
             f"controller.init: checkpoint format {ck['format_version']}, this version reads {FORMAT_VERSION}"
         )
+    return ck
+
+
+def load_controller(
+    path: str | Path, plant: str, features: tuple[str, ...], neurons: int, batch: int | None = None
+) -> dict[str, Any]:
+    """Load a checkpoint and check that it fits; ``theta`` is broadcast to ``batch`` if given.
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming every mismatch.
+    """
+    path = Path(path)
+    ck = read_controller(path)
     diffs = []
     if ck["plant"] != plant:
         diffs.append(f"plant {ck['plant']!r} ≠ {plant!r}")

@@ -1,261 +1,323 @@
-"""Cold vs warm start (controller.init=<pretrained checkpoint>) on the paper's scenarios, as Markdown.
+"""Cold against warm start (controller.init=<pretrained checkpoint>), per built-in plant, as Markdown.
 
-python scripts/warmstart_compare.py                                   # pretrains both plants first
-python scripts/warmstart_compare.py --checkpoint three_tank=outputs/pretrain/<dir>/controller.pt \\
-    --checkpoint van_de_vusse=outputs/pretrain/<dir>/controller.pt
-python scripts/warmstart_compare.py 'vdv_*:steps=1500' --out outputs/warmstart.md   # shorter VdV runs
+python scripts/warmstart_compare.py --threads 1                        # pretrains every plant first
+python scripts/warmstart_compare.py --checkpoint cstr=outputs/pretrain/<dir>/controller.pt --plants cstr
+python scripts/warmstart_compare.py --batch 64 --out outputs/warmstart/b64.md     # the aims' batch
 
-Every experiment runs once with two environments side by side: the cold start (the weights a
-plain run draws, environment id 0) and the warm start (the checkpoint's weights), both with
-environment id 0 — the same measurement noise — and every other setting of the experiment.
-``--separate`` runs them instead as two ordinary runs through ``rknn_torch.app.runner.build_simulation``
-(the ``controller.init`` path itself; twice the time, the same numbers up to rounding).
+For each plant (``--plants``; a checkpoint per plant from ``--checkpoint PLANT=PATH``, or a
+pretraining with the defaults, ≤ 30 s a plant):
 
-Metrics (physical units): early ISE = Σ (r − y)² T_s over the first 10 % of the run; early δu
-share = mean |δu| / (|u_NN| + |δu|) over the first 50 steps; the same two from the first switch
-of a staircase reference ("1st switch"; for VdV the first 10 % of a staircase run is at rest);
-and the run's final metrics (metrics.json: ISE, rmse_late, du_share_late, steady-state error).
-Positional arguments are Hydra overrides for every experiment; ``<glob>:<override>`` applies one
-only to experiments whose name matches the glob.
+- **its experiments** (``--experiments``; default: the plant's nominal and noise staircase, and
+  for the three tanks and the reactor the rest of the paper's eight scenarios, for the CSTR its
+  uncertain case), cold and warm side by side: ``--batch`` environments each, environment i of
+  the warm half with the same noise stream (environment id i) as environment i of the cold half,
+  which is a plain run (the configured network and the weights it draws, no ``controller.init``).
+  The warm half takes the checkpoint's network (neurons, features), as ``controller.init`` does;
+- **a held-out staircase**: 8 environments of the stress study's draws (``scripts/stress.py``:
+  random feasible operating points, three simultaneous multi-output steps, the first at the
+  start, seed 99) — other references than the pretraining's and the paper's;
+- **the frozen-network test**: the warm weights with the online LM and δu both off (the network
+  alone) on the nominal staircase: steady-state error and whether everything stays finite.
+
+Reported (worst over the environments): the δu share over the first 20 % of the run counted
+only over steps where no input is at a bound (``du_share_early_unsaturated`` of metrics.json),
+warm ÷ cold per input; the ISE of every set-point change separately (``ise_per_stretch``), the
+largest warm ÷ cold; every final metric of metrics.json (ISE, IAE, late RMSE, steady-state error,
+late δu share, parameter error), the largest warm ÷ cold; and the frozen test. Ratios of
+quantities that are zero to round-off for the cold start (below 1e-9) are not formed.
 """
 
 from __future__ import annotations
 
 import argparse
-import fnmatch
+import importlib.util
 import math
 import sys
 import time
+from dataclasses import fields
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
-import rknn_torch.app.pretrain as pt
-import rknn_torch.app.schema  # noqa: F401  (registers the run schema)
-from rknn_torch.app.runner import build_case, build_simulation, rknn_config
-from rknn_torch.checkpoint import load_controller
-from rknn_torch.control import RKNNController
-from rknn_torch.plants.three_tank import lowest_levels
-from rknn_torch.sim import Simulation, Trajectory, slice_trajectory
-from rknn_torch.sim.metrics import compute_metrics
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(ROOT))
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
-ZERO = 1e-12  # |value| below this (any unit here) counts as zero to round-off
-EXPERIMENTS = (
-    "tts_nominal_staircase",
-    "tts_nominal_sinusoid",
-    "tts_noise_staircase",
-    "vdv_nominal_staircase",
-    "vdv_nominal_sinusoid",
-    "vdv_noise_staircase",
+import rknn_torch.app.pretrain as pt  # noqa: E402
+from rknn_torch.app.compose import compose_config  # noqa: E402
+from rknn_torch.app.runner import adopt_init_network, build_case, build_simulation, rknn_config  # noqa: E402
+from rknn_torch.checkpoint import read_controller  # noqa: E402
+from rknn_torch.control import RKNNController  # noqa: E402
+from rknn_torch.plants import make_plant  # noqa: E402
+from rknn_torch.sim import Simulation, Trajectory  # noqa: E402
+from rknn_torch.sim.metrics import compute_metrics, flatten_metrics  # noqa: E402
+
+ZERO = 1e-9
+PLANTS = ("three_tank", "van_de_vusse", "cstr")
+EXPERIMENTS = {
+    "three_tank": [
+        "tts_nominal_staircase",
+        "tts_noise_staircase",
+        "tts_nominal_sinusoid",
+        "tts_uncertain",
+    ],
+    "van_de_vusse": [
+        "vdv_nominal_staircase",
+        "vdv_noise_staircase",
+        "vdv_nominal_sinusoid",
+        "vdv_uncertain",
+    ],
+    "cstr": ["cstr_nominal_staircase", "cstr_noise_staircase", "cstr_uncertain"],
+}
+FINAL = (
+    "/ise/worst",
+    "/iae/worst",
+    "/rmse_late/worst",
+    "/steady_state_rel_error/worst",
+    "du_share_late/worst",
 )
 
 
-def compose_cfg(config: str, overrides: list[str]) -> dict:
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        cfg = compose(config_name=config, overrides=overrides)
-    return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+def _stress():
+    spec = importlib.util.spec_from_file_location("stress", ROOT / "scripts" / "stress.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
-def first_switch(r: torch.Tensor) -> int | None:
-    """Index of the first change of a reference ``r (T, Q)``, or None."""
-    change = (r[1:] != r[:-1]).any(-1).nonzero().flatten()
-    return int(change[0]) + 1 if change.numel() else None
+def half(traj: Trajectory, a: int, b: int) -> Trajectory:
+    """Environments ``[a, b)`` of a batched trajectory."""
+    out = {}
+    for f in fields(Trajectory):
+        v = getattr(traj, f.name)
+        if f.name in ("t", "times_ms", "estimated"):
+            out[f.name] = v
+        elif f.name == "counters":
+            out[f.name] = {k: c[a:b] for k, c in v.items()}
+        else:
+            out[f.name] = v[a:b]
+    return Trajectory(**out)
 
 
-def run_pair(plain: dict, checkpoint: str, separate: bool) -> tuple[list[Trajectory], object, object, float]:
-    """Cold and warm trajectories (B = 1 each) of one experiment, plant and reference."""
-    steps = int(plain["steps"] if plain["steps"] is not None else plain["reference"]["steps"])
-    t0 = time.perf_counter()
-    if separate:
-        trajs = []
-        for init in (None, checkpoint):
-            loop, plant, reference = build_simulation(
-                {**plain, "controller": {**plain["controller"], "init": init}}
-            )
-            trajs.append(loop.run(steps))
-        return trajs, plant, reference, time.perf_counter() - t0
-    cold_sim, plant, reference = build_simulation({**plain, "batch": 1})  # validates; draws the cold Θ
-    cold_ctrl = cold_sim.controller
-    cold = cold_ctrl.theta
-    feats = cold_ctrl.features.names
-    warm = load_controller(checkpoint, plant.name, feats, cold_ctrl.config.controller.neurons, 1)["theta"]
-    case = build_case(plain["case"])
+def ratio(c: float, w: float) -> float | None:
+    if c is None or w is None or not (math.isfinite(c) and math.isfinite(w)) or abs(c) <= ZERO:
+        return None
+    return w / c
+
+
+def _network(plain: dict) -> tuple[int, list[str] | None]:
+    cc = plain["controller"]
+    return int(cc["neurons"]), (list(cc["features"]) if cc["features"] else None)
+
+
+def _simulation(plant, plain, case, reference, theta0, ids, x0=None, u0=None) -> Simulation:
+    kw = {} if x0 is None else {"x0": x0, "u0": u0}
     ctrl = RKNNController(
         plant,
         rknn_config(plain),
-        batch=2,
+        batch=ids.shape[0],
         noise_std=tuple(case.noise_std),
         estimate=tuple(case.estimate),
-        theta0=torch.cat([cold, warm.to(cold)]),
+        theta0=theta0,
         seed=int(plain["seed"]),
-        env_ids=torch.zeros(2, dtype=torch.long),
+        env_ids=ids,
+        **kw,
     )
-    sim = Simulation(ctrl, case, reference, seed=int(plain["seed"]), env_ids=torch.zeros(2, dtype=torch.long))
-    traj = sim.run(steps)
-    return [slice_trajectory(traj, 0), slice_trajectory(traj, 1)], plant, reference, time.perf_counter() - t0
+    return Simulation(ctrl, case, reference, seed=int(plain["seed"]), env_ids=ids, **kw)
 
 
-def measure(traj: Trajectory, plant, reference, case: dict) -> dict:
-    T = traj.t.shape[0]
-    em = pt.early_metrics(traj, plant.T_s)
-    out = {"early_ise": em["ise"][0].tolist(), "early_du": em["du_share"][0].tolist()}
-    s = first_switch(traj.r[0])
-    if s is not None:
-        es = pt.early_metrics(traj, plant.T_s, start=s, ise_steps=max(1, T // 10))
-        out["switch_ise"] = es["ise"][0].tolist()
-        out["switch_du"] = es["du_share"][0].tolist()
-        out["switch_at"] = s
-    t_grid = torch.arange(T, dtype=torch.float64) * plant.T_s
-    amps = {n: law["amplitude"] for n, law in case["param_laws"].items()}
-    m = compute_metrics(traj, plant, reference.stretches(t_grid), amps)
-    ys = [sig.name for sig in plant.outputs]
-    us = [sig.name for sig in plant.inputs]
-    out["ise"] = [m["outputs"][y]["ise"]["mean"] for y in ys]
-    out["rmse_late"] = [m["outputs"][y]["rmse_late"]["mean"] for y in ys]
-    out["sse"] = [m["outputs"][y].get("steady_state_rel_error", {}).get("mean", math.nan) for y in ys]
-    out["du_late"] = [m["inputs"][u]["du_share_late"]["mean"] for u in us]
-    out["nonfinite"] = m["nonfinite_steps"]["worst"]
+def side_by_side(
+    plant, cold_plain: dict, warm_plain: dict, case, reference, warm: torch.Tensor, B: int, x0=None, u0=None
+):
+    """``(cold, warm)`` trajectories of B environments each, the same noise streams (environment
+    ids 0…B−1 in both). The cold start is what a plain run of ``cold_plain`` (the configured
+    network, no ``controller.init``) draws; the warm start runs the checkpoint's network
+    (``warm_plain``, adopted). One loop of 2B environments when the networks agree, else two."""
+    cold_sim, _, _ = build_simulation(
+        {**cold_plain, "batch": B, "controller": {**cold_plain["controller"], "init": None}}
+    )
+    cold = cold_sim.controller.theta
+    steps = int(warm_plain["steps"] if warm_plain["steps"] is not None else warm_plain["reference"]["steps"])
+    per_env = isinstance(reference, torch.Tensor) and reference.dim() == 3  # per-environment references
+    if _network(cold_plain) == _network(warm_plain):
+        ids = torch.arange(B).repeat(2)
+        two = (x0.repeat(2, 1), u0.repeat(2, 1)) if x0 is not None else (None, None)
+        ref = reference.repeat(2, 1, 1) if per_env else reference
+        theta0 = torch.cat([cold, warm.expand(B, -1).to(cold)])
+        traj = _simulation(plant, warm_plain, case, ref, theta0, ids, *two).run(steps)
+        return half(traj, 0, B), half(traj, B, 2 * B)
+    ids = torch.arange(B)
+    c = _simulation(plant, cold_plain, case, reference, cold, ids, x0, u0).run(steps)
+    w = _simulation(plant, warm_plain, case, reference, warm.expand(B, -1).to(cold).clone(), ids, x0, u0)
+    return c, w.run(steps)
+
+
+def compare(plant, cold: Trajectory, warm: Trajectory, stretches, amps, lead: int) -> dict:
+    mc = compute_metrics(cold, plant, stretches, amps, lead=lead)
+    mw = compute_metrics(warm, plant, stretches, amps, lead=lead)
+    out = {"early": {}, "switch": None, "final": None}
+    for sig in plant.inputs:
+        c = mc["inputs"][sig.name]["du_share_early_unsaturated"]["worst"]
+        w = mw["inputs"][sig.name]["du_share_early_unsaturated"]["worst"]
+        out["early"][sig.name] = (c, w, ratio(c, w))
+    worst_sw = None
+    for sig in plant.outputs:
+        pc = mc["outputs"][sig.name].get("ise_per_stretch", {}).get("worst", [])
+        pw = mw["outputs"][sig.name].get("ise_per_stretch", {}).get("worst", [])
+        for k in range(1, len(pc)):  # stretch k ≥ 1 starts at the k-th change
+            r = ratio(pc[k], pw[k])
+            if r is not None and (worst_sw is None or r > worst_sw[0]):
+                worst_sw = (r, f"{sig.name}, change {k}")
+    out["switch"] = worst_sw
+    fc, fw = flatten_metrics(mc), flatten_metrics(mw)
+    worst = None
+    for key, c in fc.items():
+        if not any(key.endswith(s) for s in FINAL) and not key.startswith("params/"):
+            continue
+        if key.startswith("params/") and not key.endswith("/worst"):
+            continue
+        r = ratio(c, fw.get(key))
+        if r is not None and (worst is None or r > worst[0]):
+            worst = (r, key)
+    out["final"] = worst
     return out
 
 
-def three_tank_ise_floor(traj: Trajectory, T_s: float) -> list[float]:
-    """The early ISE (first 10 % of the run) below which no controller can go on the three tanks:
-    the levels cannot fall faster than :func:`~rknn_torch.plants.three_tank.lowest_levels`
-    allows, so where the reference starts below them every sample's error is at least the gap.
-    Per output ``[y1, y2]``, m²·s (0 where the reference is not below the start)."""
-    T = traj.t.shape[0]
-    n = max(1, T // 10)
-    t = torch.arange(n, dtype=torch.float64) * T_s
-    floor = lowest_levels(traj.y[0, 0].double(), t)  # (n, 2): the lowest reachable levels
-    gap = torch.clamp(floor - traj.r[0, :n].double(), min=0.0)
-    return ((gap * gap).sum(0) * T_s).tolist()
+def frozen(plant, network: dict, warm: torch.Tensor, steps: int | None = None) -> tuple[float, bool]:
+    """The network alone (online LM and δu off) on the plant's nominal staircase: worst
+    steady-state error over the outputs, and whether everything stayed finite."""
+    cfg = compose_config([f"plant={plant.name}", "case=nominal", "reference=staircase", "logger=none"])
+    cfg["controller"] = {**network, "init": None, "correction": False}
+    cfg["controller"]["lm"] = {**network["lm"], "epsilon": float("inf")}  # ε = ∞: no LM step, no δu
+    _, _, reference = build_simulation(cfg)  # validates
+    ctrl = RKNNController(plant, rknn_config(cfg), theta0=warm)
+    sim = Simulation(ctrl, build_case(cfg["case"]), reference, seed=int(cfg["seed"]))
+    steps = int(steps or cfg["reference"]["steps"])
+    traj = sim.run(steps)
+    t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
+    m = compute_metrics(traj, plant, reference.stretches(t_grid), lead=int(cfg["controller"]["horizon"]))
+    sse = max(v.get("steady_state_rel_error", {}).get("worst", math.nan) for v in m["outputs"].values())
+    ok = bool(torch.isfinite(traj.y).all() and torch.isfinite(traj.u).all())
+    return sse, ok
 
 
-def fmt(v: float) -> str:
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "–"
-    return f"{v:.3g}"
+def heldout(
+    plant,
+    cold_plain: dict,
+    plain: dict,
+    warm: torch.Tensor,
+    seed: int = 99,
+    batch: int = 8,
+    steps: int | None = None,
+) -> dict:
+    stress = _stress()
+    x0, u0, ref, holds, hold, _, _ = stress.scenario(plant, batch, 3, 0.05, 4.0, seed, 100)
+    ref = ref[:, hold:]  # the study's first hold is at rest: start with the first (simultaneous) step
+    holds = [(a - hold, b - hold) for a, b in holds[1:]]
+    if steps:
+        ref = ref[:, :steps]
+        holds = [(a, min(b, steps)) for a, b in holds if a < steps]
+    cfg = {
+        **plain,
+        "steps": int(ref.shape[1]),
+        "case": compose_config([f"plant={plant.name}", "case=nominal"])["case"],
+    }
+    cold_cfg = {**cold_plain, "steps": cfg["steps"], "case": cfg["case"]}
+    case = build_case(cfg["case"])
+    cold, warm_t = side_by_side(plant, cold_cfg, cfg, case, ref, warm, batch, x0, u0)
+    return compare(plant, cold, warm_t, holds, {}, int(cfg["controller"]["horizon"]))
 
 
-def change(c: float, w: float) -> str:
-    if c is None or w is None or math.isnan(c) or math.isnan(w):
-        return "–"
-    if abs(c) <= ZERO:  # the cold value is zero to round-off: a ratio would mean nothing
-        return "±0" if abs(w) <= ZERO else "from ≈ 0"
-    return f"{100.0 * (w - c) / abs(c):+.0f} %"
-
-
-def table(rows: list[dict], groups: list[tuple[str, str, str]]) -> str:
-    """Markdown: per experiment a cold, a warm and a change row; ``groups``: (key, title, kind)."""
-    head = ["experiment", "start"]
-    for _key, title, kind in groups:
-        head.extend(f"{title} {kind}{i + 1}" for i in range(2))
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        for label in ("cold", "warm", "change"):
-            cells = [f"`{r['name']}` ({r['steps']} steps)" if label == "cold" else "", label]
-            for key, _, _ in groups:
-                c, w = r["cold"].get(key), r["warm"].get(key)
-                for i in range(2):
-                    if c is None:
-                        cells.append("–")
-                    elif label == "cold":
-                        cells.append(fmt(c[i]))
-                    elif label == "warm":
-                        cells.append(fmt(w[i]))
-                    else:
-                        cells.append(change(c[i], w[i]))
-            lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+def fmt_ratio(r) -> str:
+    return "–" if r is None else f"{r:.2f}"
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("overrides", nargs="*", help="Hydra overrides; '<glob>:<override>' for some experiments")
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides for every experiment")
+    ap.add_argument("--plants", nargs="+", default=list(PLANTS))
     ap.add_argument("--checkpoint", action="append", default=[], metavar="PLANT=PATH")
-    ap.add_argument("--experiments", nargs="+", default=list(EXPERIMENTS))
+    ap.add_argument("--experiments", nargs="+", default=None, help="default: the plant's (module docstring)")
+    ap.add_argument("--batch", type=int, default=1, help="environments per start in each experiment")
     ap.add_argument("--out", type=Path, default=None, help="also write the Markdown here")
-    ap.add_argument("--separate", action="store_true", help="cold and warm as two ordinary runs")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument(
+        "--steps", type=int, default=None, help="shorten every run (experiments, held-out, frozen)"
+    )
+    ap.add_argument(
+        "--pretrain", nargs="*", default=[], metavar="KEY=VALUE", help="overrides of the pretraining it runs"
+    )
     args = ap.parse_args(argv)
+    if args.steps is not None:
+        args.overrides = [*args.overrides, f"steps={args.steps}"]
     torch.set_num_threads(args.threads)
     ckpts = dict(kv.split("=", 1) for kv in args.checkpoint)
+    lines = [
+        "| plant | run | early δu share, warm ÷ cold (unsaturated steps, per input) | worst set-point change ISE, warm ÷ cold | worst final metric, warm ÷ cold |",
+        "|---|---|---|---|---|",
+    ]
     notes = []
-    rows = []
-    for name in args.experiments:
-        ov = [
-            o.split(":", 1)[1] if ":" in o else o
-            for o in args.overrides
-            if ":" not in o or fnmatch.fnmatch(name, o.split(":", 1)[0])
-        ]
-        plain = compose_cfg("config", [f"experiment={name}", "logger=none", *ov])
-        plant_name = plain["plant"]["name"]
-        if plant_name not in ckpts:
+    for name in args.plants:
+        plant = make_plant(name)
+        if name not in ckpts:
             t0 = time.perf_counter()
-            out = Path("outputs/pretrain") / f"{time.strftime('%Y-%m-%d_%H-%M-%S')}_{plant_name}"
-            ckpts[plant_name] = str(
-                pt.pretrain(compose_cfg("pretrain", [f"plant={plant_name}"]), out, quiet=True)
-            )
-            notes.append(
-                f"pretrained {plant_name} with the defaults in {time.perf_counter() - t0:.0f} s: `{ckpts[plant_name]}`"
-            )
+            out = ROOT / "outputs" / "pretrain" / f"{time.strftime('%Y-%m-%d_%H-%M-%S')}_{name}"
+            cfg = compose_config([f"plant={name}", "logger=none", *args.pretrain], config_name="pretrain")
+            ckpts[name] = str(pt.pretrain(cfg, out, quiet=True))
+            notes.append(f"{name}: pretrained with the defaults in {time.perf_counter() - t0:.0f} s")
             print(notes[-1], file=sys.stderr)
-        trajs, plant, reference, wall = run_pair(plain, ckpts[plant_name], args.separate)
-        steps = trajs[0].t.shape[0]
-        cold, warm = (measure(t, plant, reference, plain["case"]) for t in trajs)
-        rows.append({"name": name, "steps": steps, "cold": cold, "warm": warm, "wall": wall, "plant": plant})
-        if plant_name == "three_tank":
-            floor = three_tank_ise_floor(trajs[0], plant.T_s)
-            if floor[0] > 0:
-                notes.append(
-                    f"{name}: no controller gets the ISE 10 % of y1 below {floor[0]:.3g} (the levels cannot "
-                    f"fall faster than with both pumps off and tank 3 empty); the cold start's "
-                    f"{cold['early_ise'][0]:.3g} is {cold['early_ise'][0] / floor[0]:.2f}× that"
-                    + (", so no warm start can halve it" if cold["early_ise"][0] < 2 * floor[0] else "")
-                )
-        print(f"{name}: {steps} steps in {wall:.0f} s", file=sys.stderr)
-    legend = []
-    for plant_name in sorted({r["plant"].name for r in rows}):
-        pl = next(r["plant"] for r in rows if r["plant"].name == plant_name)
-        ys = ", ".join(f"y{i + 1} = {s.name} [{s.unit}]" for i, s in enumerate(pl.outputs))
-        us = ", ".join(f"u{i + 1} = {s.name}" for i, s in enumerate(pl.inputs))
-        legend.append(f"{plant_name}: {ys}; {us}; checkpoint `{ckpts[plant_name]}`")
-    early = table(
-        rows,
-        [
-            ("early_ise", "ISE 10 %", "y"),
-            ("early_du", "δu 50", "u"),
-            ("switch_ise", "ISE 1st sw.", "y"),
-            ("switch_du", "δu 1st sw.", "u"),
-        ],
-    )
-    final = table(
-        rows,
-        [
-            ("ise", "ISE", "y"),
-            ("rmse_late", "rmse_late", "y"),
-            ("du_late", "du_share_late", "u"),
-            ("sse", "ss err", "y"),
-        ],
-    )
+        ck = read_controller(ckpts[name])
+        summary = (ck.get("config") or {}).get("pretrain_summary") or {}
+        if summary.get("verdict"):
+            notes.append(f"{name}: {summary['verdict']}")
+        warm = ck["theta"][:1]
+        exps = args.experiments or EXPERIMENTS.get(name, [])
+        for exp in exps:
+            cold_plain = compose_config([f"experiment={exp}", "logger=none", *args.overrides])
+            plain = compose_config(
+                [f"experiment={exp}", "logger=none", f"controller.init={ckpts[name]}", *args.overrides]
+            )
+            if plain["plant"]["name"] != name:
+                continue
+            adopt_init_network(plain)  # the checkpoint's network for the warm half
+            t0 = time.perf_counter()
+            reference = build_simulation(
+                {**plain, "batch": 1, "controller": {**plain["controller"], "init": None}}
+            )[2]
+            case = build_case(plain["case"])
+            cold, warm_t = side_by_side(plant, cold_plain, plain, case, reference, warm, args.batch)
+            steps = cold.t.shape[0]
+            t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
+            amps = {n: law["amplitude"] for n, law in plain["case"]["param_laws"].items()}
+            res = compare(
+                plant, cold, warm_t, reference.stretches(t_grid), amps, int(plain["controller"]["horizon"])
+            )
+            early = ", ".join(
+                f"{u} {fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items()
+            )
+            sw = "–" if res["switch"] is None else f"{res['switch'][0]:.2f} ({res['switch'][1]})"
+            fin = "–" if res["final"] is None else f"{res['final'][0]:.2f} ({res['final'][1]})"
+            lines.append(f"| {name} | `{exp}` (B = {args.batch}) | {early} | {sw} | {fin} |")
+            print(f"{exp}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        plain = compose_config(
+            [f"plant={name}", "logger=none", f"controller.init={ckpts[name]}", *args.overrides]
+        )
+        adopt_init_network(plain)
+        cold_plain = compose_config([f"plant={name}", "logger=none", *args.overrides])
+        res = heldout(plant, cold_plain, plain, warm, steps=args.steps)
+        early = ", ".join(f"{u} {fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items())
+        sw = "–" if res["switch"] is None else f"{res['switch'][0]:.2f} ({res['switch'][1]})"
+        fin = "–" if res["final"] is None else f"{res['final'][0]:.2f} ({res['final'][1]})"
+        lines.append(
+            f"| {name} | held-out staircase (stress draws, seed 99, B = 8) | {early} | {sw} | {fin} |"
+        )
+        sse, ok = frozen(plant, plain["controller"], warm, steps=args.steps)
+        notes.append(
+            f"{name}: frozen network (warm weights, LM and δu off) on the nominal staircase: steady-state "
+            f"error {100 * sse:.2f} % (worst output), {'bounded' if ok else 'NOT finite'}"
+        )
     cmd = "python scripts/warmstart_compare.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    md = "\n".join(
-        [
-            "### Early phase (cold vs warm start)",
-            "",
-            early,
-            "",
-            "### Final metrics",
-            "",
-            final,
-            "",
-            *[f"- {x}" for x in legend + notes],
-            f"- command: `{cmd.strip()}`",
-        ]
-    )
+    md = "\n".join([*lines, "", *[f"- {n}" for n in notes], f"- command: `{cmd.strip()}`"])
     print(md)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -264,4 +326,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from rknn_torch.app.cli import run_script
+
+    run_script(main)

@@ -329,7 +329,8 @@ def test_open_loop_simulation_matches_solve_ivp(plant):
 # ---- scenario config ------------------------------------------------------------------------------
 def test_conf_plant_cstr_yaml_fits_the_schema_the_operating_range_and_the_dynamics(plant, range_grid):
     raw = OmegaConf.load(CONF)
-    assert set(raw) == set(OmegaConf.load(CONF.with_name("van_de_vusse.yaml"))), (
+    optional = {"pretrain_neurons"}  # a schema default (None) that a plant file may override
+    assert set(raw) - optional == set(OmegaConf.load(CONF.with_name("van_de_vusse.yaml"))) - optional, (
         "expected van_de_vusse's keys"
     )
     try:  # the Hydra schema is moving to rknn_torch.app (refactor in flight); either place will do

@@ -22,7 +22,14 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import rknn_torch.app.pretrain as pt
 import rknn_torch.app.schema  # noqa: F401  (registers the run schema)
-from rknn_torch.app.runner import ConfigError, build_case, build_simulation, rknn_config
+from rknn_torch.app.runner import (
+    ConfigError,
+    adopt_init_network,
+    build_case,
+    build_simulation,
+    rknn_config,
+    run,
+)
 from rknn_torch.checkpoint import FORMAT_VERSION, load_controller, save_controller
 from rknn_torch.control import RKNNNetwork
 from rknn_torch.control.objective import objective
@@ -139,19 +146,37 @@ def test_every_difference_is_named_at_once(tmp_path):
     assert "plant 'three_tank' ≠ 'van_de_vusse'" in msg and "features" in msg and "neurons 2 ≠ 4" in msg
 
 
-@pytest.mark.parametrize(
-    ("overrides", "says"),
-    [
-        (["controller.neurons=3"], "neurons 2 ≠ 3"),
-        (["controller.features=[y1,y2,e1,e2]"], "features"),
-        (["plant=van_de_vusse"], "plant 'three_tank' ≠ 'van_de_vusse'"),
-    ],
-)
-def test_a_run_refuses_a_pretrained_checkpoint_of_another_layout(small_checkpoint, overrides, says):
-    cfg = compose_cfg("config", ["logger=none", "steps=2", f"controller.init={small_checkpoint}", *overrides])
+def test_a_run_refuses_a_pretrained_checkpoint_of_another_plant(small_checkpoint):
+    cfg = compose_cfg(
+        "config", ["logger=none", "steps=2", f"controller.init={small_checkpoint}", "plant=van_de_vusse"]
+    )
     with pytest.raises(ValueError, match=r"controller\.init: checkpoint .* does not fit this run") as err:
         build_simulation(plain(cfg))
-    assert says in str(err.value)
+    assert "plant 'three_tank' ≠ 'van_de_vusse'" in str(err.value)
+
+
+@pytest.mark.parametrize("overrides", [["controller.neurons=3"], ["controller.features=[y1,y2,e1,e2]"]])
+def test_a_run_takes_the_checkpoints_network_and_says_so(small_checkpoint, overrides, tmp_path):
+    """The checkpoint's neurons and features replace the configured ones (a pretraining may
+    choose them); the run prints what it replaced and loads the weights."""
+    cfg = plain(
+        compose_cfg("config", ["logger=none", "steps=2", f"controller.init={small_checkpoint}", *overrides])
+    )
+    lines = adopt_init_network(cfg)
+    assert len(lines) == 1 and "the checkpoint's network replaces the configured one" in lines[0]
+    ck = torch.load(small_checkpoint, weights_only=False)
+    assert cfg["controller"]["neurons"] == ck["neurons"] and cfg["controller"]["features"] == list(
+        ck["features"]
+    )
+    loop, _, _ = build_simulation(cfg)
+    torch.testing.assert_close(loop.controller.theta, ck["theta"].expand_as(loop.controller.theta))
+    out = tmp_path / "run"
+    run(
+        compose_cfg("config", ["logger=none", "steps=2", f"controller.init={small_checkpoint}", *overrides]),
+        out,
+        quiet=True,
+    )
+    assert "the checkpoint's network replaces the configured one" in (out / "run.log").read_text()
 
 
 def test_the_default_stays_the_cold_start():
@@ -272,6 +297,20 @@ def test_selection_never_buys_a_lower_du_share_with_a_larger_early_ise():
     assert ok_tol.tolist() == [True, True, True]
 
 
+def test_selection_refuses_a_candidate_that_is_worse_in_one_environment():
+    # two environments: candidate 1 is better in the early sum but 10 % worse over the whole run
+    # in environment 1; candidate 2 is at most 4 % worse anywhere
+    ise = torch.tensor([[[1.0], [1.0]], [[0.5], [0.5]], [[0.9], [0.9]]], dtype=torch.float64)
+    share = torch.tensor([[[0.2], [0.2]], [[0.05], [0.05]], [[0.1], [0.1]]], dtype=torch.float64)
+    full = torch.tensor([[[2.0], [3.0]], [[1.0], [3.3]], [[2.08], [2.0]]], dtype=torch.float64)
+    _, _, ok = pt.validation_fitness(ise, share, full_ise=full, worst_tol=0.05)
+    assert ok.tolist() == [True, False, True]
+    _, _, ok_loose = pt.validation_fitness(ise, share, full_ise=full, worst_tol=0.2)
+    assert ok_loose.tolist() == [True, True, True]
+    full[2, 0, 0] = float("nan")
+    assert pt.validation_fitness(ise, share, full_ise=full)[2].tolist() == [True, False, False]
+
+
 def test_scaling_the_output_weights_keeps_centres_and_widths():
     ctl = RKNNNetwork(2, 8, neurons=2)
     theta = torch.randn(1, ctl.Z, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
@@ -299,7 +338,7 @@ TINY = [
 
 
 def test_pretrain_through_compose_writes_the_checkpoint_summary_and_event_files(tmp_path):
-    path = pt.pretrain(compose_cfg("pretrain", TINY), tmp_path, quiet=True)
+    path = pt.pretrain(compose_cfg("pretrain", [*TINY, "pretrain.fit_start=cold"]), tmp_path, quiet=True)
     assert path == tmp_path / "controller.pt" and path.is_file()
     ck = load_controller(path, "van_de_vusse", VanDeVusse.features, 2, batch=5)
     assert ck["theta"].shape == (5, 2 * (2 + 2 + 6 + 1))
@@ -369,3 +408,48 @@ def test_no_warm_start_can_halve_the_three_tank_staircase_early_ise():
     ise_floor = float((torch.clamp(floor - tr.r[0, :, 0], min=0.0) ** 2).sum())  # T_s = 1 s
     assert tr.r[0, 0, 0] < tr.y[0, 0, 0], "the scenario should start above its first set-point"
     assert ise_floor <= ise_cold < 2 * ise_floor, f"cold {ise_cold:.4g}, floor {ise_floor:.4g}"
+
+
+def test_the_pi_start_gives_the_checkpoint_its_network_and_a_pi_candidate(tmp_path):
+    """fit_start=pi (the default): the network grows to the plant's pretrain_neurons (Van de Vusse:
+    6) and gets e1, e2; two fits (from the cold start and from the PI law); the PI law itself is
+    a selection candidate beside the configured network's cold start (row 0) and the enlarged
+    network's; the checkpoint of a fit carries the network, and a run takes it."""
+    path = pt.pretrain(compose_cfg("pretrain", TINY[:-1]), tmp_path / "sel", quiet=True)
+    summary = json.loads((tmp_path / "sel" / "summary.json").read_text())
+    assert [f["start"] for f in summary["rounds"][0]["fits"]] == ["cold", "pi"]
+    names = [c["candidate"] for c in summary["validation"]["candidates"]]
+    assert names[:3] == ["cold", "cold, enlarged network", "pi (unfitted)"] and "fit from pi, W x 1" in names
+    assert summary["verdict"] and "network for the PI start: S = 6 neurons" in summary["network_note"]
+    kept = torch.load(path, weights_only=False)
+    assert kept["neurons"] == (2 if summary["warm_equals_cold"] else 6), "cold: the configured network"
+    # the fit kept as is (no selection): the enlarged network
+    path = pt.pretrain(
+        compose_cfg("pretrain", [*TINY[:-1], "pretrain.validate_batch=0"]), tmp_path, quiet=True
+    )
+    ck = torch.load(path, weights_only=False)
+    assert ck["neurons"] == 6 and list(ck["features"]) == [*VanDeVusse.features, "e1", "e2"]
+    cfg = plain(compose_cfg("config", ["plant=van_de_vusse", "logger=none", f"controller.init={path}"]))
+    loop, _, _ = build_simulation(cfg)
+    assert loop.controller.network.layout.S == 6 and loop.controller.features.names == tuple(ck["features"])
+
+
+def test_a_pretraining_that_keeps_the_cold_start_says_so_and_so_does_the_run(tmp_path):
+    """No fitted candidate to choose from (select_scales=[]; the unfitted PI law and the enlarged
+    network's cold start do not beat the cold start here): the configured network's cold start is
+    kept, summary.json and the printed summary say "warm start = cold start", and so does a run
+    that loads it — whose trajectory is then the cold run's, bit for bit."""
+    ov = [*TINY[:-1], "pretrain.select_scales=[]"]  # the PI start: candidates of another network
+    path = pt.pretrain(compose_cfg("pretrain", ov), tmp_path / "pt", quiet=True)
+    summary = json.loads((tmp_path / "pt" / "summary.json").read_text())
+    assert summary["warm_equals_cold"] is True and "warm start = cold start" in summary["verdict"]
+    assert "warm start = cold start" in pt.format_summary(summary, path)
+    common = ["plant=van_de_vusse", "logger=none", "steps=30"]
+    warm_dir, cold_dir = tmp_path / "warm", tmp_path / "cold"
+    run(compose_cfg("config", [*common, f"controller.init={path}"]), warm_dir, quiet=True)
+    run(compose_cfg("config", common), cold_dir, quiet=True)
+    assert "controller.init: warm start = cold start" in (warm_dir / "run.log").read_text()
+    a = torch.load(warm_dir / "trajectory.pt", weights_only=False)["traj"]
+    b = torch.load(cold_dir / "trajectory.pt", weights_only=False)["traj"]
+    for key in ("y", "u", "du", "theta"):
+        assert torch.equal(a[key], b[key]), key

@@ -57,19 +57,21 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
    nearer the K-step optimum.
 
 3. **Select** (``validate_batch`` > 0): a closed loop on fresh random staircases (other
-   environment ids, the same nominal-model truth) runs the cold start and the fit with its
-   output weights scaled, W·α for α in ``select_scales``, side by side on the same references;
-   among the candidates whose early ISE is nowhere above the cold start's (``select_ise_tol``),
-   the one with the lowest early δu share (:func:`validation_fitness`) is saved. The cold start's
-   own weights — those of a default run (seed 0, environment 0, :func:`run_cold_start`) — are
-   kept when no candidate beats them, so a default run warm-started from such a checkpoint is
-   its cold start, bit for bit, rather than something worse; the summary says which candidate
-   was kept. Measured with the defaults (S = 2 neurons): no candidate qualifies on either
-   plant — on the three tanks the fit's velocity-form response fights δu whenever a pump
-   saturates, on Van de Vusse every candidate raises the early ISE of C_B or T by 0.3–63 %; the
-   fit kept as is (``validate_batch=0``) degrades the three-tank runs' final metrics
-   (scripts/warmstart_compare.py). With ``controller.neurons=6`` the Van de Vusse fit (W·0.75)
-   qualifies.
+   environment ids, the same nominal-model truth) runs the cold start, the unfitted PI start
+   (``fit_start=pi``) and each fit with its output weights scaled, W·α for α in
+   ``select_scales``, side by side on the same references. A candidate is eligible when its
+   early ISE summed over the environments is nowhere above the cold start's (``select_ise_tol``)
+   *and* no environment's ISE over the whole validation run, of any output, is above the cold
+   start's in that environment by more than ``select_worst_tol`` = 5 % — the issue a user cares
+   about is the worst case, and a warm start that helps on average but ruins one staircase is
+   not worth loading — and when its early δu share is at least ``select_min_gain`` = 5 % below
+   the cold start's. Among the eligible ones the lowest early δu share
+   (:func:`validation_fitness`) is saved. The reference row is the cold start of the *configured*
+   network, in a loop of its own when the PI start enlarged the network (the enlarged network's
+   cold start is then one more candidate). The cold start's own weights and network — those of a
+   default run (seed 0, environment 0, :func:`run_cold_start`) — are kept when no candidate beats
+   them, so a default run warm-started from such a checkpoint is its cold start, bit for bit,
+   rather than something worse, and the summary says so in one line ("warm start = cold start").
 
 ``pretrain.rounds`` > 1 repeats 1–2 with the fitted Θ as every environment's start (data from
 the warm-started loop, DAgger-style).
@@ -136,12 +138,22 @@ class PretrainSettings:
     fit_iterations: int = 100  # LM iterations on the pooled loss
     fit_mu0: float = 1e-3  # initial relative damping of the pooled LM
     fit_tol: float = 1e-6  # stop after 5 accepted steps in a row with a relative decrease below this
-    fit_start: str = "cold"  # "cold": the default run's cold start | "best": also each env's final Θ
+    # the collecting loop's Θ0 and the fit's start: "cold": the default run's cold start | "best":
+    # also each environment's final Θ | "pi": the generic PI rule written into the network
+    # (rknn_torch/control/pid_embedding.py; the network grows to ≥ 2 n_y neurons and gets the
+    # e<q>, de<q> features it needs, and the checkpoint carries them)
+    fit_start: str = "pi"
     newton_iterations: int = 30  # steady-state solves
     validate_batch: int = 16  # scenarios of the validation / selection loop (0 = keep the fit)
-    validate_steps: int = 120
+    validate_steps: int = 240  # long enough for two or three set-point changes
     select_scales: list[float] = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0])
     select_ise_tol: float = 0.0  # a candidate's early ISE may exceed the cold start's by this fraction
+    # … and no environment's ISE over the whole validation run, per output, may exceed the cold
+    # start's in the same environment by more than this fraction (the worst case, not the mean)
+    select_worst_tol: float = 0.05
+    # a candidate must lower the early δu share by at least this fraction of the cold start's: a
+    # difference of a few percent on 16 staircases is noise, not a reason to load other weights
+    select_min_gain: float = 0.05
 
 
 @dataclass
@@ -605,11 +617,13 @@ def validate_pretrain(plain: dict) -> None:
     need(st["rounds"] >= 1, "rounds", "≥ 1")
     need(st["fit_iterations"] >= 0, "fit_iterations", "≥ 0")
     need(st["fit_mu0"] > 0, "fit_mu0", "> 0")
-    need(st["fit_start"] in ("cold", "best"), "fit_start", "'cold' or 'best'")
+    need(st["fit_start"] in ("cold", "best", "pi"), "fit_start", "'cold', 'best' or 'pi'")
     need(st["fit_samples"] >= 0, "fit_samples", "≥ 0 (0 = all)")
     need(st["validate_batch"] >= 0, "validate_batch", "≥ 0")
     need(st["validate_steps"] >= 1, "validate_steps", "≥ 1")
     need(st["select_ise_tol"] >= 0, "select_ise_tol", "≥ 0")
+    need(st["select_worst_tol"] >= 0, "select_worst_tol", "≥ 0")
+    need(0 <= st["select_min_gain"] < 1, "select_min_gain", "in [0, 1)")
     n_y = make_plant(plain["plant"]["name"]).n_y
     for key in ("r_min", "r_max"):
         need(st[key] is None or len(st[key]) == n_y, key, f"null or {n_y} values")
@@ -646,7 +660,11 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
 
         writer = SummaryWriter(log_dir=str(out_dir / "tb"))
     bar = None
-    total = st.rounds * (st.steps + st.fit_iterations) + (st.validate_steps if st.validate_batch else 0)
+    n_fits = 2 if st.fit_start == "pi" else 1  # the PI start fits from the cold start and from the PI law
+    n_val = 2 if st.fit_start == "pi" else 1  # … and validates against the configured network's cold start
+    total = st.rounds * (st.steps + n_fits * st.fit_iterations) + (
+        n_val * st.validate_steps if st.validate_batch else 0
+    )
     if log["progress"] and not quiet:
         from tqdm import tqdm
 
@@ -659,13 +677,36 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     wall = time.perf_counter()
     env_ids = torch.arange(st.batch)
     theta_start = None
+    pi_theta = None
+    network_note = None
+    base_plain = None  # the configured network, when the PI start enlarges it
+    if st.fit_start == "pi":  # the network the PI law needs (the checkpoint carries it)
+        from ..control.pid_embedding import embed_pi, features_for_pi
+
+        cc = plain["controller"]
+        S = max(int(cc["neurons"]), 2 * plant.n_y, int(plain["plant"].get("pretrain_neurons") or 0))
+        feats = list(features_for_pi(plant, cc["features"]))
+        if S != cc["neurons"] or feats != list(cc["features"] or plant.controller_features()):
+            network_note = f"network for the PI start: S = {S} neurons, features {feats}"
+            base_plain = plain
+        plain = {**plain, "controller": {**cc, "neurons": S, "features": feats}}
+        pi_theta = embed_pi(plant, feats, S, T_c=float(cc["T_c"]), sigma=float(cc["sigma0"]))
+        if not plain["controller"]["init"]:
+            theta_start = pi_theta.expand(st.batch, -1).clone()
     if plain["controller"]["init"]:
         feats = tuple(plain["controller"]["features"] or plant.controller_features())
         ck = load_controller(
             plain["controller"]["init"], plant.name, feats, plain["controller"]["neurons"], st.batch
         )
         theta_start = ck["theta"]
-    summary: dict[str, Any] = {"plant": plant.name, "range": {"lo": lo, "hi": hi}, "rounds": []}
+    summary: dict[str, Any] = {
+        "plant": plant.name,
+        "range": {"lo": lo, "hi": hi},
+        "network": {"neurons": plain["controller"]["neurons"], "features": plain["controller"]["features"]},
+        "rounds": [],
+    }
+    if network_note:
+        summary["network_note"] = network_note
     theta = None
     cold_theta = None
     step_base, fit_base = 0, 0
@@ -676,8 +717,9 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         theta0 = theta_start if theta is None else theta.expand(st.batch, -1).clone()
         loop = make_loop(plain, plant, scen, env_ids, theta0)
         ctrl = loop.controller
-        if cold_theta is None:
-            cold_theta = run_cold_start(ctrl) if theta_start is None else theta_start[:1].clone()
+        if cold_theta is None:  # what a run with this network draws without a warm start
+            own = theta_start is None or pi_theta is not None
+            cold_theta = run_cold_start(ctrl) if own else theta_start[:1].clone()
         tc = time.perf_counter()
         traj, samples = collect(loop, st.steps, progress=tick)
         t_collect = time.perf_counter() - tc
@@ -695,11 +737,15 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         prob, c = samples.problem(ctrl, idx)
         # candidates: [each environment's final Θ (fit_start=best)], the cold start, the previous fit
         finals = [ctrl.theta] if st.fit_start == "best" else []
-        cands = torch.cat([*finals, cold_theta.to(ctrl.theta)] + ([theta] if theta is not None else []))
+        extra = [t.to(ctrl.theta) for t in (pi_theta, theta) if t is not None]
+        cands = torch.cat([*finals, cold_theta.to(ctrl.theta), *extra])
         n_fin = finals[0].shape[0] if finals else 0
         scores = pooled_loss(ctrl.network, prob, c, cands)
         scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, math.inf))
         best = int(scores.argmin())
+        starts = [best]
+        if pi_theta is not None and theta is None and best != n_fin + 1:
+            starts.append(n_fin + 1)  # the PI start: a second fit that begins at the PI law
 
         def fit_cb(it: int, h: dict, base=fit_base) -> None:
             tick()
@@ -708,23 +754,29 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
                 writer.add_scalar("fit/mu", h["mu"], base + it)
                 writer.add_scalar("fit/accepted", h["accepted"], base + it)
 
-        start_loss = float(scores[best])
-        fit = pooled_lm(
-            ctrl.network,
-            prob,
-            c,
-            cands[best : best + 1],
-            st.fit_iterations,
-            mu0=st.fit_mu0,
-            damping_floor=plain["controller"]["lm"]["damping_floor"],
-            tol=st.fit_tol,
-            callback=fit_cb,
-        )
-        if bar is not None:  # early stop: keep the bar's total honest
-            bar.update(st.fit_iterations - len(fit.history))
-        fit_base += st.fit_iterations
-        theta = fit.theta
-        final_loss = fit.history[-1]["loss"] if fit.history else start_loss
+        fits = []  # (start name, Θ, start loss, final loss, iterations)
+        for k in starts:
+            fit = pooled_lm(
+                ctrl.network,
+                prob,
+                c,
+                cands[k : k + 1],
+                st.fit_iterations,
+                mu0=st.fit_mu0,
+                damping_floor=plain["controller"]["lm"]["damping_floor"],
+                tol=st.fit_tol,
+                callback=fit_cb,
+            )
+            if bar is not None:  # early stop: keep the bar's total honest
+                bar.update(st.fit_iterations - len(fit.history))
+            fit_base += st.fit_iterations
+            start_loss = float(scores[k])
+            final = fit.history[-1]["loss"] if fit.history else start_loss
+            fits.append(
+                (_start_name(k, n_fin, pi_theta is not None), fit.theta, start_loss, final, len(fit.history))
+            )
+        best_fit = min(fits, key=lambda f: f[3])
+        theta = best_fit[1]
         cold_loss = float(scores[n_fin])
         summary["rounds"].append(
             {
@@ -732,11 +784,15 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
                 "fit_s": time.perf_counter() - tf,
                 "samples": M,
                 "fit_samples": int(c.shape[0]),
-                "start": "cold" if best == n_fin else ("previous" if best > n_fin else f"env {best}"),
+                "fits": [
+                    {"start": f[0], "loss_start": f[2], "loss_final": f[3], "fit_iterations": f[4]}
+                    for f in fits
+                ],
+                "start": best_fit[0],
                 "loss_cold": cold_loss,
-                "loss_start": start_loss,
-                "loss_final": final_loss,
-                "fit_iterations": len(fit.history),
+                "loss_start": best_fit[2],
+                "loss_final": best_fit[3],
+                "fit_iterations": best_fit[4],
                 "collect_ise_mean": em["ise"].mean(0).tolist(),
                 "nonfinite_steps": int(traj.counters["nonfinite_steps"].sum()),
             }
@@ -746,7 +802,33 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         if bar is not None:
             bar.set_description(f"pretrain {plant.name}: validate")
         theta, summary["validation"] = _validate(
-            plain, plant, lo, hi, st, seed, cold_theta, theta, ctrl.network.layout, writer, tick
+            plain,
+            plant,
+            lo,
+            hi,
+            st,
+            seed,
+            cold_theta,
+            [(f[0], f[1]) for f in fits],
+            ctrl.network.layout,
+            writer,
+            tick,
+            pi_theta,
+            base_plain,
+        )
+        chosen = summary["validation"]["chosen"]
+        if chosen == "cold" and base_plain is not None:  # the configured network's own cold start
+            plain = base_plain
+            summary["network"] = {
+                "neurons": plain["controller"]["neurons"],
+                "features": plain["controller"]["features"],
+            }
+        summary["warm_equals_cold"] = chosen == "cold"
+        summary["verdict"] = (
+            "no candidate beat the cold start: the checkpoint holds the cold start's weights "
+            "(warm start = cold start)"
+            if chosen == "cold"
+            else f"kept: {chosen}"
         )
     wall = time.perf_counter() - wall
     if bar is not None:
@@ -772,6 +854,15 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     return path
 
 
+def _start_name(best: int, n_fin: int, has_pi: bool) -> str:
+    """The fit's start among the candidates [finals…, cold, (pi), (previous)]."""
+    if best < n_fin:
+        return f"env {best}"
+    k = best - n_fin
+    names = ["cold", *(["pi"] if has_pi else []), "previous"]
+    return names[min(k, len(names) - 1)]
+
+
 def _log_collect(writer, traj: Trajectory, base: int) -> None:
     """Per-step means over the collecting environments."""
     e = traj.r - traj.y
@@ -792,75 +883,134 @@ def scale_output_weights(theta: torch.Tensor, layout, alpha: float) -> torch.Ten
 
 
 def validation_fitness(
-    ise: torch.Tensor, share: torch.Tensor, ise_tol: float = 0.0
+    ise: torch.Tensor,
+    share: torch.Tensor,
+    ise_tol: float = 0.0,
+    full_ise: torch.Tensor | None = None,
+    worst_tol: float = 0.05,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Rank candidates by early metrics ``ise (C, V, Q)``, ``share (C, V, R)`` (row 0 = the cold start).
 
     Returns ``fitness (C,)`` = mean over inputs of (mean δu share ÷ the cold start's) — 1 for the
     cold start, lower is better — ``ise_ratio (C, Q)`` = ΣISE ÷ the cold start's per output, and
     ``eligible (C,)``: every output's ratio ≤ 1 + ``ise_tol`` (a candidate may not buy a lower δu
-    share with a larger tracking error).
+    share with a larger tracking error) and, with ``full_ise (C, V, Q)`` (the ISE over the whole
+    validation run), no environment's ISE of any output above (1 + ``worst_tol``) × the cold
+    start's in that environment (+ ``worst_tol`` × the cold start's mean over the environments):
+    a warm start must not trade a better mean for a worse case.
     """
     tiny = torch.finfo(ise.dtype).tiny
     ratio = ise.sum(1) / ise[0].sum(0).clamp_min(tiny)
     fitness = (share.mean(1) / share[0].mean(0).clamp_min(tiny)).mean(-1)
     eligible = (ratio <= 1.0 + ise_tol).all(-1) & torch.isfinite(fitness)
+    if full_ise is not None:
+        # the slack is relative to the environment's own cold ISE, plus the same fraction of the
+        # cold start's mean over the environments: an environment the cold start tracks almost
+        # perfectly (a staircase starting at rest) does not veto a candidate over a rounding error
+        cold = full_ise[:1]
+        worst = full_ise <= (1.0 + worst_tol) * cold + worst_tol * cold.mean(1, keepdim=True) + tiny
+        eligible &= worst.flatten(1).all(-1) & torch.isfinite(full_ise).flatten(1).all(-1)
     return fitness, ratio, eligible
 
 
 def _validate(
-    plain, plant, lo, hi, st, seed, cold_theta, theta, layout, writer, tick
+    plain, plant, lo, hi, st, seed, cold_theta, fits, layout, writer, tick, pi_theta=None, base_plain=None
 ) -> tuple[torch.Tensor, dict]:
     """Pick the checkpoint by closed loop on fresh random staircases (nominal-model truth).
 
     The cold start and the candidates Θ_α (the fit with W·α, α in ``select_scales``) run side by
     side on the same references and initial states (same environment ids, so the same noise); the
-    eligible one (early ISE of no output above the cold start's) with the lowest early δu share
-    (:func:`validation_fitness`) is kept — the cold start's own weights if no candidate beats them
-    (then a warm start changes nothing, and the summary says so).
+    eligible one (:func:`validation_fitness`) with the lowest early δu share is kept — the cold
+    start's own weights if no candidate beats them (then a warm start changes nothing, and the
+    summary says so). With ``base_plain`` (the PI start enlarged the network) the reference row is
+    the *configured* network's cold start — what a run without ``controller.init`` does — run as a
+    loop of its own on the same references and environment ids; the enlarged network's cold start
+    is one more candidate.
     """
     n = st.validate_batch
     scales = list(st.select_scales)
     ids = torch.arange(n) + _VALIDATION_ENV_OFFSET
     scen = random_scenario(plant, lo, hi, st.validate_steps, seed, ids, st)
-    C = 1 + len(scales)
+    theta = fits[0][1]
+    names = ["cold" if base_plain is None else "cold, enlarged network"]
+    names += ["pi (unfitted)"] if pi_theta is not None else []
+    cands = [cold_theta.to(theta)] + ([pi_theta.to(theta)] if pi_theta is not None else [])
+    alphas: list[float | None] = [None] * len(cands)
+    for start, th in fits:  # the fit from each start, its output weights scaled by each α
+        tag = f"fit from {start}" if len(fits) > 1 else "fit"
+        for a in scales:
+            names.append(f"{tag}, W x {a:g}")
+            cands.append(scale_output_weights(th, layout, a))
+            alphas.append(a)
+    C = len(names)
     rep = Scenario(reference=scen.reference.repeat(C, 1, 1), x0=scen.x0.repeat(C, 1), u0=scen.u0.repeat(C, 1))
-    cands = [cold_theta.to(theta)] + [scale_output_weights(theta, layout, a) for a in scales]
     theta0 = torch.cat([c.expand(n, -1) for c in cands]).to(torch.float64)
     loop = make_loop(plain, plant, rep, ids.repeat(C), theta0)
     traj = loop.run(st.validate_steps, progress=tick)
     em = early_metrics(traj, plant.T_s)
     ise = em["ise"].reshape(C, n, -1)
     share = em["du_share"].reshape(C, n, -1)
-    fit, ratio, eligible = validation_fitness(ise, share, st.select_ise_tol)
+    e = traj.r - traj.y
+    full = ((e * e).sum(1) * plant.T_s).reshape(C, n, -1)
+    if base_plain is not None:  # row 0: the configured network's cold start, in a loop of its own
+        base_cold = run_cold_start(make_loop(base_plain, plant, scen, ids, None).controller)
+        base = make_loop(base_plain, plant, scen, ids, base_cold.expand(n, -1).clone())
+        bt = base.run(st.validate_steps, progress=tick)
+        bem = early_metrics(bt, plant.T_s)
+        be = bt.r - bt.y
+        ise = torch.cat([bem["ise"][None], ise])
+        share = torch.cat([bem["du_share"][None], share])
+        full = torch.cat([((be * be).sum(1) * plant.T_s)[None], full])
+        names.insert(0, "cold")
+        cands.insert(0, base_cold)
+        alphas.insert(0, None)
+        C += 1
+    fit, ratio, eligible = validation_fitness(ise, share, st.select_ise_tol, full, st.select_worst_tol)
+    eligible &= fit <= 1.0 - st.select_min_gain
     eligible[0] = True
     ranked = torch.where(eligible, fit, torch.full_like(fit, math.inf))
     best = int(ranked.argmin())  # the cold start (row 0) wins ties and is kept if nothing beats it
     rows = []
     for k in range(C):
+        excess = float(((full[k] - full[0]) / (full[0] + full[0].mean(0)).clamp_min(1e-300)).max())
+        if bool(eligible[k]):
+            why = ""
+        elif bool((ratio[k] > 1.0 + st.select_ise_tol).any()):
+            why = "early ISE above the cold start's"
+        elif not excess <= st.select_worst_tol:
+            why = f"worse in one environment by more than {100 * st.select_worst_tol:g} %"
+        else:
+            why = f"δu share not {100 * st.select_min_gain:g} % below the cold start's"
         rows.append(
             {
-                "candidate": "cold" if k == 0 else f"fit, W x {scales[k - 1]:g}",
+                "candidate": names[k],
                 "fitness": float(fit[k]),
                 "ise_ratio": ratio[k].tolist(),
                 "eligible": bool(eligible[k]),
                 "ise": ise[k].mean(0).tolist(),
+                # eligible needs this ≤ select_worst_tol (see validation_fitness)
+                "worst_excess": excess,
+                "why": why,
                 "du_share": share[k].mean(0).tolist(),
             }
         )
         if writer is not None:
             writer.add_scalar("validate/fitness", float(fit[k]), k)
-    alpha = scales[best - 1] if best > 0 else None
-    return cands[best], {"candidates": rows, "chosen": rows[best]["candidate"], "alpha": alpha}
+    return cands[best], {"candidates": rows, "chosen": rows[best]["candidate"], "alpha": alphas[best]}
 
 
 def format_summary(summary: dict, path: Path) -> str:
     lines = [f"pretrain {summary['plant']}: {summary['wall_s']:.1f} s"]
+    if summary.get("network_note"):
+        lines.append(f"  {summary['network_note']}")
     for i, r in enumerate(summary["rounds"]):
+        fits = "; ".join(
+            f"from {f['start']} {f['loss_start']:.4g} → {f['loss_final']:.4g} ({f['fit_iterations']} LM iterations)"
+            for f in r.get("fits", [r])
+        )
         lines.append(
-            f"  round {i + 1}: {r['samples']} samples (collect {r['collect_s']:.1f} s), fit on {r['fit_samples']} from {r['start']}: "
-            f"loss cold {r['loss_cold']:.4g} → start {r['loss_start']:.4g} → {r['loss_final']:.4g} "
-            f"({r['fit_iterations']} LM iterations, {r['fit_s']:.1f} s)"
+            f"  round {i + 1}: {r['samples']} samples (collect {r['collect_s']:.1f} s), fit on {r['fit_samples']} "
+            f"(loss cold {r['loss_cold']:.4g}; {fits}; {r['fit_s']:.1f} s)"
         )
     v = summary.get("validation")
     if v:
@@ -872,11 +1022,14 @@ def format_summary(summary: dict, path: Path) -> str:
             ise = ", ".join(f"{x:.3g}" for x in row["ise"])
             du = ", ".join(f"{x:.3g}" for x in row["du_share"])
             rat = ", ".join(f"{x:.3f}" for x in row["ise_ratio"])
-            ok = "" if row["eligible"] else "  (early ISE above the cold start's: not eligible)"
+            worst = row.get("worst_excess", 0.0)
+            ok = "" if row["eligible"] else f"  ({row.get('why', 'not better')}: not eligible)"
             lines.append(
-                f"   {mark} {row['candidate']:<14} δu share ÷ cold {row['fitness']:.3f}, ISE ÷ cold [{rat}]; "
-                f"ISE [{ise}], δu share [{du}]{ok}"
+                f"   {mark} {row['candidate']:<14} δu share ÷ cold {row['fitness']:.3f}, ISE ÷ cold [{rat}], "
+                f"worst environment {100 * worst:+.0f} %; ISE [{ise}], δu share [{du}]{ok}"
             )
+    if summary.get("verdict"):
+        lines.append(f"  {summary['verdict']}")
     lines.append(f"  checkpoint: {os.fspath(path)}")
     return "\n".join(lines)
 

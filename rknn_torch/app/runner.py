@@ -253,10 +253,42 @@ def reference_warnings(ref: dict, plant: Plant) -> list[str]:
     return out
 
 
+def adopt_init_network(cfg: dict) -> list[str]:
+    """With ``controller.init``: the run takes the checkpoint's network — its neurons S and its
+    features Ω (a pretraining may choose them per plant) — in place of ``controller.neurons`` and
+    ``controller.features`` (``cfg`` is changed). Returns the lines that say so, and
+    "warm start = cold start" when the checkpoint's pretraining kept the cold start's weights."""
+    init = cfg["controller"].get("init")
+    if not init:
+        return []
+    from ..checkpoint import read_controller
+
+    ck = read_controller(init)
+    cc = cfg["controller"]
+    lines = []
+    plant = cfg["plant"]["name"]
+    if ck["plant"] == plant and plant in PLANTS:  # another plant's checkpoint: load_controller names it
+        own = list(cc["features"] or make_plant(plant).controller_features())
+        if ck["neurons"] != cc["neurons"] or list(ck["features"]) != own:
+            lines.append(
+                f"controller.init: the checkpoint's network replaces the configured one: neurons "
+                f"{cc['neurons']} → {ck['neurons']}, features {own} → {list(ck['features'])}"
+            )
+            cc["neurons"], cc["features"] = int(ck["neurons"]), list(ck["features"])
+    summary = (ck.get("config") or {}).get("pretrain_summary") or {}
+    if summary.get("warm_equals_cold"):
+        lines.append(
+            f"controller.init: warm start = cold start ({init}: its pretraining found no weights "
+            "better than the cold start's)"
+        )
+    return lines
+
+
 def validate(cfg: dict) -> None:
     """Check every key and range constraint before any work starts (raises :class:`ConfigError`)."""
     check_keys(cfg)
     import_plant_module(cfg)
+    adopt_init_network(cfg)
     pname = cfg["plant"]["name"]
     require(pname in PLANTS, "plant.name", f"one of {sorted(PLANTS)}", pname)
     plant = make_plant(pname)
@@ -515,6 +547,10 @@ def run(
     say = _Tee(out_dir / "run.log", quiet)
     if plain.get("threads"):
         torch.set_num_threads(int(plain["threads"]))
+    if ck is None:
+        import_plant_module(plain)
+        for line in adopt_init_network(plain):
+            say(line)
     sim, plant, reference = build_simulation(plain)
     steps = int(plain["steps"] if plain["steps"] is not None else plain["reference"]["steps"])
     if ck is not None:

@@ -38,6 +38,9 @@ class PlantConfig:
     uncertain_reference: list[float] = field(default_factory=list)  # constant r of uncertain case
     uncertain_estimate: list[str] = field(default_factory=list)  # parameters to estimate
     uncertain_steps: int = 600
+    # the network a pretraining with the PI start (pretrain.fit_start=pi) gives this plant's
+    # checkpoint: at least this many neurons (None: 2 n_y, one antisymmetric pair per output)
+    pretrain_neurons: int | None = None
 
 
 @dataclass
