@@ -34,7 +34,6 @@ import importlib.util
 import math
 import sys
 import time
-from dataclasses import fields
 from pathlib import Path
 
 import torch
@@ -51,6 +50,7 @@ from rknn_torch.control import RKNNController  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
 from rknn_torch.sim import Simulation, Trajectory  # noqa: E402
 from rknn_torch.sim.metrics import compute_metrics, flatten_metrics  # noqa: E402
+from rknn_torch.sim.trajectory import slice_trajectory  # noqa: E402
 
 ZERO = 1e-9
 PLANTS = ("three_tank", "van_de_vusse", "cstr")
@@ -83,20 +83,6 @@ def _stress():
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
-
-
-def half(traj: Trajectory, a: int, b: int) -> Trajectory:
-    """Environments ``[a, b)`` of a batched trajectory."""
-    out = {}
-    for f in fields(Trajectory):
-        v = getattr(traj, f.name)
-        if f.name in ("t", "times_ms", "estimated"):
-            out[f.name] = v
-        elif f.name == "counters":
-            out[f.name] = {k: c[a:b] for k, c in v.items()}
-        else:
-            out[f.name] = v[a:b]
-    return Trajectory(**out)
 
 
 def ratio(c: float, w: float) -> float | None:
@@ -145,7 +131,7 @@ def side_by_side(
         ref = reference.repeat(2, 1, 1) if per_env else reference
         theta0 = torch.cat([cold, warm.expand(B, -1).to(cold)])
         traj = _simulation(plant, warm_plain, case, ref, theta0, ids, *two).run(steps)
-        return half(traj, 0, B), half(traj, B, 2 * B)
+        return slice_trajectory(traj, 0, B), slice_trajectory(traj, B, 2 * B)
     ids = torch.arange(B)
     c = _simulation(plant, cold_plain, case, reference, cold, ids, x0, u0).run(steps)
     w = _simulation(plant, warm_plain, case, reference, warm.expand(B, -1).to(cold).clone(), ids, x0, u0)

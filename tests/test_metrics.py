@@ -7,7 +7,7 @@ import torch
 
 from rknn_torch.control.protocol import OPERATIONS
 from rknn_torch.plants import make_plant
-from rknn_torch.sim import Trajectory
+from rknn_torch.sim import Trajectory, slice_trajectory
 from rknn_torch.sim.metrics import compute_metrics
 
 DT = torch.float64
@@ -78,3 +78,19 @@ def test_no_stretch_means_no_per_stretch_ise_and_an_all_saturated_start_gives_sh
     m = compute_metrics(trajectory(y, y + 0.01, u, u, u), plant)
     assert "ise_per_stretch" not in m["outputs"]["y1"]
     assert m["inputs"]["u1"]["du_share_early_unsaturated"] == {"mean": 0.0, "worst": 0.0}
+
+
+def test_slice_trajectory_takes_one_environment_or_a_range():
+    g = torch.Generator().manual_seed(0)
+    y, r, u, u_nn, du = (torch.rand(4, 6, 2, generator=g, dtype=DT) for _ in range(5))
+    tr = trajectory(y, r, u, u_nn, du)
+    tr.counters["nonfinite_steps"] = torch.tensor([0, 3, 1, 2])
+    part = slice_trajectory(tr, 1, 3)
+    assert part.batch == 2 and torch.equal(part.y, y[1:3]) and torch.equal(part.du, du[1:3])
+    assert part.counters["nonfinite_steps"].tolist() == [3, 1] and torch.equal(part.t, tr.t)
+    one = slice_trajectory(tr, 2)
+    assert (
+        one.batch == 1
+        and torch.equal(one.u_nn, u_nn[2:3])
+        and one.counters["nonfinite_steps"].tolist() == [1]
+    )

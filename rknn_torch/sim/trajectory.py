@@ -59,15 +59,17 @@ class Trajectory:
         return self.y.shape[0]
 
 
-def slice_trajectory(traj: Trajectory, i: int) -> Trajectory:
-    """Environment ``i`` of a batched trajectory, as a B = 1 trajectory."""
+def slice_trajectory(traj: Trajectory, i: int, j: int | None = None) -> Trajectory:
+    """Environment ``i`` of a batched trajectory, as a B = 1 trajectory — or environments
+    ``[i, j)`` when ``j`` is given."""
+    j = i + 1 if j is None else j
     out = {}
     for f in fields(Trajectory):
         v = getattr(traj, f.name)
         if f.name in ("t", "times_ms", "estimated"):
             out[f.name] = v
         elif f.name == "counters":
-            out[f.name] = {k: c[i : i + 1] for k, c in v.items()}
+            out[f.name] = {k: c[i:j] for k, c in v.items()}
         else:
-            out[f.name] = v[i : i + 1]
+            out[f.name] = v[i:j]
     return Trajectory(**out)
