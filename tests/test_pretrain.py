@@ -453,3 +453,22 @@ def test_a_pretraining_that_keeps_the_cold_start_says_so_and_so_does_the_run(tmp
     b = torch.load(cold_dir / "trajectory.pt", weights_only=False)["traj"]
     for key in ("y", "u", "du", "theta"):
         assert torch.equal(a[key], b[key]), key
+
+
+def test_a_python_user_builds_the_checkpoints_network_with_from_checkpoint(tmp_path):
+    """A pretrained checkpoint's network (here 6 neurons and e1, e2 for Van de Vusse) does not fit
+    a default controller; ``RKNNController.from_checkpoint`` builds that network and loads Θ."""
+    import rknn_torch as rk
+
+    path = pt.pretrain(
+        compose_cfg("pretrain", [*TINY[:-1], "pretrain.validate_batch=0"]), tmp_path, quiet=True
+    )
+    ck = torch.load(path, weights_only=False)
+    with pytest.raises(ValueError, match="neurons"):
+        rk.RKNNController("van_de_vusse").load_weights(path)
+    ctrl = rk.RKNNController.from_checkpoint(path, batch=3)
+    assert ctrl.plant.name == "van_de_vusse" and ctrl.network.layout.S == ck["neurons"] == 6
+    assert ctrl.features.names == tuple(ck["features"]) and ctrl.theta.shape == (3, ck["theta"].shape[-1])
+    assert torch.equal(ctrl.theta, ck["theta"].expand(3, -1))
+    with pytest.raises(ValueError, match="plant"):
+        rk.RKNNController.from_checkpoint(path, plant="cstr")

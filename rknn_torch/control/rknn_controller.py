@@ -176,6 +176,27 @@ class RKNNController(ControllerBase):
         self.theta0 = ck["theta"].to(dtype=self.dtype, device=self.device).clone()
         self.reset()
 
+    @classmethod
+    def from_checkpoint(
+        cls, path, plant: str | Plant | None = None, config: RKNNConfig | None = None, **kwargs
+    ) -> RKNNController:
+        """A controller with the checkpoint's network — its neurons S and features Ω, which a
+        pretraining may have chosen (docs/pretraining.md) — and its weights as Θ0. ``plant``
+        defaults to the checkpoint's (by name); every other setting comes from ``config`` (default
+        :class:`RKNNConfig`) and ``kwargs`` (``batch``, ``x0``, …, as for the constructor). A plant
+        other than the checkpoint's is refused (``ValueError``)."""
+        import dataclasses
+
+        from ..checkpoint import read_controller
+
+        ck = read_controller(path)
+        config = config if config is not None else RKNNConfig()
+        network = {"neurons": int(ck["neurons"]), "features": list(ck["features"])}
+        config = dataclasses.replace(config, controller=dataclasses.replace(config.controller, **network))
+        ctrl = cls(plant if plant is not None else ck["plant"], config, **kwargs)
+        ctrl.load_weights(path)
+        return ctrl
+
     def save_weights(self, path, config: dict | None = None):
         """Write the current Θ as a checkpoint that :meth:`load_weights` and ``controller.init``
         read; returns the path."""
