@@ -20,7 +20,7 @@ sinusoid:
 constant:
   value: [1.0, 407.25]
   steps: 1000
-# pretraining (pretrain.fit_start=pi): six neurons — four (a PI pair per output) give a fit no
-# better than the cold start on the reactor's validation staircases, six lower the early δu
-# share to 0.74× the cold start's (docs/pretraining.md)
+# pretraining (pretrain.fit_start=pi): six neurons — on the reactor's validation staircases the
+# selected fit lowers the early δu share to 0.71× the cold start's with six, 0.79× with four (a
+# PI pair per output) (docs/pretraining.md)
 pretrain_neurons: 6

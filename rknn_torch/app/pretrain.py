@@ -44,10 +44,16 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
 
    with the structured Jacobian of the runs (J_s = J_m,s G_s, eq. 6), the normal equations
    summed over samples (Z × Z), the relative damping μ·(trace/Z + floor) and Nielsen's
-   gain-ratio rule of :mod:`rknn_torch.control.lm`. It starts from the cold start of a default
-   run (``fit_start=cold``) or the best of that and every environment's final Θ on the same
-   samples (``fit_start=best``; measured: the final Θs' centres drift far out — up to 4.6 scaled
-   units on Van de Vusse — and a warm start from them degraded a 5000-step noise run).
+   gain-ratio rule of :mod:`rknn_torch.control.lm`. With ``fit_start=pi`` (the default) the
+   collecting loop starts from the generic PI law written into the network
+   (:func:`rknn_torch.control.pid_embedding.embed_pi`; the network grows to
+   max(S, 2 n_y, ``plant.pretrain_neurons``) neurons and gets the e, Δe features the law needs)
+   and the fit runs twice, from the enlarged network's cold start and from the PI law; the one
+   with the lower loss is the round's result and both are selection candidates. Otherwise it
+   starts from the cold start of a default run (``fit_start=cold``) or the best of that and every
+   environment's final Θ on the same samples (``fit_start=best``; measured: the final Θs' centres
+   drift far out — up to 4.6 scaled units on Van de Vusse — and a warm start from them degraded a
+   5000-step noise run).
 
    Why pool instead of keeping one environment's Θ: the online LM fits Θ to the last few
    samples of its environment, so a final Θ knows its own last set-points (measured: in closed
