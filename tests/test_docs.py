@@ -93,7 +93,7 @@ def short(cmd: str, tmp: Path) -> list[str]:
         rest += [*TINY_PRETRAIN, f"hydra.run.dir={tmp / 'out'}"]
     elif script == "scripts/compare.py":
         rest = [a for a in rest if a != "--reuse"] + ["--steps", "5", "--out", str(tmp / "out")]
-    elif script == "scripts/bench.py":
+    elif script in ("scripts/bench.py", "scripts/bench_autodiff.py"):  # toy sizes, the same threads
         threads = rest[rest.index("--threads") : rest.index("--threads") + 2] if "--threads" in rest else []
         rest = ["--smoke", "--out", str(tmp / "out"), *threads]
     elif script == "scripts/stress.py":

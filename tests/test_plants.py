@@ -14,6 +14,7 @@ import quadruple_tank  # noqa: F401  (registers docs/examples' plant: the contra
 import torch
 from scipy.optimize import fsolve
 
+from rknn_torch.autodiff import torch_func_f_jac
 from rknn_torch.jacobians import state_jacobian
 from rknn_torch.model import RKModel
 from rknn_torch.plants import PLANTS, ThreeTank, VanDeVusse, make_plant
@@ -464,7 +465,7 @@ def test_hand_derived_partials_equal_the_torch_func_default(plant, wrt):
 
     pl, x, u, p = _jac_points(plant.name)
     got = pl.f_jac(x, u, p, wrt)
-    ref = Plant.f_jac(pl, x, u, p, wrt)  # the contract's default: torch.func of f
+    ref = torch_func_f_jac(pl.f, x, u, p, wrt)  # the contract's default, eager: torch.func of f
     for i, (a, b) in enumerate(zip(got, ref, strict=True)):
         if b is None:
             assert a is None
@@ -534,7 +535,7 @@ def test_held_dynamics_reused_over_many_states_match_fresh_evaluations(plant, wr
         if wrt != "x":
             torch.testing.assert_close(fw, ref[2], rtol=1e-13, atol=0, msg=f"∂f/∂{wrt} at scale {scale}")
         # and against the torch.func default of the base class, evaluated on plant.f
-        auto = Plant.f_jac(pl, xs, u, p, wrt)
+        auto = torch_func_f_jac(pl.f, xs, u, p, wrt)
         torch.testing.assert_close(fx, auto[1], rtol=1e-10, atol=1e-12)
 
 

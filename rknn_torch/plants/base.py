@@ -13,6 +13,7 @@ and integration settings (see :mod:`rknn_torch.model` and :mod:`rknn_torch.sim.s
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, fields
 from typing import ClassVar
 
@@ -20,7 +21,10 @@ import torch
 from torch import nn
 
 from .._checks import check_float, check_shape
-from ..autodiff import batched_jacobian
+from ..autodiff import CompiledJacobians, batched_jacobian, torch_func_f_jac
+
+_COMPILED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""A plant instance's :class:`CompiledJacobians` (kept outside the module: not pickled or copied)."""
 
 WRT = ("x", "u", "p")
 """The arguments of ``f`` a sensitivity may be taken with respect to (see :meth:`Plant.f_jac`)."""
@@ -100,15 +104,19 @@ class Plant(nn.Module):
                          is stable — |R(λ T_s / s)| ≤ 1 for every decaying eigenvalue λ of ∂f/∂x,
                          R RK4's stability polynomial — at every corner of the input box over the
                          plant's reachable states (documented and tested per plant).
+        compile_jacobians: the default :meth:`f_jac` compiles its forward-mode ``torch.func``
+                         partials once per shape (True, the default) or runs them eagerly
+                         (False; 7–8× slower at B = 1, the same values to round-off).
 
     Optional: ``casadi_rhs(x, u, p, ca)`` — ``f`` as a CasADi expression (``ca`` the casadi
     module), which the do-mpc reference (:mod:`rknn_torch.baselines.dompc`) needs.
 
     Derivatives: :meth:`f_jac` and :meth:`g_jac` default to ``torch.func`` (correct for any
-    ``f``/``g``); a plant may override them with hand-written partials, which the RK
-    sensitivities (:func:`rknn_torch.integrators.rk_advance_sensitivity`) then use at a fraction of
-    the cost. An override must agree with the default — ``tests/test_plants.py`` checks both
-    plants against it and against finite differences.
+    ``f``/``g``; ``f_jac`` compiled, about as fast as hand partials after 2–5 s of compiling per
+    shape); a plant may override them with hand-written partials, which the RK sensitivities
+    (:func:`rknn_torch.integrators.rk_advance_sensitivity`) then use with no compile step. An
+    override must agree with the default — ``tests/test_plants.py`` checks every plant against it
+    and against finite differences.
     """
 
     name: ClassVar[str]
@@ -133,6 +141,7 @@ class Plant(nn.Module):
     features: ClassVar[tuple[str, ...] | None] = None
     operating_range: ClassVar[tuple[tuple[float, float], ...] | None] = None
     model_substeps: ClassVar[int] = 1
+    compile_jacobians: ClassVar[bool] = True
 
     def __init_subclass__(cls, **kwargs) -> None:
         """A subclass that redefines ``f`` (or ``g``) without its own ``f_jac`` (or
@@ -205,19 +214,20 @@ class Plant(nn.Module):
         Returns:
             ``(f (B, n_x), ∂f/∂x (B, n_x, n_x), ∂f/∂u (B, n_x, n_u) | ∂f/∂p (B, n_x, n_p) | None)``.
 
-        This default differentiates :meth:`f` by ``torch.func``; the built-in plants override it
-        with their hand-derived partials.
+        This default differentiates :meth:`f` by ``torch.func``: forward mode, compiled once per
+        shape (:class:`~rknn_torch.autodiff.CompiledJacobians`: as fast as hand partials, 2–5 s
+        to compile), or eagerly by reverse mode where compiling cannot serve or
+        :attr:`compile_jacobians` is False. The built-in plants override it with their
+        hand-derived partials.
         """
         if wrt not in WRT:
             raise ValueError(f"wrt must be one of {WRT}, got {wrt!r}")
-        nx, nu = x.shape[1], u.shape[1]
-
-        def fn(z: torch.Tensor) -> torch.Tensor:
-            return self.f(z[:, :nx], z[:, nx : nx + nu], z[:, nx + nu :])
-
-        jac, f = batched_jacobian(fn, torch.cat([x, u, p], dim=1))
-        other = {"x": None, "u": jac[:, :, nx : nx + nu], "p": jac[:, :, nx + nu :]}[wrt]
-        return f, jac[:, :, :nx], other
+        if not self.compile_jacobians:
+            return torch_func_f_jac(self.f, x, u, p, wrt)
+        jac = _COMPILED.get(self)
+        if jac is None:
+            jac = _COMPILED[self] = CompiledJacobians(self.f)
+        return jac(x, u, p, wrt)
 
     def hold(self, u: torch.Tensor, p: torch.Tensor) -> HeldDynamics:
         """``f`` with ``u (B, n_u)`` and ``p (B, n_p)`` held, for the many stage evaluations of one
@@ -300,6 +310,8 @@ class Plant(nn.Module):
         cache = self.__dict__.setdefault("_const_cache", {})
         t = cache.get(key)
         if t is None:
+            if torch.compiler.is_compiling():  # a traced (fake) tensor must not outlive the trace
+                return torch.tensor(vals, dtype=like.dtype, device=like.device)
             with torch.inference_mode(False):  # a normal tensor even if first asked for in inference mode
                 t = cache[key] = torch.tensor(vals, dtype=like.dtype, device=like.device)
         return t
