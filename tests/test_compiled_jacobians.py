@@ -53,9 +53,7 @@ def test_the_compiled_default_equals_the_hand_partials(name):
             got, ref = pl.f_jac(x, u, p, wrt), hand.f_jac(x, u, p, wrt)
             for i, (a, b) in enumerate(zip(got, ref, strict=True)):
                 close(a, b, f"{name} wrt={wrt} output {i}")
-    from rknn_torch.plants.base import _COMPILED
-
-    used = _COMPILED[pl]
+    used = pl.__dict__["_compiled_jacobians"]
     assert used.compiled and all(fn is not None for fn in used.compiled.values()) and not used.failures
 
 
@@ -72,9 +70,7 @@ def test_eager_where_a_compiled_graph_cannot_serve_and_when_turned_off():
     assert xg.grad is not None and torch.isfinite(xg.grad).all()
     off = generic(CSTR, compile_jacobians=False)
     assert all(torch.equal(a, b) for a, b in zip(off.f_jac(x, u, p, "u"), ref, strict=True))
-    from rknn_torch.plants.base import _COMPILED
-
-    assert off not in _COMPILED, "turned off: nothing compiled"
+    assert "_compiled_jacobians" not in off.__dict__, "turned off: nothing compiled"
 
 
 class BranchyCSTR(CSTR):
@@ -100,9 +96,8 @@ def test_an_f_that_cannot_be_compiled_falls_back_to_eager_with_one_warning():
         warnings.simplefilter("error", RuntimeWarning)  # no second warning, no second attempt
         pl.f_jac(x, u, p, "x")
         again = pl.f_jac(x[:2], u[:2], p[:2], "u")  # another key: eager straight away
-    from rknn_torch.plants.base import _COMPILED
-
-    assert _COMPILED[pl].disabled and len(_COMPILED[pl].compiled) == 1
+    state = pl.__dict__["_compiled_jacobians"]
+    assert state.disabled and len(state.compiled) == 1
     ref = torch_func_f_jac(pl.f, x[:2], u[:2], p[:2], "u")
     assert all(torch.equal(a, b) for a, b in zip(again, ref, strict=True))
 
@@ -123,3 +118,31 @@ def test_a_closed_loop_with_the_compiled_default_matches_the_hand_partials():
     a, b = trajs
     torch.testing.assert_close(b.y, a.y, rtol=1e-9, atol=0)
     torch.testing.assert_close(b.u, a.u, rtol=1e-9, atol=1e-12)
+
+
+class HiddenCSTR(CSTR):
+    """The CSTR without its hand partials, importable (pickle needs the class by name)."""
+
+    f_jac = Plant.f_jac
+
+
+def test_a_plant_with_compiled_partials_pickles_copies_and_is_freed():
+    import copy
+    import gc
+    import pickle
+    import weakref
+
+    pl = HiddenCSTR()
+    x, u, p = points(pl)
+    pl.f_jac(x, u, p, "x")
+    assert "_compiled_jacobians" in pl.__dict__
+    for clone in (copy.deepcopy(pl), pickle.loads(pickle.dumps(pl))):
+        assert "_compiled_jacobians" not in clone.__dict__
+        assert all(
+            torch.equal(a, b)
+            for a, b in zip(clone.f_jac(x, u, p, "x")[1:2], pl.f_jac(x, u, p, "x")[1:2], strict=True)
+        )
+    ref = weakref.ref(pl)
+    del pl
+    gc.collect()
+    assert ref() is None, "the compiled partials must not keep their plant alive"

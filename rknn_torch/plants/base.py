@@ -13,7 +13,6 @@ and integration settings (see :mod:`rknn_torch.model` and :mod:`rknn_torch.sim.s
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass, fields
 from typing import ClassVar
 
@@ -22,9 +21,6 @@ from torch import nn
 
 from .._checks import check_float, check_shape
 from ..autodiff import CompiledJacobians, batched_jacobian, torch_func_f_jac
-
-_COMPILED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-"""A plant instance's :class:`CompiledJacobians` (kept outside the module: not pickled or copied)."""
 
 WRT = ("x", "u", "p")
 """The arguments of ``f`` a sensitivity may be taken with respect to (see :meth:`Plant.f_jac`)."""
@@ -224,10 +220,16 @@ class Plant(nn.Module):
             raise ValueError(f"wrt must be one of {WRT}, got {wrt!r}")
         if not self.compile_jacobians:
             return torch_func_f_jac(self.f, x, u, p, wrt)
-        jac = _COMPILED.get(self)
-        if jac is None:
-            jac = _COMPILED[self] = CompiledJacobians(self.f)
+        jac = self.__dict__.get("_compiled_jacobians")
+        if jac is None:  # per instance (a cycle through self.f: freed with the plant)
+            jac = self.__dict__["_compiled_jacobians"] = CompiledJacobians(self.f)
         return jac(x, u, p, wrt)
+
+    def __getstate__(self) -> dict:
+        """Pickling and ``copy.deepcopy`` leave the compiled partials out (a copy compiles anew)."""
+        state = self.__dict__.copy()
+        state.pop("_compiled_jacobians", None)
+        return state
 
     def hold(self, u: torch.Tensor, p: torch.Tensor) -> HeldDynamics:
         """``f`` with ``u (B, n_u)`` and ``p (B, n_p)`` held, for the many stage evaluations of one
