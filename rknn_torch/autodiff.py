@@ -105,14 +105,15 @@ def forward_f_jac(
 
 
 class CompiledJacobians:
-    """``torch.compile`` d forward-mode partials of one plant's ``f`` — the default ``f_jac`` of a
-    plant that brings no hand-derived partials (:meth:`rknn_torch.plants.base.Plant.f_jac`).
+    """Forward-mode partials of one plant's ``f``, compiled by ``torch.compile`` — the default
+    ``f_jac`` of a plant that brings no hand-derived partials
+    (:meth:`rknn_torch.plants.base.Plant.f_jac`).
 
     Why: eager ``torch.func`` is op-dispatch bound — measured on the CSTR at B = 1, 1.2 ms per
     ``f_jac`` against 0.16 ms for its hand partials — while the compiled forward-mode graph
     (one fused kernel) took 0.08 ms at B = 1, 0.39 ms at B = 1 024 (hand 0.49) and 5.6 ms at
     B = 16 384 (hand 5.3), within 1e-13 of them (``scripts/bench_autodiff.py``). Each
-    (wrt, shapes, dtype, device) compiles once per plant instance, 2–5 s on this CPU, with static
+    (wrt, shapes, dtype, device) compiles once per plant instance, 2–5 s on a CPU, with static
     shapes (a run's shapes do not change); each key gets its own code object, so Dynamo's
     per-function recompile limit never falls back silently.
 
