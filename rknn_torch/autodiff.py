@@ -8,7 +8,7 @@ per-environment Jacobians,
 
 so one reverse-mode ``jacrev`` over ``dim(output)`` cotangents serves all B environments at
 once — no ``vmap`` of single-environment code, whose per-call overhead dominates at small sizes
-(ECOSYSTEM.md: ~10 % faster than ``vmap(jacrev)``).
+(measured: ~10 % faster than ``vmap(jacrev)``).
 
 This is the generic path: the ``derivatives="autograd"`` reference of the RK sensitivities, the
 ``jacobian="full"`` reference of the LM step, and the eager form of the default derivative of a

@@ -10,7 +10,7 @@ and rolls it out K steps with the input held (eqs. 45–49):
 
     x̂[n+k] = f̂(x̂[n+k−1], u[n], θ),  ŷ[n+k] = g(x̂[n+k], u[n]),  k = 1..K.
 
-Decision (DESIGN.md): eq. (45) writes ``g(x̂[n+k−1], u[n])`` but eqs. (48)–(50) and (20) use
+Decision (docs/decisions.md): eq. (45) writes ``g(x̂[n+k−1], u[n])`` but eqs. (48)–(50) and (20) use
 x̂[n+k]; we use x̂[n+k], so ŷ[n+1] already reacts to u[n] through the dynamics.
 
 ``substeps`` splits T_s into equal RK steps (the model default is 1, as in the paper).

@@ -484,7 +484,7 @@ def test_float32_state_jacobian_is_float32_and_close_to_float64():
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_float32_forward_mode_jacobian_of_f_works_and_matches_reverse_mode(case):
     # The plants slice with kept dimensions to dodge a torch 2.13 forward-mode dtype bug for
-    # float32 (ECOSYSTEM.md, pytorch#90065); this pins that vmap(jacfwd) keeps working.
+    # float32 (pytorch#90065); this pins that vmap(jacfwd) keeps working.
     plant, _, x, u, p, _ = _setup(case)
     xt, ut, pt = (torch.from_numpy(v).float() for v in (x, u, p))
 

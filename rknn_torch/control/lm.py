@@ -2,7 +2,7 @@
 
     Θ⁺ = Θ⁻ + ΔΘ,   ΔΘ = −(JᵀJ + μI)⁻¹ Jᵀ ê,   J = ∂ê/∂Θ  ((QK+R) × Z)          (69)–(70)
 
-Structure (DESIGN.md, the paper's own eq. 6): ê depends on Θ only through u[n] (R numbers),
+Structure (the paper's own eq. 6): ê depends on Θ only through u[n] (R numbers),
 so J = J_m G with J_m = ∂ê/∂u (needed for δu anyway) and G = ∂u/∂Θ (R × Z). With
 M = J_mᵀJ_m and the push-through identity (μI_Z + GᵀMG)⁻¹Gᵀ = Gᵀ(μI_R + MGGᵀ)⁻¹,
 

@@ -8,7 +8,7 @@ the (held) control u[n] alone:
              √λ_1 (u_1 − u_1[n−1]), …, √λ_R (u_R − u_R[n−1]) ]                 (5), (71)
     F(u) = ‖ê(u)‖²                                                             (2)
 
-Decisions (DESIGN.md):
+Decisions (docs/decisions.md):
 - eq. (71) writes √λ(Δu[n] − Δu[n−1]); eq. (2) and (5) write √λ(u[n] − u[n−1]): we follow (2).
 - u[n−1] is the caller's choice (``u_prev``): the loop passes the network's own last output
   u⁺[n−1] clamped to the bounds by default, or the applied u*[n−1] (see ``loop.py``).

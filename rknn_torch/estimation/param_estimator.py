@@ -13,7 +13,7 @@ with the sensitivity ∂x̂[n+1]/∂θ of the RK step (eqs. 40–44, computed by
 :func:`rknn_torch.jacobians.param_jacobian`). For a single parameter this is the Gauss–Newton
 step that removes the component of e along the sensitivity in one go.
 
-Decisions where the paper is silent (DESIGN.md asks for a floor, a gain and clipping)
+Decisions where the paper is silent (a floor, a gain and clipping)
     * **Parameter normalisation.** θ is estimated in units of its physical range,
       ``θ_s = θ / (hi − lo)`` from ``plant.param_bounds``, so that parameters of very different
       magnitude (k10 ≈ 1e12 next to C_A0 ≈ 5) are comparable in one solve and the floor below
