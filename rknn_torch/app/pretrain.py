@@ -956,17 +956,15 @@ def _validate(
     em = early_metrics(traj, plant.T_s)
     ise = em["ise"].reshape(C, n, -1)
     share = em["du_share"].reshape(C, n, -1)
-    e = traj.r - traj.y
-    full = ((e * e).sum(1) * plant.T_s).reshape(C, n, -1)
+    full = early_metrics(traj, plant.T_s, ise_steps=st.validate_steps)["ise"].reshape(C, n, -1)  # whole run
     if base_plain is not None:  # row 0: the configured network's cold start, in a loop of its own
         base_cold = run_cold_start(make_loop(base_plain, plant, scen, ids, None).controller)
         base = make_loop(base_plain, plant, scen, ids, base_cold.expand(n, -1).clone())
         bt = base.run(st.validate_steps, progress=tick)
         bem = early_metrics(bt, plant.T_s)
-        be = bt.r - bt.y
         ise = torch.cat([bem["ise"][None], ise])
         share = torch.cat([bem["du_share"][None], share])
-        full = torch.cat([((be * be).sum(1) * plant.T_s)[None], full])
+        full = torch.cat([early_metrics(bt, plant.T_s, ise_steps=st.validate_steps)["ise"][None], full])
         names.insert(0, "cold")
         cands.insert(0, base_cold)
         alphas.insert(0, None)

@@ -55,7 +55,8 @@ def collect_runs(dirs: list[Path]) -> list[dict[str, Any]]:
         if not mf.is_file():
             ef = d / "error.txt"
             if ef.is_file():
-                first = ef.read_text().splitlines()[0] if ef.read_text() else "error"
+                lines = ef.read_text().splitlines()
+                first = lines[0] if lines else "error"
                 rows.append({"run": d.name, "dir": str(d), "overrides": _overrides(d), "status": first})
             continue
         m = json.loads(mf.read_text())
