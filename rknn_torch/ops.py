@@ -45,3 +45,13 @@ def finite_rows(x: torch.Tensor) -> torch.Tensor:
     """
     flat = x.reshape(x.shape[0], math.prod(x.shape[1:]))  # B = 0 allowed (no −1 to infer)
     return torch.isfinite(flat @ _ones(flat.shape[1], flat))
+
+
+def solve(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``torch.linalg.solve(a, b)`` without its error check (the same LU kernel and result).
+
+    A singular ``a`` gives non-finite entries instead of an exception, which the step's guards
+    catch and count like any other non-finite value. The check would also be the one effectful
+    op of a compiled step: it keeps a graph out of torch's on-disk compile cache.
+    """
+    return torch.linalg.solve_ex(a, b)[0]

@@ -29,11 +29,10 @@ What is measured (each section independent, all written to ``bench.md`` and ``be
   subprocess in increasing B (the high-water mark is then the largest point's, close to the
   point's own peak); ``"none"`` runs in this process (approximate: an earlier, larger run may hold
   the mark). On CUDA, ``torch.cuda.max_memory_allocated`` per point instead.
-- **torch.compile** (optional): the pure hot paths — the EKF's state/output Jacobians, the
-  estimator's parameter Jacobian, ``PredictionProblem.residual_and_jacobian``/``residual``,
-  ``lm_direction`` and the control law — compiled in a worker process (``compile_hot_paths``); first-step time
-  (compilation), steady step time against eager in the same process, and a second worker with
-  the same inductor cache directory to see whether the cache makes a second start cheap.
+- **torch.compile** (optional): the controller's whole step compiled into one graph (the run key
+  ``compile=true``, :meth:`rknn_torch.control.ControllerBase.compile`) in a worker process; the
+  first compiled step's time (compilation), the steady step time against eager in the same
+  process, and a second worker with the same inductor cache directory: the second start.
 - **Profiles** (optional): one step under ``torch.profiler`` (aten ops by self CPU time) and one
   under ``cProfile`` (Python functions by cumulative time).
 
@@ -484,7 +483,8 @@ def measure_point(spec: dict) -> dict:
     res["rss_start_kib"] = maxrss_kib()
     if is_cuda:
         torch.cuda.reset_peak_memory_stats(torch.device(device))
-    restore = compile_hot_paths() if res["compile"] else None
+    if res["compile"]:
+        cfg = {**cfg, "compile": True}
     warm_s: list[float] = []
     step_s: list[float] = []
     ops: dict[str, list[float]] = {k: [] for k in (*OPERATIONS, "plant")}
@@ -524,8 +524,6 @@ def measure_point(spec: dict) -> dict:
             res["status"] = f"error: {type(err).__name__}: {msg.splitlines()[0][:200] if msg else ''}"
         res["error"] = msg[:2000]
     finally:
-        if restore is not None:
-            restore()
         del loop
         gc.collect()
     res["warmup_s"] = warm_s
@@ -777,43 +775,6 @@ def memory_table(points: Sequence[dict]) -> dict:
 
 
 # ---- torch.compile ----------------------------------------------------------------------------
-def compile_hot_paths(**compile_kwargs) -> Callable[[], None]:
-    """Replace the loop's pure hot functions by ``torch.compile``-d ones; returns ``restore()``.
-
-    Compiled: ``jacobians.state_jacobian``/``output_jacobian`` as the EKF calls them,
-    ``param_jacobian`` as the estimator calls it, ``PredictionProblem.residual_and_jacobian``
-    (ŷ, ê, J_m) and ``residual`` (the LM's trial), ``control.lm.lm_direction`` (the LM
-    solve), ``RKNNNetwork.control_jacobian`` (u⁻ and G) and ``RKNNNetwork.control`` (u⁺). The loop's bookkeeping stays
-    eager, so the per-operation timers keep working. For a benchmark process only: it patches
-    module attributes of this process.
-    """
-    from rknn_torch.control import RKNNNetwork
-    from rknn_torch.control import lm as lm_mod
-    from rknn_torch.control.objective import PredictionProblem
-    from rknn_torch.estimation import ekf as ekf_mod
-    from rknn_torch.estimation import param_estimator as pe_mod
-
-    kw = {"dynamic": False, **compile_kwargs}
-    saved = [
-        (ekf_mod, "state_jacobian", ekf_mod.state_jacobian),
-        (ekf_mod, "output_jacobian", ekf_mod.output_jacobian),
-        (pe_mod, "param_jacobian", pe_mod.param_jacobian),
-        (lm_mod, "lm_direction", lm_mod.lm_direction),
-        (PredictionProblem, "residual_and_jacobian", PredictionProblem.residual_and_jacobian),
-        (PredictionProblem, "residual", PredictionProblem.residual),
-        (RKNNNetwork, "control", RKNNNetwork.control),
-        (RKNNNetwork, "control_jacobian", RKNNNetwork.control_jacobian),
-    ]
-    for owner, name, fn in saved:
-        setattr(owner, name, torch.compile(fn, **kw))
-
-    def restore() -> None:
-        for owner, name, fn in saved:
-            setattr(owner, name, fn)
-
-    return restore
-
-
 def compile_pair(spec: dict) -> dict:
     """Eager, then compiled, the same point in this process: ``{"eager", "compiled"}`` results."""
     eager = measure_point({**spec, "compile": False})
@@ -837,8 +798,7 @@ def compile_bench(opts: BenchOptions, log: Callable[[str], None] = print) -> lis
             "cfg": point_config(base, B, opts.dtypes[0], opts.jacobians[0], opts.device),
             "plant": opts.compile_plant,
             "case": opts.throughput_case,
-            # the EKF predict and the estimator first run at step 1, and dynamo may recompile
-            # once more: 3 warm-up steps before timing, ≥ 5 timed
+            # step 0 runs eagerly, step 1 compiles: 3 warm-up steps before timing, ≥ 5 timed
             "warmup": max(opts.warmup, 3),
             "timed": max(opts.timed, 5),
             "step_budget_s": 0.0,
@@ -859,8 +819,8 @@ def compile_bench(opts: BenchOptions, log: Callable[[str], None] = print) -> lis
                     run["compile_s"] = sum(c["warmup_s"]) - sum(e["warmup_s"])
                     run["speedup"] = e["median_step_s"] / c["median_step_s"]
                 log(
-                    f"compile {opts.compile_plant} B={B} {attempt}: first compiled step "
-                    f"{c.get('first_step_s', math.nan):.1f} s, speed-up {run.get('speedup', math.nan):.2f}× "
+                    f"compile {opts.compile_plant} B={B} {attempt}: compile "
+                    f"{run.get('compile_s', math.nan):.1f} s, speed-up {run.get('speedup', math.nan):.2f}× "
                     f"({c['status']})"
                 )
             else:
@@ -1118,7 +1078,7 @@ def markdown_report(results: dict) -> str:
         lines += [""]
     comp = results.get("compile")
     if comp:
-        lines += ["## torch.compile of the hot paths", ""]
+        lines += ["## torch.compile of the whole step", ""]
         rows = []
         for e in comp:
             for run in e["runs"]:
@@ -1129,13 +1089,13 @@ def markdown_report(results: dict) -> str:
                         str(e["batch"]),
                         run["attempt"],
                         ea.get("median_step_s", math.nan) * 1e3,
-                        co.get("first_step_s", math.nan),
                         run.get("compile_s"),
                         co.get("median_step_s", math.nan) * 1e3,
                         run.get("speedup"),
                         ", ".join(
-                            f"{k} {ea['ops_median_ms'][k]:.1f}→{co['ops_median_ms'][k]:.1f}"
-                            for k in ("ekf", "estimator", "prediction", "lm", "plant")
+                            f"{label} {sum(ea['ops_median_ms'][k] for k in keys):.2f}→"
+                            f"{sum(co['ops_median_ms'][k] for k in keys):.2f}"
+                            for label, keys in (("controller", OPERATIONS), ("plant", ("plant",)))
                         )
                         if ea.get("ops_median_ms") and co.get("ops_median_ms")
                         else "",
@@ -1149,7 +1109,6 @@ def markdown_report(results: dict) -> str:
                 "B",
                 "inductor cache",
                 "eager step ms",
-                "first compiled step s",
                 "compile s (warm-up − eager warm-up)",
                 "compiled step ms",
                 "speed-up",

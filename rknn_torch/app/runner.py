@@ -401,6 +401,10 @@ def build_simulation(
     x0, u0 = operating_point(cfg, plant)
     _, env_ids, _ = batch_and_envs(cfg)
     ctrl: Controller = build_controller(controller, cfg, plant, settings=settings, x0=x0, u0=u0)
+    if cfg.get("compile"):
+        if not callable(getattr(ctrl, "compile", None)):
+            raise ConfigError(f"compile: the {controller!r} controller has no compiled step (compile=false)")
+        ctrl.compile()
     sim = Simulation(
         ctrl,
         case,

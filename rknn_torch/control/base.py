@@ -14,13 +14,14 @@ coordinates inside — u ∈ [0, 1] by its bounds, y by the plant's ``y_offset``
 
 from __future__ import annotations
 
-import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
 
 from .._checks import check_shape
+from ..clock import clock
 from ..config import ConfigError, RKNNConfig, model_substeps, resolve_dtype
 from ..estimation.observer import Observer, load_attrs
 from ..model import RKModel
@@ -70,20 +71,23 @@ class StepContext:
     """What the control law of step n works from.
 
     Attributes:
-        y: the reading y[n] ``(B, Q)``; r: the reference as given (:data:`~.protocol.Reference`);
+        y: the reading y[n] ``(B, Q)``; r: the reference as given (:data:`~.protocol.Reference`;
+        None in a compiled step);
         r_s: r[n..n+K] scaled ``(B, K+1, Q)`` (held at r[n] unless ``controller.preview``);
         u_prev_phys: u*[n−1] ``(B, R)``; x_hat: x̃[n] ``(B, n_x)`` (the true state for a
         ``needs_state`` controller, None without an observer); reading_ok: ``(B,)`` y[n] finite;
-        meas_used: ``(B,)`` the EKF corrected with y[n] (False: missing, non-finite or gated).
+        meas_used: ``(B,)`` the EKF corrected with y[n] (False: missing, non-finite or gated);
+        first: n = 0.
     """
 
     y: torch.Tensor
-    r: Reference
+    r: Reference | None
     r_s: torch.Tensor
     u_prev_phys: torch.Tensor
     x_hat: torch.Tensor | None
     reading_ok: torch.Tensor
     meas_used: torch.Tensor
+    first: bool = False
 
 
 @dataclass
@@ -170,6 +174,7 @@ class ControllerBase:
             )
         self.estimated: tuple[str, ...] = self.observer.estimated if self.observer is not None else ()
         self.info: StepInfo | None = None
+        self._compiled_core = None
 
     @property
     def lookahead(self) -> int:
@@ -213,48 +218,41 @@ class ControllerBase:
             state: the true state x[n] ``(B, n_x)``, read only by ``needs_state`` controllers.
         """
         pl, cc = self.plant, self.config.controller
-        clock = time.perf_counter
         t0 = clock()
         flat = torch.as_tensor(y).dim() == 1
         y = as_batch("y", y, pl.n_y, self.batch, self.x_ref)
         if u_applied is not None:
             self.u_prev = pl.scale_u(as_batch("u_applied", u_applied, pl.n_u, self.batch, self.x_ref))
         K, n = cc.horizon, self.n
-        u_prev_phys = pl.unscale_u(self.u_prev)
         r_s = pl.scale_y(reference_window(r, n, pl.T_s, self.batch, pl.n_y, K + 1, self.x_ref))
         if not cc.preview:  # the controller knows only the current set-point
             r_s = r_s[:, :1].expand(-1, K + 1, -1)
-        reading_ok = finite_rows(y)
-        self.meas_faults += (~reading_ok).long()
-        t1 = clock()
-        times = {"ekf": 0.0, "estimator": 0.0}
-        if self.observer is not None:
-            x_hat, times = self.observer.observe(y, u_prev_phys, n)
-            meas_used = self.observer.measurement_used
+        if self.observer is None and self.needs_state:
+            if state is None:
+                raise ValueError(f"{self.name}: step() needs the true state (state=x[n], (B, n_x))")
+            state = as_batch("state", state, pl.n_x, self.batch, self.x_ref)
         else:
-            if self.needs_state:
-                if state is None:
-                    raise ValueError(f"{self.name}: step() needs the true state (state=x[n], (B, n_x))")
-                x_hat = as_batch("state", state, pl.n_x, self.batch, self.x_ref)
-            else:
-                x_hat = None
-            meas_used = torch.ones(self.batch, dtype=torch.bool, device=self.device)
-        t2 = clock()
-        out = self._law(StepContext(y, r, r_s, u_prev_phys, x_hat, reading_ok, meas_used))
-        t3 = clock()
-        # step 9's guard: a non-finite u* (or Θ) keeps u*[n−1] (and the previous weights)
-        ok = finite_rows(out.u)
-        if out.theta is not None:
-            ok = ok & finite_rows(out.theta)
-        bad = ~ok if out.caught is None else ~ok | out.caught
-        self.nonfinite += bad.long()
-        u_star = torch.where(ok.unsqueeze(-1), out.u, self.u_prev)
-        self._accept(ok, out)
-        self.u_prev = u_star
+            state = None  # only a needs_state controller without an observer reads it
+        args = (y, r_s, state, n == 0)
+        if self._compiled_core is None or n == 0:
+            u_star, x_hat, out, times = self._core(*args, r=r)
+        else:
+            try:
+                u_star, x_hat, out, times = self._compiled_core(*args)
+            except Exception as err:  # noqa: BLE001 - any compile failure: step eagerly, say so once
+                self._compiled_core = None
+                first_line = (str(err).strip().splitlines() or [""])[0][:300]
+                warnings.warn(
+                    f"{self.name}: compiling the step failed ({type(err).__name__}: {first_line}); "
+                    "stepping eagerly from here on",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+                u_star, x_hat, out, times = self._core(*args, r=r)
         self.n += 1
         u_phys = pl.unscale_u(u_star)
-        law_ms = sum(out.times.values())
-        misc = (t1 - t0) * 1e3 + (clock() - t3) * 1e3 + max(0.0, (t3 - t2) * 1e3 - law_ms)
+        times = {**times, **out.times}
+        times["misc"] = max(0.0, (clock() - t0) * 1e3 - sum(times.values()))
         self.info = StepInfo(
             u=u_phys,
             u_nn=pl.unscale_u(out.u_nn),
@@ -264,9 +262,61 @@ class ControllerBase:
             F=out.F,
             mu=out.mu,
             theta=getattr(self, "theta", None),
-            times={**times, **out.times, "misc": misc},
+            times=times,
         )
         return u_phys[0] if flat else u_phys
+
+    def _core(
+        self,
+        y: torch.Tensor,
+        r_s: torch.Tensor,
+        state: torch.Tensor | None,
+        first: bool,
+        r: Reference | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, LawOutput, dict[str, float]]:
+        """Steps 3–5 of the module docstring on tensors only — what :meth:`compile` compiles:
+        observe, the law, the guard; returns u*[n] (scaled), x̃[n], the law's output and the
+        observer's times. ``first``: n = 0 (the one Python value the step depends on). The
+        reference as given, ``r``, is not passed to the compiled core (a window that shrinks
+        along a run would recompile it every step): a compiled law reads ``r_s``."""
+        u_prev_phys = self.plant.unscale_u(self.u_prev)
+        reading_ok = finite_rows(y)
+        self.meas_faults += (~reading_ok).long()
+        times = {"ekf": 0.0, "estimator": 0.0}
+        if self.observer is not None:
+            x_hat, times = self.observer.observe(y, u_prev_phys, first)
+            meas_used = self.observer.measurement_used
+        else:
+            x_hat = state
+            meas_used = torch.ones(self.batch, dtype=torch.bool, device=self.device)
+        out = self._law(StepContext(y, r, r_s, u_prev_phys, x_hat, reading_ok, meas_used, first))
+        # step 9's guard: a non-finite u* (or Θ) keeps u*[n−1] (and the previous weights)
+        ok = finite_rows(out.u)
+        if out.theta is not None:
+            ok = ok & finite_rows(out.theta)
+        bad = ~ok if out.caught is None else ~ok | out.caught
+        self.nonfinite += bad.long()
+        u_star = torch.where(ok.unsqueeze(-1), out.u, self.u_prev)
+        self._accept(ok, out)
+        self.u_prev = u_star
+        return u_star, x_hat, out, times
+
+    def compile(self, **options) -> ControllerBase:
+        """Compile :meth:`_core` — observer, law and guard, one graph (``fullgraph=True``: a graph
+        break is an error, not a silent slow path) — with ``torch.compile(**options)``; returns
+        self. The step's Python prelude (argument checks, the reference window) and bookkeeping
+        stay eager, and so does step 0 (one step: not worth a graph of its own); the
+        per-operation times of a compiled step come out 0, the whole step in ``misc``
+        (docs/performance.md). Compiling costs tens of seconds per batch size and dtype the first
+        time; torch's on-disk caches make a second process cheaper. Should compiling fail (a
+        plant whose code does not trace), the step warns once and runs eagerly.
+
+        The compiled step is not bit-identical to the eager one: inductor fuses and reorders
+        floating-point operations (measured: inputs within a relative 1e-13 after 60 steps,
+        float64; ``tests/test_compiled_step.py``)."""
+        options = {"fullgraph": True, "dynamic": False, **options}
+        self._compiled_core = torch.compile(self._core, **options)
+        return self
 
     # ---- what a subclass provides --------------------------------------------------------------
     def _reset_law(self) -> None:

@@ -41,7 +41,7 @@ import torch
 
 from ..config import LMConfig
 from ..jacobians import batched_jacobian
-from ..ops import finite_rows
+from ..ops import finite_rows, solve
 from .network import RKNNNetwork
 from .objective import PredictionProblem, objective
 
@@ -101,7 +101,7 @@ def lm_direction(
         mgg = m @ (g @ g.transpose(1, 2))  # M G Gᵀ; its trace is trace(JᵀJ)
         lam = mu * _scale(torch.diagonal(mgg, dim1=1, dim2=2).sum(-1), Z, damping, damping_floor)
         rhs = (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)  # J_mᵀ ê
-        v = torch.linalg.solve(lam[:, None, None] * eye + mgg, rhs)
+        v = solve(lam[:, None, None] * eye + mgg, rhs)
         dtheta = -(g.transpose(1, 2) @ v.unsqueeze(-1)).squeeze(-1)
         dtheta = _cap(dtheta, max_step)
         e_lin = e + (jm @ (g @ dtheta.unsqueeze(-1))).squeeze(-1)
@@ -111,7 +111,7 @@ def lm_direction(
     jtj = j.transpose(1, 2) @ j
     lam = mu * _scale(torch.diagonal(jtj, dim1=1, dim2=2).sum(-1), Z, damping, damping_floor)
     rhs = (j.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)
-    dtheta = _cap(-torch.linalg.solve(jtj + lam[:, None, None] * eye, rhs), max_step)
+    dtheta = _cap(-solve(jtj + lam[:, None, None] * eye, rhs), max_step)
     e_lin = e + (j @ dtheta.unsqueeze(-1)).squeeze(-1)
     return dtheta, e_lin
 

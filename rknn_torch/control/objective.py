@@ -36,7 +36,7 @@ import torch
 
 from ..jacobians import batched_jacobian, check_method
 from ..model import RKModel
-from ..ops import sum_last
+from ..ops import solve, sum_last
 
 
 @dataclass
@@ -206,7 +206,7 @@ def correction(e: torch.Tensor, jm: torch.Tensor, reg: float = 1e-8) -> torch.Te
     eye = torch.eye(R, dtype=m.dtype, device=m.device)
     eta = reg * (1.0 + torch.diagonal(m, dim1=1, dim2=2).sum(-1) / R)
     rhs = (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)
-    return -torch.linalg.solve(m + eta[:, None, None] * eye, rhs)
+    return -solve(m + eta[:, None, None] * eye, rhs)
 
 
 MAX_BOX_INPUTS = 4
@@ -240,7 +240,7 @@ def bounded_correction(
     g = (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)  # J_mᵀ ê
     lo, hi = -u, 1.0 - u  # bounds of δ
     if R > MAX_BOX_INPUTS:
-        return torch.minimum(torch.maximum(-torch.linalg.solve(m, g), lo), hi)
+        return torch.minimum(torch.maximum(-solve(m, g), lo), hi)
     faces = _box_faces(R, u.device)  # (C, R): 0 free, 1 at the lower bound, 2 at the upper bound
     C = faces.shape[0]
     fixed = (faces > 0).to(m.dtype)  # (C, R)
@@ -248,7 +248,7 @@ def bounded_correction(
     # free rows: M δ = −g; fixed rows: δ_i = bound_i
     sys_m = m.unsqueeze(0) * (1.0 - fixed)[:, None, :, None] + (fixed[:, None, :, None] * eye)  # (C, B, R, R)
     rhs = -g.unsqueeze(0) * (1.0 - fixed)[:, None, :] + fixed[:, None, :] * bound  # (C, B, R)
-    delta = torch.linalg.solve(sys_m.reshape(C * B, R, R), rhs.reshape(C * B, R)).reshape(C, B, R)
+    delta = solve(sys_m.reshape(C * B, R, R), rhs.reshape(C * B, R)).reshape(C, B, R)
     inside = ((delta >= lo - tol) & (delta <= hi + tol)).all(-1)  # (C, B)
     value = 0.5 * ((delta.unsqueeze(-2) @ m.unsqueeze(0)).squeeze(-2) * delta).sum(-1) + (g * delta).sum(-1)
     value = torch.where(inside & torch.isfinite(value), value, torch.full_like(value, float("inf")))

@@ -208,6 +208,22 @@ def theta_gradient(
     """
     n = fixed.n_in
     B, Rp = coef[0].shape[0], coef[0].shape[1]
+    g_fixed = (2.0 * wts.inv_sigma2).unsqueeze(-1) * fixed.diff  # (B, S, N − n)
+    if torch.compiler.is_compiling():  # ``out=`` into strided views does not trace: the same sums, joined
+        g_w = g_rho_v = g_s = ca_sum = None
+        for c_l, q in zip(coef, parts, strict=True):
+            ca = c_l @ q.a
+            terms = (
+                c_l.unsqueeze(-1) * q.psi[:, None, None, :],
+                ca.unsqueeze(-1) * q.g.unsqueeze(1),
+                ca * q.h.unsqueeze(1),
+            )
+            if ca_sum is None:
+                g_w, g_rho_v, g_s, ca_sum = (*terms, ca)
+            else:
+                g_w, g_rho_v, g_s, ca_sum = g_w + terms[0], g_rho_v + terms[1], g_s + terms[2], ca_sum + ca
+        g_rho = torch.cat([g_rho_v, ca_sum.unsqueeze(-1) * g_fixed.unsqueeze(1)], dim=-1)
+        return torch.cat([g_w.reshape(B, Rp, -1), g_rho.reshape(B, Rp, -1), g_s], dim=-1)
     out = torch.empty(B, Rp, layout.Z, dtype=coef[0].dtype, device=coef[0].device)
     g_w, g_rho, g_s = layout.blocks(out)
     g_w = g_w.view(B, Rp, layout.R, layout.S)
@@ -226,7 +242,6 @@ def theta_gradient(
             g_rho_v.addcmul_(ca.unsqueeze(-1), q.g.unsqueeze(1))
             g_s.addcmul_(ca, q.h.unsqueeze(1))
             ca_sum = ca_sum + ca
-    g_fixed = (2.0 * wts.inv_sigma2).unsqueeze(-1) * fixed.diff  # (B, S, N − n)
     torch.mul(ca_sum.unsqueeze(-1), g_fixed.unsqueeze(1), out=g_rho_fixed)
     return out
 

@@ -28,12 +28,12 @@ the EKF predict only and freezes the LM for that step (counted in ``measurement_
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 
 import torch
 
 from .._checks import check_shape
+from ..clock import clock
 from ..config import RKNNConfig
 from ..estimation.observer import load_attrs
 from ..noise import counter_normal
@@ -232,7 +232,6 @@ class RKNNController(ControllerBase):
         """The RK-NN law — pseudocode steps 2 and 5–8: features, u⁻, prediction, δu, LM, u⁺;
         u* = clip(u⁺ + δu)."""
         pl, cc = self.plant, self.config.controller
-        clock = time.perf_counter
         t3 = clock()
         x_hat, r_s = ctx.x_hat, ctx.r_s
         # 2: features and u⁻
@@ -242,7 +241,7 @@ class RKNNController(ControllerBase):
         y_feat_s = torch.where(torch.isfinite(y_feat_s), y_feat_s, pl.scale_y(g_out(x_hat, ctx.u_prev_phys)))
         e_now = r_s[:, 0] - y_feat_s
         self.e_hist = torch.cat([e_now.unsqueeze(1), self.e_hist[:, :2]], dim=1)
-        if self.n == 0:  # no history yet: differences start at 0
+        if ctx.first:  # no history yet: differences start at 0
             self.e_hist = e_now.unsqueeze(1).expand(-1, 3, -1).clone()
         u_base = self.u_net if cc.u_prev_source == "network" else self.u_prev
         c = self.features.build(u_base, y_feat_s, r_s[:, 0], self.e_hist)

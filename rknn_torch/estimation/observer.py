@@ -19,11 +19,11 @@ the plant's physical state bounds (``clip_state``); an innovation gate rejects o
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 
 import torch
 
+from ..clock import clock
 from ..config import EKFConfig, EstimatorConfig
 from ..model import RKModel
 from .ekf import RKEKF
@@ -127,19 +127,23 @@ class Observer:
                 min_curvature=self.est_cfg.min_curvature,
                 derivatives=self.derivatives,
             )
+            self.p_hat = self.estimator.p  # one tensor, as after every estimator step (a compiled
+            # step's graph assumes the same aliasing at every step)
         self.x_hat_prev = self.ekf.x.clone()
 
-    def observe(self, y: torch.Tensor, u_prev: torch.Tensor, n: int) -> tuple[torch.Tensor, dict[str, float]]:
-        """Steps 3 and 10 at sample ``n``: ``x̃[n] (B, n_x)`` from ``y[n] (B, n_y)`` and the input
-        ``u*[n−1] (B, n_u)`` applied over the last period (physical); θ̂[n] is in :attr:`p_hat`,
-        whether y[n] was used in :attr:`measurement_used`. Returns the times (ms) of both."""
-        clock = time.perf_counter
+    def observe(
+        self, y: torch.Tensor, u_prev: torch.Tensor, first: bool
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Steps 3 and 10: ``x̃[n] (B, n_x)`` from ``y[n] (B, n_y)`` and the input ``u*[n−1]
+        (B, n_u)`` applied over the last period (physical); ``first``: n = 0 (no prediction, no
+        estimator step). θ̂[n] is in :attr:`p_hat`, whether y[n] was used in
+        :attr:`measurement_used`. Returns the times (ms) of both."""
         t0 = clock()
-        if n > 0:
+        if not first:
             self.ekf.predict(u_prev, self.p_hat)
         x_hat = self.ekf.update(y, u_prev)
         t1 = clock()
-        if self.estimator is not None and n > 0:
+        if self.estimator is not None and not first:
             self.p_hat = self.estimator.update(self.x_hat_prev, u_prev, x_hat)
         self.x_hat_prev = x_hat.clone()
         return x_hat, {"ekf": (t1 - t0) * 1e3, "estimator": (clock() - t1) * 1e3}
@@ -179,6 +183,8 @@ class Observer:
                 raise ValueError("controller state: no 'observer.estimator' section")
             load_attrs(self.estimator, state["estimator"], _ESTIMATOR_STATE, "observer.estimator")
         load_attrs(self, state, ("p_hat", "x_hat_prev"), "observer")
+        if self.estimator is not None:  # the estimator's θ̂ is p_hat (see reset)
+            self.p_hat = self.estimator.p
 
 
 def _cloned(d):

@@ -1,0 +1,102 @@
+"""The compiled step (:meth:`rknn_torch.control.ControllerBase.compile`): one graph for observer,
+law and guard, against the eager step of the same scenario — the eager step is the reference,
+itself checked against the paper's recursions, finite differences and scipy elsewhere.
+
+Compiling takes 10–40 s on a CPU, so the default run compiles once per test, with a short
+horizon (the graph grows with K)."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import pytest
+import torch
+
+import rknn_torch as rk
+from rknn_torch.app.compose import compose_config
+from rknn_torch.app.runner import build_simulation
+from rknn_torch.control.network import RKNNNetwork
+from rknn_torch.control.rbf import RBFLayout
+
+DT = torch.float64
+STEPS = 25
+
+
+def scenario_controller(name: str, horizon: int, batch: int = 2):
+    sc = rk.paper(name)
+    ctrl = sc.controller(batch=batch)
+    cfg = dataclasses.replace(
+        ctrl.config, controller=dataclasses.replace(ctrl.config.controller, horizon=horizon)
+    )
+    return sc, sc.controller(batch=batch, config=cfg)
+
+
+def run(sc, ctrl):
+    return sc.simulate(ctrl).run(STEPS)
+
+
+def relative_error(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(((a - b).abs() / b.abs().clamp_min(1e-12)).max())
+
+
+def test_the_traced_branch_of_theta_gradient_equals_the_in_place_one(monkeypatch):
+    # under torch.compile, G = ∂u/∂Θ is assembled by cat instead of out= into strided views
+    net = RKNNNetwork(n_u=2, n_features=10, neurons=3, T_c=0.7)
+    lay: RBFLayout = net.layout
+    g = torch.Generator().manual_seed(3)
+    theta = 0.5 * torch.randn(4, lay.Z, generator=g, dtype=DT)
+    c = torch.randn(4, lay.N, generator=g, dtype=DT)
+    u_ref, g_ref = net.control_jacobian(theta, c)
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    u, g_traced = net.control_jacobian(theta, c)
+    torch.testing.assert_close(u, u_ref, rtol=0, atol=0)
+    scale = g_ref.abs().amax(dim=(1, 2), keepdim=True)
+    assert float(((g_traced - g_ref).abs() / scale).max()) < 1e-14
+
+
+def test_a_compiled_step_follows_the_eager_step_with_the_estimator_on():
+    # three tanks, parametric uncertainty: EKF, estimator (two parameters, eigh), δu in the box,
+    # LM with its restarts — every part of the step inside the one graph
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()  # earlier tests' compilations
+    sc, eager = scenario_controller("tts_uncertain", horizon=2)
+    ref = run(sc, eager)
+    sc, ctrl = scenario_controller("tts_uncertain", horizon=2)
+    ctrl.compile()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would warn
+        got = run(sc, ctrl)
+    assert ctrl._compiled_core is not None, "the compiled step fell back to eager"
+    stats = torch._dynamo.utils.counters["stats"]
+    assert stats["unique_graphs"] == 1, f"one graph for every step after the first, got {dict(stats)}"
+    for name in ("u", "x_hat", "theta_hat", "theta", "F"):
+        err = relative_error(getattr(got, name), getattr(ref, name))
+        assert err < 1e-9, f"{name}: compiled vs eager, relative error {err:.1e}"
+    assert float(ref.theta_hat.sub(ref.theta_hat[:1]).abs().max()) > 0, "the estimator should move"
+    # per-operation times are not measured inside a graph: the whole step is under misc
+    assert float(got.times_ms["ekf"][5:].abs().max()) == 0.0
+    assert float(got.times_ms["misc"][5:].min()) > 0.0
+
+
+def test_a_step_that_fails_to_compile_warns_once_and_runs_eagerly():
+    def failing_backend(gm, example_inputs):
+        raise RuntimeError("this backend cannot compile")
+
+    sc, eager = scenario_controller("tts_noise_staircase", horizon=2, batch=1)
+    ref = run(sc, eager)
+    sc, ctrl = scenario_controller("tts_noise_staircase", horizon=2, batch=1)
+    ctrl.compile(backend=failing_backend)
+    with pytest.warns(RuntimeWarning, match="compiling the step failed.*stepping eagerly") as rec:
+        got = run(sc, ctrl)
+    assert sum("compiling the step failed" in str(w.message) for w in rec) == 1
+    for name in ("u", "x_hat", "theta"):
+        assert torch.equal(getattr(got, name), getattr(ref, name)), f"{name}: the eager fallback differs"
+
+
+def test_the_run_config_key_compiles_the_controller():
+    cfg = compose_config(["compile=true", "reference=constant", "logger=none"])
+    sim, _, _ = build_simulation(cfg)
+    assert sim.controller._compiled_core is not None
+    cfg = compose_config(["reference=constant", "logger=none"])
+    assert build_simulation(cfg)[0].controller._compiled_core is None, "compile is off by default"
