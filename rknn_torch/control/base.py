@@ -22,6 +22,7 @@ import torch
 
 from .._checks import check_shape
 from ..clock import clock
+from ..compile_options import small_matmul_options
 from ..config import ConfigError, RKNNConfig, model_substeps, resolve_dtype
 from ..estimation.observer import Observer, load_attrs
 from ..model import RKModel
@@ -308,13 +309,17 @@ class ControllerBase:
         stay eager, and so does step 0 (one step: not worth a graph of its own); the
         per-operation times of a compiled step come out 0, the whole step in ``misc``
         (docs/performance.md). Compiling costs tens of seconds per batch size and dtype the first
-        time; torch's on-disk caches make a second process cheaper. Should compiling fail (a
-        plant whose code does not trace), the step warns once and runs eagerly.
+        time; torch's on-disk caches make a second process cheaper. Inductor rewrites the step's
+        small matrix products as fused kernels (:mod:`rknn_torch.compile_options`; ``options=``
+        overrides). Should compiling fail (a plant whose code does not trace), the step warns
+        once and runs eagerly.
 
         The compiled step is not bit-identical to the eager one: inductor fuses and reorders
         floating-point operations (measured: inputs within a relative 1e-13 after 60 steps,
         float64; ``tests/test_compiled_step.py``)."""
         options = {"fullgraph": True, "dynamic": False, **options}
+        if options.get("backend", "inductor") == "inductor" and "mode" not in options:
+            options["options"] = {**small_matmul_options(), **options.get("options", {})}
         self._compiled_core = torch.compile(self._core, **options)
         return self
 
