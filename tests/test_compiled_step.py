@@ -3,7 +3,7 @@ law and guard, against the eager step of the same scenario — the eager step is
 itself checked against the paper's recursions, finite differences and scipy elsewhere.
 
 Compiling takes 10–40 s on a CPU, so the default run compiles once per test, with a short
-horizon (the graph grows with K)."""
+horizon (the graph grows with K); the test that compiles two graphs is marked slow."""
 
 from __future__ import annotations
 
@@ -100,3 +100,20 @@ def test_the_run_config_key_compiles_the_controller():
     assert sim.controller._compiled_core is not None
     cfg = compose_config(["reference=constant", "logger=none"])
     assert build_simulation(cfg)[0].controller._compiled_core is None, "compile is off by default"
+
+
+@pytest.mark.slow
+def test_environment_i_of_a_compiled_batch_equals_a_compiled_run_of_it_alone():
+    # two graphs (B = 3 and B = 1): slow. Measured also at B = 64 (docs/performance.md).
+    sc = rk.paper("tts_noise_staircase")
+    cfg = rk.RKNNConfig()
+    cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, horizon=2))
+
+    def compiled_run(ids):
+        ids = torch.tensor(ids)
+        ctrl = sc.controller(batch=len(ids), env_ids=ids, config=cfg).compile()
+        return sc.simulate(ctrl, env_ids=ids).run(STEPS)
+
+    batch, alone = compiled_run([0, 1, 2]), compiled_run([2])
+    for name in ("u", "x_hat", "theta", "F"):
+        assert torch.equal(getattr(batch, name)[2], getattr(alone, name)[0]), f"{name}: environment 2 differs"
