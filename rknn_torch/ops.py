@@ -50,8 +50,10 @@ def finite_rows(x: torch.Tensor) -> torch.Tensor:
 def solve(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``torch.linalg.solve(a, b)`` without its error check (the same LU kernel and result).
 
-    A singular ``a`` gives non-finite entries instead of an exception, which the step's guards
-    catch and count like any other non-finite value. The check would also be the one effectful
-    op of a compiled step: it keeps a graph out of torch's on-disk compile cache.
+    An exactly singular ``a`` gives non-finite entries instead of an exception; the caller
+    decides what they mean (the LM and δu solves are regularised, so only a non-finite input
+    makes one singular, and the step's guards catch the non-finite result or, where the box
+    faces of δu are compared, drop the face). The check would also be the one effectful op of a
+    compiled step: it keeps a graph out of torch's on-disk compile cache.
     """
     return torch.linalg.solve_ex(a, b)[0]

@@ -15,9 +15,11 @@ import torch
 
 import rknn_torch as rk
 from rknn_torch.app.compose import compose_config
-from rknn_torch.app.runner import build_simulation
+from rknn_torch.app.runner import ConfigError, build_simulation
 from rknn_torch.control.network import RKNNNetwork
 from rknn_torch.control.rbf import RBFLayout
+from rknn_torch.plants import make_plant
+from rknn_torch.sim import PlantSimulator
 
 DT = torch.float64
 STEPS = 25
@@ -87,19 +89,37 @@ def test_a_step_that_fails_to_compile_warns_once_and_runs_eagerly():
     ref = run(sc, eager)
     sc, ctrl = scenario_controller("tts_noise_staircase", horizon=2, batch=1)
     ctrl.compile(backend=failing_backend)
-    with pytest.warns(RuntimeWarning, match="compiling the step failed.*stepping eagerly") as rec:
+    with pytest.warns(RuntimeWarning, match="compiling failed.*stepping eagerly") as rec:
         got = run(sc, ctrl)
-    assert sum("compiling the step failed" in str(w.message) for w in rec) == 1
+    assert sum("compiling failed" in str(w.message) for w in rec) == 1
     for name in ("u", "x_hat", "theta"):
         assert torch.equal(getattr(got, name), getattr(ref, name)), f"{name}: the eager fallback differs"
 
 
-def test_the_run_config_key_compiles_the_controller():
+def test_the_run_config_key_compiles_the_controller_and_the_plant_simulation():
     cfg = compose_config(["compile=true", "reference=constant", "logger=none"])
-    sim, _, _ = build_simulation(cfg)
-    assert sim.controller._compiled_core is not None
+    loop, _, _ = build_simulation(cfg)
+    assert loop.controller._compiled_core is not None and loop.sim._compiled_advance is not None
     cfg = compose_config(["reference=constant", "logger=none"])
-    assert build_simulation(cfg)[0].controller._compiled_core is None, "compile is off by default"
+    loop = build_simulation(cfg)[0]
+    assert loop.controller._compiled_core is None and loop.sim._compiled_advance is None, "off by default"
+
+
+def test_the_compiled_plant_simulation_follows_the_eager_one():
+    plant = make_plant("three_tank", flow_eps=0.0)  # the exact flows of the simulated truth
+    x, u = plant.steady_state(3)
+    g = torch.Generator().manual_seed(1)
+    inputs = u * (1 + 0.3 * (torch.rand(STEPS, *u.shape, generator=g, dtype=DT) - 0.5))
+    eager = PlantSimulator(plant, plant.nominal_params(3))
+    compiled = PlantSimulator(plant, plant.nominal_params(3)).compile()
+    xe = xc = x
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would warn
+        for n in range(STEPS):
+            xe, xc = eager.step(xe, inputs[n], n * plant.T_s), compiled.step(xc, inputs[n], n * plant.T_s)
+    assert compiled._compiled_advance is not None
+    assert float(xe.sub(x).abs().max()) > 1e-3, "the inputs should move the levels"
+    assert relative_error(xc, xe) < 1e-12
 
 
 @pytest.mark.slow
@@ -117,3 +137,33 @@ def test_environment_i_of_a_compiled_batch_equals_a_compiled_run_of_it_alone():
     batch, alone = compiled_run([0, 1, 2]), compiled_run([2])
     for name in ("u", "x_hat", "theta", "F"):
         assert torch.equal(getattr(batch, name)[2], getattr(alone, name)[0]), f"{name}: environment 2 differs"
+
+
+def test_a_controller_that_cannot_be_compiled_says_why():
+    class NotTraceable(rk.RKNNController):
+        compilable = False
+        not_compilable_because = "its law calls a C library"
+
+    with pytest.raises(ValueError, match=r"cannot be compiled \(its law calls a C library\)"):
+        NotTraceable("three_tank").compile()
+
+
+def test_the_run_key_refuses_a_controller_that_cannot_be_compiled():
+    pytest.importorskip("casadi")
+    pytest.importorskip("do_mpc")
+    cfg = compose_config(["compile=true", "reference=constant", "logger=none"])
+    with pytest.raises(ConfigError, match=r"compile: the 'dompc' controller cannot be compiled \(.*CasADi"):
+        build_simulation(cfg, "dompc")
+
+
+def test_the_parameter_estimate_is_one_tensor_after_reset_and_after_a_load():
+    # a compiled step's graph assumes the aliasing of θ̂ it was traced with, at every step
+    sc, ctrl = scenario_controller("tts_uncertain", horizon=2)
+    obs = ctrl.observer
+    assert obs.p_hat is obs.estimator.p
+    run(sc, ctrl)
+    assert obs.p_hat is obs.estimator.p
+    state = ctrl.state_dict()
+    ctrl.reset()
+    ctrl.load_state_dict(state)
+    assert obs.p_hat is obs.estimator.p and torch.equal(obs.p_hat, state["observer"]["p_hat"])

@@ -401,10 +401,6 @@ def build_simulation(
     x0, u0 = operating_point(cfg, plant)
     _, env_ids, _ = batch_and_envs(cfg)
     ctrl: Controller = build_controller(controller, cfg, plant, settings=settings, x0=x0, u0=u0)
-    if cfg.get("compile"):
-        if not callable(getattr(ctrl, "compile", None)):
-            raise ConfigError(f"compile: the {controller!r} controller has no compiled step (compile=false)")
-        ctrl.compile()
     sim = Simulation(
         ctrl,
         case,
@@ -414,6 +410,14 @@ def build_simulation(
         seed=int(cfg["seed"]),
         env_ids=env_ids,
     )
+    if cfg.get("compile"):  # the controller's step and the simulated plant's sampling period
+        if not getattr(ctrl, "compilable", False):
+            why = getattr(ctrl, "not_compilable_because", "") or "it has no compile()"
+            raise ConfigError(
+                f"compile: the {controller!r} controller cannot be compiled ({why}); use compile=false"
+            )
+        ctrl.compile()
+        sim.sim.compile()
     return sim, plant, reference
 
 

@@ -122,6 +122,8 @@ class DoMPCController(ControllerBase):
     """
 
     name = "dompc"
+    compilable = False
+    not_compilable_because = "its law solves with CasADi, outside torch"
     needs_state = True
 
     def __init__(

@@ -24,12 +24,12 @@ Timing: the whole iteration (prediction, J_m, solve) under ``prediction``.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
+from ..clock import clock
 from ..config import RKNNConfig
 from ..control.base import ControllerBase, LawOutput, StepContext
 from ..control.objective import PredictionProblem, correction, objective
@@ -99,7 +99,7 @@ class NMPCController(ControllerBase):
         self.reset()
 
     def _law(self, ctx: StepContext) -> LawOutput:
-        t0 = time.perf_counter()
+        t0 = clock()
         s = self.settings
         u0 = self.u_prev
         problem = PredictionProblem(
@@ -127,5 +127,5 @@ class NMPCController(ControllerBase):
             u = torch.where(accept.unsqueeze(-1), cand, u)
             F = torch.where(accept, F_c, F_u)
             alpha = torch.where(accept.unsqueeze(-1), torch.ones_like(alpha), 0.5 * alpha)
-        ms = (time.perf_counter() - t0) * 1e3
+        ms = (clock() - t0) * 1e3
         return LawOutput(u=torch.clamp(u, 0.0, 1.0), u_nn=u, du=u - u0, F=F, times={"prediction": ms})

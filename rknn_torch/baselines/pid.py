@@ -27,12 +27,12 @@ noise cases the raw measurement would feed the sensor noise straight into k_p an
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 
+from ..clock import clock
 from ..config import RKNNConfig
 from ..control.base import ControllerBase, LawOutput, StepContext
 from ..plants import Plant
@@ -156,7 +156,7 @@ class PIDController(ControllerBase):
         self.base = self.u_prev.clone()  # b[n−1], scaled
 
     def _law(self, ctx: StepContext) -> LawOutput:
-        t0 = time.perf_counter()
+        t0 = clock()
         pl = self.plant
         y = self.model.plant.g(ctx.x_hat, ctx.u_prev_phys) if self.settings.source == "filtered" else ctx.y
         y_s = pl.scale_y(y)
@@ -175,5 +175,5 @@ class PIDController(ControllerBase):
         self.base = torch.where(torch.isfinite(self.base), self.base, self.u_prev)
         self.e_prev = e
         self.y_hist = (y_s, y1)
-        ms = (time.perf_counter() - t0) * 1e3
+        ms = (clock() - t0) * 1e3
         return LawOutput(u=u, u_nn=v, du=dv, times={"control_law": ms})

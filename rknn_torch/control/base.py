@@ -14,15 +14,15 @@ coordinates inside — u ∈ [0, 1] by its bounds, y by the plant's ``y_offset``
 
 from __future__ import annotations
 
-import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import torch
 
 from .._checks import check_shape
 from ..clock import clock
-from ..compile_options import small_matmul_options
+from ..compile_options import compile_graph, fresh_method, warn_compile_failed
 from ..config import ConfigError, RKNNConfig, model_substeps, resolve_dtype
 from ..estimation.observer import Observer, load_attrs
 from ..model import RKModel
@@ -125,6 +125,9 @@ class ControllerBase:
 
     needs_state = False
     name = "controller"
+    compilable: ClassVar[bool] = True
+    """Whether :meth:`compile` can serve this controller (a law that calls outside torch cannot)."""
+    not_compilable_because: ClassVar[str] = ""
 
     def __init__(
         self,
@@ -175,7 +178,7 @@ class ControllerBase:
             )
         self.estimated: tuple[str, ...] = self.observer.estimated if self.observer is not None else ()
         self.info: StepInfo | None = None
-        self._compiled_core = None
+        self._compiled_core: Callable | None = None  # compile()
 
     @property
     def lookahead(self) -> int:
@@ -242,13 +245,7 @@ class ControllerBase:
                 u_star, x_hat, out, times = self._compiled_core(*args)
             except Exception as err:  # noqa: BLE001 - any compile failure: step eagerly, say so once
                 self._compiled_core = None
-                first_line = (str(err).strip().splitlines() or [""])[0][:300]
-                warnings.warn(
-                    f"{self.name}: compiling the step failed ({type(err).__name__}: {first_line}); "
-                    "stepping eagerly from here on",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
+                warn_compile_failed(self.name, err, "stepping eagerly")
                 u_star, x_hat, out, times = self._core(*args, r=r)
         self.n += 1
         u_phys = pl.unscale_u(u_star)
@@ -302,7 +299,7 @@ class ControllerBase:
         self.u_prev = u_star
         return u_star, x_hat, out, times
 
-    def compile(self, **options) -> ControllerBase:
+    def compile(self, **options: Any) -> ControllerBase:
         """Compile :meth:`_core` — observer, law and guard, one graph (``fullgraph=True``: a graph
         break is an error, not a silent slow path) — with ``torch.compile(**options)``; returns
         self. The step's Python prelude (argument checks, the reference window) and bookkeeping
@@ -315,12 +312,15 @@ class ControllerBase:
         once and runs eagerly.
 
         The compiled step is not bit-identical to the eager one: inductor fuses and reorders
-        floating-point operations (measured: inputs within a relative 1e-13 after 60 steps,
-        float64; ``tests/test_compiled_step.py``)."""
-        options = {"fullgraph": True, "dynamic": False, **options}
-        if options.get("backend", "inductor") == "inductor" and "mode" not in options:
-            options["options"] = {**small_matmul_options(), **options.get("options", {})}
-        self._compiled_core = torch.compile(self._core, **options)
+        floating-point operations (``tests/test_compiled_step.py`` holds u, x̃, θ̂, Θ and F to a
+        relative 1e-9 of the eager step's over 25 steps). Each instance compiles its own graph
+        (:func:`~rknn_torch.compile_options.fresh_method`); ``ValueError`` for a controller
+        whose law cannot be compiled (:attr:`compilable`)."""
+        if not self.compilable:
+            raise ValueError(
+                f"{self.name}: this controller's step cannot be compiled ({self.not_compilable_because})"
+            )
+        self._compiled_core = compile_graph(fresh_method(self, "_core"), **options)
         return self
 
     # ---- what a subclass provides --------------------------------------------------------------

@@ -204,7 +204,8 @@ def theta_gradient(
     in Θ's layout (68). The controller's G = ∂u/∂Θ is of this form (see
     :meth:`~rknn_torch.control.network.RKNNNetwork.control_jacobian`). The result is written
     in place (``out=``/``addcmul_``), so it is not itself differentiable by autograd; nothing
-    differentiates G (the LM needs it only as a matrix).
+    differentiates G (the LM needs it only as a matrix). Under ``torch.compile`` (which cannot
+    trace ``out=`` into strided views) the same sums are joined by ``cat`` instead.
     """
     n = fixed.n_in
     B, Rp = coef[0].shape[0], coef[0].shape[1]

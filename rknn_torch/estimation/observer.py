@@ -183,8 +183,8 @@ class Observer:
                 raise ValueError("controller state: no 'observer.estimator' section")
             load_attrs(self.estimator, state["estimator"], _ESTIMATOR_STATE, "observer.estimator")
         load_attrs(self, state, ("p_hat", "x_hat_prev"), "observer")
-        if self.estimator is not None:  # the estimator's θ̂ is p_hat (see reset)
-            self.p_hat = self.estimator.p
+        if self.estimator is not None:  # the estimator's θ̂ is p_hat (see reset); a saved state
+            self.p_hat = self.estimator.p  # holds the two equal, the estimator's is the one kept
 
 
 def _cloned(d):

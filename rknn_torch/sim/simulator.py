@@ -14,6 +14,7 @@ from collections.abc import Callable
 import torch
 
 from .._checks import check_shape
+from ..compile_options import compile_graph, warn_compile_failed
 from ..integrators import RK4, ButcherTableau, get_tableau, rk_advance
 from ..plants.base import Plant
 
@@ -47,6 +48,7 @@ class PlantSimulator:
         self.substeps = int(substeps)
         self.tableau = get_tableau(tableau) if isinstance(tableau, str) else tableau
         self.T_s = float(plant.T_s if T_s is None else T_s)
+        self._compiled_advance = None
 
     def params_at(self, t: float) -> torch.Tensor:
         """True parameters at time ``t``: ``(B, n_p)``."""
@@ -59,12 +61,36 @@ class PlantSimulator:
         """State at ``t + T_s`` from the state ``x (B, n_x)`` at ``t`` and the held ``u (B, n_u)``."""
         self.plant.check_inputs(x, u)
         h = self.T_s / self.substeps
-        dyn = None if callable(self.params) else self.plant.hold(u, self.params_at(t))
-        for i in range(self.substeps):
-            if callable(self.params):  # time-varying: held over each substep
+        if callable(self.params):  # time-varying: held over each substep
+            for i in range(self.substeps):
                 dyn = self.plant.hold(u, self.params_at(t + i * h))
+                x = self.plant.clip_x(rk_advance(dyn.f, x, h, self.tableau))
+            return x
+        p = self.params_at(t)
+        if self._compiled_advance is not None:
+            try:
+                return self._compiled_advance(x, u, p)
+            except Exception as err:  # noqa: BLE001 - any compile failure: integrate eagerly, say so once
+                self._compiled_advance = None
+                warn_compile_failed("plant simulation", err, "integrating eagerly")
+        return self._advance(x, u, p)
+
+    def _advance(self, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """``substeps`` RK steps with the parameters ``p (B, n_p)`` and ``u`` held."""
+        dyn = self.plant.hold(u, p)
+        h = self.T_s / self.substeps
+        for _ in range(self.substeps):
             x = self.plant.clip_x(rk_advance(dyn.f, x, h, self.tableau))
         return x
+
+    def compile(self, **options) -> PlantSimulator:
+        """Compile the sampling period's integration (fixed true parameters; a time-varying law
+        stays eager) with ``torch.compile`` as :meth:`rknn_torch.control.ControllerBase.compile`
+        does the controller's step: one graph, the same inductor options, one warning and eager
+        integration if compiling fails. Not bit-identical to the eager integration (inductor
+        reorders floating-point operations); returns self."""
+        self._compiled_advance = compile_graph(self._advance, **options)
+        return self
 
     def measure(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Noise-free outputs ``y (B, n_y)``."""
