@@ -2,8 +2,10 @@
 law and guard, against the eager step of the same scenario — the eager step is the reference,
 itself checked against the paper's recursions, finite differences and scipy elsewhere.
 
-Compiling takes 10–40 s on a CPU, so the default run compiles once per test, with a short
-horizon (the graph grows with K); the test that compiles two graphs is marked slow."""
+Compiling with inductor takes up to a minute on a CPU, so the default run checks the controller's
+graph with ``aot_eager`` (the same graph, no code generation) and compiles only the small plant
+simulation with inductor; the inductor runs of the controller's step are marked slow (CI runs
+them: ``.ci/run``)."""
 
 from __future__ import annotations
 
@@ -57,7 +59,14 @@ def test_the_traced_branch_of_theta_gradient_equals_the_in_place_one(monkeypatch
     assert float(((g_traced - g_ref).abs() / scale).max()) < 1e-14
 
 
-def test_a_compiled_step_follows_the_eager_step_with_the_estimator_on():
+@pytest.mark.parametrize(
+    "backend",
+    [
+        "aot_eager",  # one graph, functionalised, without inductor's code generation: seconds
+        pytest.param("inductor", marks=pytest.mark.slow),  # the kernels users run: ~1 min cold
+    ],
+)
+def test_a_compiled_step_follows_the_eager_step_with_the_estimator_on(backend):
     # three tanks, parametric uncertainty: EKF, estimator (two parameters, eigh), δu in the box,
     # LM with its restarts — every part of the step inside the one graph
     torch._dynamo.reset()
@@ -65,7 +74,7 @@ def test_a_compiled_step_follows_the_eager_step_with_the_estimator_on():
     sc, eager = scenario_controller("tts_uncertain", horizon=2)
     ref = run(sc, eager)
     sc, ctrl = scenario_controller("tts_uncertain", horizon=2)
-    ctrl.compile()
+    ctrl.compile(backend=backend)
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would warn
         got = run(sc, ctrl)
@@ -110,8 +119,8 @@ def test_the_compiled_plant_simulation_follows_the_eager_one():
     x, u = plant.steady_state(3)
     g = torch.Generator().manual_seed(1)
     inputs = u * (1 + 0.3 * (torch.rand(STEPS, *u.shape, generator=g, dtype=DT) - 0.5))
-    eager = PlantSimulator(plant, plant.nominal_params(3))
-    compiled = PlantSimulator(plant, plant.nominal_params(3)).compile()
+    eager = PlantSimulator(plant, plant.nominal_params(3), substeps=3)  # a small graph: fast to compile
+    compiled = PlantSimulator(plant, plant.nominal_params(3), substeps=3).compile()
     xe = xc = x
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would warn
