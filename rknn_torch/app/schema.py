@@ -123,9 +123,8 @@ class RunConfig(CommonConfig):
     sim: SimConfig = field(default_factory=SimConfig)
     steps: int | None = None  # None → reference.steps
     batch: int = 1
-    compile: bool = (
-        False  # torch.compile the controller's step and the plant simulation (docs/performance.md)
-    )
+    # torch.compile the controller's step and the plant simulation (docs/performance.md)
+    compile: bool = False
     grid: GridConfig = field(default_factory=GridConfig)
     faults: list[FaultConfig] = field(default_factory=list)  # injected sensor/actuator faults
     checkpoint_every: int = 500  # save the whole loop state every n steps (0 = never)
