@@ -31,8 +31,9 @@ What is measured (each section independent, all written to ``bench.md`` and ``be
   the mark). On CUDA, ``torch.cuda.max_memory_allocated`` per point instead.
 - **torch.compile** (optional): the controller's whole step compiled into one graph (the run key
   ``compile=true``, :meth:`rknn_torch.control.ControllerBase.compile`) in a worker process; the
-  first compiled step's time (compilation), the steady step time against eager in the same
-  process, and a second worker with the same inductor cache directory: the second start.
+  compile time (the compiled warm-up steps' time less the eager ones'), the steady step time
+  against eager in the same process, and a second worker with the same inductor cache
+  directory: the second start.
 - **Profiles** (optional): one step under ``torch.profiler`` (aten ops by self CPU time) and one
   under ``cProfile`` (Python functions by cumulative time).
 

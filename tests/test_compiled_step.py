@@ -150,7 +150,6 @@ def test_environment_i_of_a_compiled_batch_equals_a_compiled_run_of_it_alone():
 
 def test_a_controller_that_cannot_be_compiled_says_why():
     class NotTraceable(rk.RKNNController):
-        compilable = False
         not_compilable_because = "its law calls a C library"
 
     with pytest.raises(ValueError, match=r"cannot be compiled \(its law calls a C library\)"):

@@ -122,7 +122,6 @@ class DoMPCController(ControllerBase):
     """
 
     name = "dompc"
-    compilable = False
     not_compilable_because = "its law solves with CasADi, outside torch"
     needs_state = True
 

@@ -125,9 +125,8 @@ class ControllerBase:
 
     needs_state = False
     name = "controller"
-    compilable: ClassVar[bool] = True
-    """Whether :meth:`compile` can serve this controller (a law that calls outside torch cannot)."""
     not_compilable_because: ClassVar[str] = ""
+    """Why :meth:`compile` cannot serve this controller (a law that calls outside torch); empty: it can."""
 
     def __init__(
         self,
@@ -179,6 +178,11 @@ class ControllerBase:
         self.estimated: tuple[str, ...] = self.observer.estimated if self.observer is not None else ()
         self.info: StepInfo | None = None
         self._compiled_core: Callable | None = None  # compile()
+
+    @property
+    def compilable(self) -> bool:
+        """Whether :meth:`compile` can serve this controller (:attr:`not_compilable_because` empty)."""
+        return not self.not_compilable_because
 
     @property
     def lookahead(self) -> int:

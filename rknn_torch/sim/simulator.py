@@ -48,7 +48,7 @@ class PlantSimulator:
         self.substeps = int(substeps)
         self.tableau = get_tableau(tableau) if isinstance(tableau, str) else tableau
         self.T_s = float(plant.T_s if T_s is None else T_s)
-        self._compiled_advance = None
+        self._compiled_advance: Callable | None = None  # compile()
 
     def params_at(self, t: float) -> torch.Tensor:
         """True parameters at time ``t``: ``(B, n_p)``."""
@@ -60,8 +60,8 @@ class PlantSimulator:
     def step(self, x: torch.Tensor, u: torch.Tensor, t: float) -> torch.Tensor:
         """State at ``t + T_s`` from the state ``x (B, n_x)`` at ``t`` and the held ``u (B, n_u)``."""
         self.plant.check_inputs(x, u)
-        h = self.T_s / self.substeps
         if callable(self.params):  # time-varying: held over each substep
+            h = self.T_s / self.substeps
             for i in range(self.substeps):
                 dyn = self.plant.hold(u, self.params_at(t + i * h))
                 x = self.plant.clip_x(rk_advance(dyn.f, x, h, self.tableau))
@@ -71,7 +71,7 @@ class PlantSimulator:
             try:
                 return self._compiled_advance(x, u, p)
             except Exception as err:  # noqa: BLE001 - any compile failure: integrate eagerly, say so once
-                self._compiled_advance = None
+                self._compiled_advance: Callable | None = None  # compile()
                 warn_compile_failed("plant simulation", err, "integrating eagerly")
         return self._advance(x, u, p)
 
