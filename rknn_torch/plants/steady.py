@@ -143,9 +143,7 @@ def _newton(plant: Plant, z: torch.Tensor, p, ys, xs, iterations: int, tol: floa
     A singular or non-finite step is replaced by no step (that environment stays where it is and
     is reported as not converged).
     """
-    nx, n = plant.n_x, z.shape[1]
-    alphas = torch.tensor(LINE_SEARCH, dtype=z.dtype, device=z.device)
-    S, M = alphas.numel(), z.shape[0]
+    nx = plant.n_x
     for _ in range(iterations):
         x, u = z[:, :nx] * xs, plant.unscale_u(z[:, nx:])
         r, jac = _scaled_system(plant, x, u, p, ys, xs)
@@ -153,24 +151,50 @@ def _newton(plant: Plant, z: torch.Tensor, p, ys, xs, iterations: int, tol: floa
         # stop once every environment is far below tol (or hopeless): the rest is round-off
         if bool(((res <= 1e-3 * tol) | ~torch.isfinite(res)).all()):
             break
-        dz = torch.linalg.solve_ex(jac, -r.unsqueeze(-1))[0].squeeze(-1)
-        dz = torch.where(torch.isfinite(dz), dz, torch.zeros_like(dz))
-        dz = dz * torch.clamp(0.5 / dz.abs().amax(-1, keepdim=True).clamp_min(1e-300), max=1.0)
-        cand = z.unsqueeze(0) + alphas.view(S, 1, 1) * dz.unsqueeze(0)  # (S, M, n)
-        xc, uc = cand[..., :nx].reshape(S * M, nx) * xs, plant.unscale_u(cand[..., nx:].reshape(S * M, -1))
-        rc = torch.cat(
-            [
-                plant.f(xc, uc, p.repeat(S, 1)) * plant.T_s / xs,
-                plant.scale_y(plant.g(xc, uc)) - ys.repeat(S, 1),
-            ],
-            dim=1,
-        )
-        norm = rc.norm(dim=-1).view(S, M)
-        norm = torch.where(torch.isfinite(norm), norm, torch.full_like(norm, torch.inf))
-        armijo = norm <= (1.0 - 1e-4 * alphas.view(S, 1)) * r.norm(dim=-1).unsqueeze(0)
-        first = torch.where(armijo.any(0), armijo.to(torch.int8).argmax(0), norm.argmin(0))  # (M,)
-        z = cand[first, torch.arange(M, device=z.device)].reshape(M, n)
+        z = _damped_step(plant, z, r, jac, p, ys, xs)
     return z, _residual(plant, z, p, ys, xs)
+
+
+def _damped_step(plant: Plant, z, r, jac, p, ys, xs) -> torch.Tensor:
+    """One step of :func:`_newton` from ``z (M, n)`` with the residual ``r`` and its Jacobian
+    ``jac`` there: the capped Newton step, then the backtracking line search (no host sync)."""
+    nx, n = plant.n_x, z.shape[1]
+    alphas = torch.tensor(LINE_SEARCH, dtype=z.dtype, device=z.device)
+    S, M = alphas.numel(), z.shape[0]
+    dz = torch.linalg.solve_ex(jac, -r.unsqueeze(-1))[0].squeeze(-1)
+    dz = torch.where(torch.isfinite(dz), dz, torch.zeros_like(dz))
+    dz = dz * torch.clamp(0.5 / dz.abs().amax(-1, keepdim=True).clamp_min(1e-300), max=1.0)
+    cand = z.unsqueeze(0) + alphas.view(S, 1, 1) * dz.unsqueeze(0)  # (S, M, n)
+    xc, uc = cand[..., :nx].reshape(S * M, nx) * xs, plant.unscale_u(cand[..., nx:].reshape(S * M, -1))
+    rc = torch.cat(
+        [
+            plant.f(xc, uc, p.repeat(S, 1)) * plant.T_s / xs,
+            plant.scale_y(plant.g(xc, uc)) - ys.repeat(S, 1),
+        ],
+        dim=1,
+    )
+    norm = rc.norm(dim=-1).view(S, M)
+    norm = torch.where(torch.isfinite(norm), norm, torch.full_like(norm, torch.inf))
+    armijo = norm <= (1.0 - 1e-4 * alphas.view(S, 1)) * r.norm(dim=-1).unsqueeze(0)
+    first = torch.where(armijo.any(0), armijo.to(torch.int8).argmax(0), norm.argmin(0))  # (M,)
+    return cand[first, torch.arange(M, device=z.device)].reshape(M, n)
+
+
+def newton_step(
+    plant: Plant, x: torch.Tensor, u: torch.Tensor, y_target: torch.Tensor, p: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One damped Newton step of :func:`solve_steady_state` from ``(x (M, n_x), u (M, n_u))``
+    towards the outputs ``y_target (M, n_y)`` with parameters ``p (M, n_p)`` (physical units), no
+    restarts and no host sync: for a caller that iterates across sampling steps (the controller's
+    steady-state target, :mod:`rknn_torch.control.retarget`). Returns ``(x, u, residual (M,),
+    inside (M,))`` after the step, ``residual`` and ``inside`` as in :class:`SteadyState`."""
+    xs = _x_scale(plant, x)
+    ys = plant.scale_y(y_target)
+    z = torch.cat([x / xs, plant.scale_u(u)], dim=1)
+    r, jac = _scaled_system(plant, x, u, p, ys, xs)
+    z = _damped_step(plant, z, r, jac, p, ys, xs)
+    nx = plant.n_x
+    return z[:, :nx] * xs, plant.unscale_u(z[:, nx:]), _residual(plant, z, p, ys, xs), _inside(plant, z, xs)
 
 
 def _inside(plant: Plant, z: torch.Tensor, xs: torch.Tensor) -> torch.Tensor:
