@@ -195,14 +195,16 @@ def _cloned(d):
 
 def load_attrs(obj: object, state: dict, names: Sequence[str], where: str) -> None:
     """Set ``obj.<name> = state[name]`` for each name; ``ValueError`` naming a missing entry or a
-    shape that differs from the current one (a checkpoint of another batch or plant). Every entry
-    is checked before any is set, so a refused state leaves ``obj`` as it was."""
+    shape that differs from the current one (a checkpoint of another batch or plant). ``None`` is
+    accepted for a tensor attribute: it is what a controller that has not stepped yet saves (the
+    EKF's last input), so that state must load back. Every entry is checked before any is set,
+    so a refused state leaves ``obj`` as it was."""
     new_values = {}
     for a in names:
         if a not in state:
             raise ValueError(f"controller state: no {where}.{a}")
         cur, new = getattr(obj, a), state[a]
-        if isinstance(cur, torch.Tensor):
+        if isinstance(cur, torch.Tensor) and new is not None:
             if not isinstance(new, torch.Tensor) or new.shape != cur.shape:
                 got = tuple(new.shape) if isinstance(new, torch.Tensor) else type(new).__name__
                 raise ValueError(
