@@ -33,6 +33,7 @@ from .config import (
     EstimatorConfig,
     LMConfig,
     ModelConfig,
+    RetargetConfig,
     RKNNConfig,
     SimConfig,
 )
@@ -68,6 +69,7 @@ __all__ = [
     "Plant",
     "PlantSimulator",
     "RKNNConfig",
+    "RetargetConfig",
     "RKNNController",
     "Scenario",
     "SimConfig",

@@ -12,6 +12,7 @@ every range check, whether the object came from Python or from a YAML file.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -97,6 +98,38 @@ class LMConfig:
 
 
 @dataclass
+class RetargetConfig:
+    """Leaving a parked set-point (:mod:`rknn_torch.control.retarget`; docs/robustness.md).
+
+    The K-step objective is local: on a plant whose steady-state map folds (the Van de Vusse
+    reactor: two dilution rates give one C_B) or whose short-horizon response is inverse, it has
+    minima with an output off its set-point, often with an input at a bound, where δu and the LM
+    stop. An environment is *parked* there when, with its reference unchanged, an output stays more
+    than ``tol`` off it and the error has not fallen by a tenth over ``patience`` steps while the
+    applied input is more than ``distance`` (scaled) from the model's steady-state input for the
+    reference. It then jumps to that input (the network restarted there) and adds the rows
+    √weight·(u − u_ss) to its objective until every output is within ``tol``."""
+
+    # steps of a window without progress before the jump (0 = never); null → the plant's
+    # retarget_patience (Van de Vusse 3, the others 0: rknn_torch/control/retarget.py says why)
+    patience: int | None = None
+    tol: float = 0.01  # an output further than this fraction of its reference off it is "off"
+    distance: float = 0.05  # the applied input this far (scaled, max over inputs) from u_ss
+    weight: float = 1000.0  # w of the rows √w·(u − u_ss) while recovering (scaled units)
+
+    def validate(self, prefix: str = "controller.retarget") -> None:
+        require(
+            self.patience is None or self.patience >= 0,
+            f"{prefix}.patience",
+            "≥ 0 (0 = never) or null",
+            self.patience,
+        )
+        require(self.tol > 0, f"{prefix}.tol", "> 0", self.tol)
+        require(self.distance >= 0, f"{prefix}.distance", "≥ 0", self.distance)
+        require(self.weight >= 0, f"{prefix}.weight", "≥ 0", self.weight)
+
+
+@dataclass
 class ControllerConfig:
     """The RK-NN controller, its LM adaptation and the δu correction (paper sections 2.2, 4)."""
 
@@ -122,14 +155,16 @@ class ControllerConfig:
     # their bounds, the others re-optimised); "clip": the paper's unconstrained δu, clipped with u*
     correction_bounds: str = "project"
     # m ≥ 0: the model predicts with u clamped to [−m, 1 + m] (scaled; 0: with what the plant gets),
-    # the bound rows still seeing the unclamped u; null: the paper's unclamped prediction. Measured
-    # (docs/robustness.md): neither 0 nor 0.25 beats null on the stress study; 0 costs the CSTR 26.5 points
+    # the bound rows still seeing the unclamped u; inf: the paper's unclamped prediction; null: the
+    # plant's prediction_margin (Van de Vusse 0.05, the others unclamped). Measured on the stress study
+    # (docs/robustness.md): 0.05 removes the reactor's non-finite predictions; 0 costs the CSTR 26.5 points
     prediction_margin: float | None = None
     # w of the terminal rows √w·(r − y_ss(u)): the error of the steady state the held input leads to
     # (the model's; Newton, warm-started), which the K-step horizon alone does not see (0 = the paper's eq. 2)
     terminal_weight: float = 0.0
     init: str | None = None  # checkpoint to warm-start Θ from (None = cold start)
     lm: LMConfig = field(default_factory=LMConfig)
+    retarget: RetargetConfig = field(default_factory=RetargetConfig)
 
     def lam_values(self, n_u: int, prefix: str = "controller") -> list[float]:
         """λ per input (``n_u`` floats)."""
@@ -161,6 +196,7 @@ class ControllerConfig:
         _one_of(self.correction_order, f"{prefix}.correction_order", ("paper", "post"))
         _one_of(self.correction_bounds, f"{prefix}.correction_bounds", ("project", "clip"))
         self.lm.validate(f"{prefix}.lm")
+        self.retarget.validate(f"{prefix}.retarget")
         if plant is None:
             return
         lam = self.lam_values(plant.n_u, prefix)
@@ -255,6 +291,14 @@ class ModelConfig:
         )
         require(self.tableau in TABLEAUX, f"{prefix}.tableau", f"one of {sorted(TABLEAUX)}", self.tableau)
         _one_of(self.derivatives, f"{prefix}.derivatives", METHODS)
+
+
+def prediction_margin(controller: ControllerConfig, plant: Plant) -> float | None:
+    """The margin m the K-step prediction clamps the scaled input to, [−m, 1 + m], or None for
+    the unclamped prediction: ``controller.prediction_margin``, or the plant's own choice when that
+    is null; ``inf`` asks for the unclamped prediction on any plant."""
+    m = controller.prediction_margin if controller.prediction_margin is not None else plant.prediction_margin
+    return None if m is None or math.isinf(m) else float(m)
 
 
 def model_substeps(model: ModelConfig, plant: Plant) -> int:

@@ -175,3 +175,24 @@ def test_the_parameter_estimate_is_one_tensor_after_reset_and_after_a_load():
     ctrl.reset()
     ctrl.load_state_dict(state)
     assert obs.p_hat is obs.estimator.p and torch.equal(obs.p_hat, state["observer"]["p_hat"])
+
+
+def test_the_van_de_vusse_step_with_its_retarget_compiles_into_one_graph():
+    # the reactor's default controller tracks its steady-state target and may jump (retarget):
+    # both inside the one graph (aot_eager: the traced graph without code generation)
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    sc, eager = scenario_controller("vdv_nominal_staircase", horizon=2)
+    assert eager.retarget is not None
+    ref = run(sc, eager)
+    sc, ctrl = scenario_controller("vdv_nominal_staircase", horizon=2)
+    ctrl.compile(backend="aot_eager")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        got = run(sc, ctrl)
+    assert ctrl._compiled_core is not None, "the compiled step fell back to eager"
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1
+    for name in ("u", "x_hat", "theta"):
+        err = relative_error(getattr(got, name), getattr(ref, name))
+        assert err < 1e-9, f"{name}: compiled vs eager, relative error {err:.1e}"
+    torch.testing.assert_close(ctrl.retarget.target.u, eager.retarget.target.u, rtol=1e-9, atol=0)

@@ -34,6 +34,7 @@ from ..config import (
     EstimatorConfig,
     LMConfig,
     ModelConfig,
+    RetargetConfig,
     RKNNConfig,
     SimConfig,
     require,
@@ -79,6 +80,7 @@ def rknn_config(cfg: dict) -> RKNNConfig:
     """The controller's settings (controller, EKF, estimator, model) of a plain run config."""
     c = dict(cfg["controller"])
     c["lm"] = LMConfig(**c["lm"])
+    c["retarget"] = RetargetConfig(**c["retarget"])
     return RKNNConfig(
         controller=ControllerConfig(**c),
         ekf=EKFConfig(**cfg["ekf"]),

@@ -20,6 +20,8 @@ Decisions (docs/decisions.md):
   √κ·max(0, u − 1, −u) on the scaled inputs (``controller.bound_penalty`` = κ; 0 gives eq. 5
   exactly): F is then the paper's objective plus a penalty that is zero inside the bounds.
 - Everything is in the controller's scaled coordinates (u ∈ [0,1], y by the plant's scale).
+- An environment that left a parked set-point (:mod:`.retarget`) gets R more rows
+  √w·(u − u_ss), u_ss the model's steady-state input for the reference (w = 0 elsewhere).
 
 ``J_m = ∂ê/∂u`` (eq. 11): its prediction rows are −∂ŷ[n+k]/∂u[n], from the paper's recursions
 (50)–(55) carried through the RK stages (``derivatives="analytic"``, the default) or from
@@ -54,6 +56,9 @@ class PredictionProblem:
             a per-environment ``(B, 1)`` tensor.
         derivatives: ``"analytic"`` (the RK sensitivity recursions) or ``"autograd"`` (torch.func),
             for J_m here and for G = ∂u/∂Θ in the structured LM step.
+        u_target: the model's steady-state input for the reference ``(B, R)``, scaled, or None: with
+            it the residual ends with the target rows √w·(u − u_target) (:mod:`.retarget`).
+        sqrt_target: √w of those rows, ``(B, 1)`` (0 for an environment that is not recovering).
     """
 
     model: RKModel
@@ -67,6 +72,8 @@ class PredictionProblem:
     input_margin: float | None = None
     sqrt_terminal: float = 0.0
     x_ss: torch.Tensor | None = None
+    u_target: torch.Tensor | None = None
+    sqrt_target: float | torch.Tensor = 0.0
 
     def __post_init__(self) -> None:
         check_method(self.derivatives)
@@ -121,9 +128,10 @@ class PredictionProblem:
         return plant.scale_y(y)
 
     def residual(self, u_s: torch.Tensor) -> torch.Tensor:
-        """ê ``(B, QK + R [+ R] [+ Q])`` in the paper's order (5): output-major errors, then √λ Δu,
-        then (when ``sqrt_bound > 0``) √κ times the bound violation of each scaled input, then
-        (when ``sqrt_terminal > 0``) √w times the error of the steady state the held input leads to."""
+        """ê ``(B, QK + R [+ R] [+ Q] [+ R])`` in the paper's order (5): output-major errors, then
+        √λ Δu, then (when ``sqrt_bound > 0``) √κ times the bound violation of each scaled input, then
+        (when ``sqrt_terminal > 0``) √w times the error of the steady state the held input leads to,
+        then (with ``u_target``) the target rows √w·(u − u_target)."""
         y_ss = None
         if self.has_terminal_rows:
             x_ss, ok = self.steady(u_s)
@@ -142,6 +150,8 @@ class PredictionProblem:
             ys, ok = y_ss
             rows = self.sqrt_terminal * (self.r[:, -1] - ys)
             parts.append(torch.where(ok.unsqueeze(-1), rows, torch.zeros_like(rows)))
+        if self.u_target is not None:
+            parts.append(self.sqrt_target * (u_s - self.u_target))
         return torch.cat(parts, dim=1)
 
     def residual_and_jacobian(self, u_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -180,6 +190,8 @@ class PredictionProblem:
             rows = -self.sqrt_terminal * dys
             j_parts.append(torch.where(ok.view(B, 1, 1), rows, torch.zeros_like(rows)))
             y_ss = (plant.scale_y(ys), ok)
+        if self.u_target is not None:
+            j_parts.append(torch.diag_embed(self.sqrt_target * torch.ones_like(u_s)))
         return self._assemble(plant.scale_y(y), u_s, y_ss), torch.cat(j_parts, dim=1)
 
 

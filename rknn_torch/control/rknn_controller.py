@@ -34,7 +34,7 @@ import torch
 
 from .._checks import check_shape
 from ..clock import clock
-from ..config import RKNNConfig
+from ..config import RKNNConfig, prediction_margin
 from ..estimation.observer import load_attrs
 from ..noise import counter_normal
 from ..plants import Plant
@@ -43,6 +43,7 @@ from .features import FeatureSpec
 from .lm import LMState, lm_update
 from .network import RKNNNetwork
 from .objective import PredictionProblem, bounded_correction, correction, objective
+from .retarget import Retarget
 
 GRID_KEYS = ("lam", "T_c", "sigma0", "center_scale", "weight_scale", "mu0", "bound_penalty")
 """Controller hyperparameters that may differ per environment (the vectorised sweep): each a
@@ -221,6 +222,11 @@ class RKNNController(ControllerBase):
         self.nonfinite_run = torch.zeros(B, dtype=torch.long, device=dev)  # consecutive non-finite F
         self.recoveries = torch.zeros(B, dtype=torch.long, device=dev)
         self.x_ss = None  # the terminal rows' steady state under the last input (warm start)
+        cc = self.config.controller
+        self.retarget = None  # leaving a parked set-point (.retarget), square plants only
+        if Retarget.available(self.plant, cc.retarget):
+            x0 = self.x_hat if self.x_hat is not None else self.x_ref
+            self.retarget = Retarget(self.plant, cc.retarget, x0, self.plant.unscale_u(self.u_prev))
 
     def _accept(self, ok: torch.Tensor, out: LawOutput) -> None:
         self.theta = torch.where(ok.unsqueeze(-1), out.theta, self.theta)
@@ -251,6 +257,12 @@ class RKNNController(ControllerBase):
         else:
             u_minus = self.network.control(self.theta, c)
         t4 = clock()
+        rt, u_target, sqrt_target = self.retarget, None, 0.0
+        if rt is not None:  # u_ss(r[n]): one Newton step (with an output disturbance: of r − d̂)
+            r_now = pl.unscale_y(r_s[:, 0])
+            d_hat = self.d_hat
+            u_target = rt.track(r_now if d_hat is None else r_now - d_hat, self.observer.p_hat)
+            sqrt_target = rt.row_weight(u_target)
         # 5: prediction, objective, J_m, δu
         problem = PredictionProblem(
             self.model,
@@ -261,9 +273,11 @@ class RKNNController(ControllerBase):
             self.sqrt_lam,
             self.sqrt_bound,
             self.config.model.derivatives,
-            input_margin=cc.prediction_margin,
+            input_margin=prediction_margin(cc, pl),
             sqrt_terminal=cc.terminal_weight**0.5,
             x_ss=self.x_ss,
+            u_target=u_target,
+            sqrt_target=sqrt_target,
         )
         e, jm = problem.residual_and_jacobian(u_minus)
         F = objective(e)
@@ -306,6 +320,13 @@ class RKNNController(ControllerBase):
             back = recover.unsqueeze(-1)
             u_star, u_nn = torch.where(back, self.u_good, u_star), torch.where(back, self.u_good, u_nn)
             du = torch.where(back, torch.zeros_like(du), du)
+        if rt is not None:  # parked: jump to u_ss, the network restarted there (.retarget)
+            y_model = y_feat if cc.feature_source == "filtered" else g_out(x_hat, ctx.u_prev_phys)
+            jump = rt.decide(pl.unscale_y(r_s[:, 0]), y_model, u_star)
+            theta = self._restart_where(jump, theta, torch.cat([u_target, c[:, pl.n_u :]], dim=1))
+            j = jump.unsqueeze(-1)
+            u_star, u_nn = torch.where(j, u_target, u_star), torch.where(j, u_target, u_nn)
+            du = torch.where(j, torch.zeros_like(du), du)
         return LawOutput(
             u=u_star,
             u_nn=u_nn,
@@ -375,14 +396,20 @@ class RKNNController(ControllerBase):
             R = self.plant.n_u
             c = torch.where(recover.unsqueeze(-1), torch.cat([self.u_good, c[:, R:]], dim=1), c)
             restart = restart | recover
-        lay = self.network.layout
+        return self._restart_where(restart, theta, c), recover
+
+    def _restart_where(self, restart: torch.Tensor, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """Θ with the environments ``restart (B,)`` re-initialised: Θ0's weights and widths, the
+        centres moved so that their mean is the features ``c (B, N)`` (W = Θ0's, 0 by default: the
+        network then holds the u in ``c``); μ = μ0, ν = 2 there."""
+        st, lay = self.lm_state, self.network.layout
         w0, rho0, raw0 = lay.blocks(self.theta_init)
         rho0 = rho0.reshape(-1, lay.S, lay.N)
         rho = rho0 - rho0.mean(1, keepdim=True) + c.unsqueeze(1)
         fresh = torch.cat([w0, rho.reshape(-1, lay.S * lay.N), raw0], 1)
         st.mu = torch.where(restart, self.mu0, st.mu)
         st.nu = torch.where(restart, torch.full_like(st.nu, 2.0), st.nu)
-        return torch.where(restart.unsqueeze(-1), fresh, theta), recover
+        return torch.where(restart.unsqueeze(-1), fresh, theta)
 
     # ---- bookkeeping -------------------------------------------------------------------------
     def counters(self) -> dict[str, torch.Tensor]:
@@ -394,6 +421,7 @@ class RKNNController(ControllerBase):
             "lm_resets": self.lm_state.resets.clone(),
             "lm_skipped": self.skipped_lm.clone(),
             "recoveries": self.recoveries.clone(),
+            **({"retargets": self.retarget.count.clone()} if self.retarget is not None else {}),
         }
 
     def state_dict(self) -> dict:
@@ -401,6 +429,8 @@ class RKNNController(ControllerBase):
         the step counter and the counters (tensors cloned)."""
         out = super().state_dict()
         out["lm_state"] = {a: getattr(self.lm_state, a).clone() for a in _LM_STATE}
+        if self.retarget is not None:
+            out["retarget"] = self.retarget.state_dict()
         return out
 
     def _load_state(self, state: dict) -> None:
@@ -408,3 +438,7 @@ class RKNNController(ControllerBase):
             raise ValueError("controller state: no 'lm_state' section")
         super()._load_state(state)
         load_attrs(self.lm_state, state["lm_state"], _LM_STATE, "controller.lm_state")
+        if self.retarget is not None:
+            if "retarget" not in state:
+                raise ValueError("controller state: no 'retarget' section")
+            self.retarget.load_state_dict(state["retarget"])

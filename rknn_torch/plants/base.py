@@ -100,6 +100,13 @@ class Plant(nn.Module):
                          is stable — |R(λ T_s / s)| ≤ 1 for every decaying eigenvalue λ of ∂f/∂x,
                          R RK4's stability polynomial — at every corner of the input box over the
                          plant's reachable states (documented and tested per plant).
+        prediction_margin: the RK-NN controller's default ``controller.prediction_margin``: None
+                         (the paper's unclamped K-step prediction) unless the model diverges for
+                         inputs just outside the box, as the Van de Vusse reactor's does (0.05).
+        retarget_patience: the RK-NN controller's default ``controller.retarget.patience``
+                         (:mod:`rknn_torch.control.retarget`): 0 (off) unless the plant's
+                         short-horizon objective is known to park off its set-points, as the
+                         Van de Vusse reactor's does (3).
         compile_jacobians: the default :meth:`f_jac` compiles its forward-mode ``torch.func``
                          partials once per shape (True, the default) or runs them eagerly
                          (False; 7–8× slower at B = 1, the same values to round-off).
@@ -137,6 +144,8 @@ class Plant(nn.Module):
     features: ClassVar[tuple[str, ...] | None] = None
     operating_range: ClassVar[tuple[tuple[float, float], ...] | None] = None
     model_substeps: ClassVar[int] = 1
+    prediction_margin: ClassVar[float | None] = None
+    retarget_patience: ClassVar[int] = 0
     compile_jacobians: ClassVar[bool] = True
 
     def __init_subclass__(cls, **kwargs) -> None:

@@ -142,6 +142,13 @@ class VanDeVusse(Plant):
     output_states = (1, 2)
     features = ("y1", "y2", "de1", "d2e1", "de2", "d2e2")  # the paper's Ω[n] (section 5)
     model_substeps = 3  # one RK4 step of T_s is unstable at F/V = 500 1/h (module docstring)
+    # the K = 5 objective parks on the high-dilution branch or against a bound after simultaneous
+    # steps; jumping to the model's steady input lifts the stress study from 62 % to 99.2 %
+    # (rknn_torch/control/retarget.py, docs/robustness.md)
+    retarget_patience = 3
+    # the unclamped prediction of an input just outside the box diverged 16 times in the stress
+    # study (negative F/V); clamped to 5 % outside it, never (docs/robustness.md)
+    prediction_margin = 0.05
     # the box random set-points are drawn from (the stress study keeps those whose steady state has
     # every input ≥ 5 % of its range inside its bounds: F/V's range is 20× its operating values, so
     # that leaves C_B ≳ 0.95 mol/l, T ≈ 405–413 K; above T ≈ 415 K no Q ≤ 0 holds the temperature)
