@@ -57,6 +57,13 @@ def parser() -> argparse.ArgumentParser:
         help="torch.set_num_threads (default: the usable CPUs less those the load average says are busy, printed)",
     )
     ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument(
+        "--override",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="Hydra overrides of every benchmarked run (scripts/run.py keys, e.g. controller.horizon=10)",
+    )
     g = ap.add_argument_group("Table 3")
     g.add_argument("--cases", nargs="+", default=d.cases, choices=CASES)
     g.add_argument("--table-steps", type=int, default=d.table_steps, help="steps per case")
@@ -107,7 +114,7 @@ def parser() -> argparse.ArgumentParser:
 def options(args: argparse.Namespace) -> BenchOptions:
     if args.smoke:
         o = smoke_options(args.out or "outputs/bench_smoke")
-        o.device, o.threads = args.device, args.threads
+        o.device, o.threads, o.overrides = args.device, args.threads, list(args.override)
         return o
     return BenchOptions(
         plants=args.plants,
@@ -127,6 +134,7 @@ def options(args: argparse.Namespace) -> BenchOptions:
         device=args.device,
         threads=args.threads,
         seed=args.seed,
+        overrides=list(args.override),
         compile=args.compile,
         compile_batches=args.compile_batches,
         compile_plant=args.compile_plant,

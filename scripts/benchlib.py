@@ -193,6 +193,7 @@ class BenchOptions:
     device: str = "cpu"
     threads: int | None = None  # torch.set_num_threads (None: torch's default)
     seed: int = 0
+    overrides: list[str] = field(default_factory=list)  # run.py keys, e.g. controller.retarget.patience=0
     compile: bool = False
     compile_batches: list[int] = field(default_factory=lambda: [1])
     compile_plant: str = "three_tank"
@@ -326,9 +327,12 @@ def machine_info(device: str = "cpu") -> dict:
     return info
 
 
-def case_config(plant: str, case: str, seed: int = 0) -> dict:
-    """The paper's scenario for (plant, case) through its experiment config, without loggers."""
-    return compose_config([f"experiment={EXPERIMENTS[(plant, case)]}", "logger=none", f"seed={seed}"])
+def case_config(plant: str, case: str, seed: int = 0, overrides: Sequence[str] = ()) -> dict:
+    """The paper's scenario for (plant, case) through its experiment config, without loggers, with
+    the Hydra ``overrides`` (``scripts/run.py`` keys) applied."""
+    return compose_config(
+        [f"experiment={EXPERIMENTS[(plant, case)]}", "logger=none", f"seed={seed}", *overrides]
+    )
 
 
 def point_config(
@@ -383,6 +387,7 @@ def table3_case(
     skip_first: int = 1,
     budget_s: float = 0.0,
     seed: int = 0,
+    overrides: Sequence[str] = (),
 ) -> dict:
     """Time per Table 3 operation over ``steps`` sampling steps of one environment.
 
@@ -391,7 +396,7 @@ def table3_case(
     step, the sum of :data:`~rknn_torch.control.OPERATIONS`; ``step_wall`` the whole
     :meth:`Simulation.step` with device synchronisation. ``budget_s`` > 0 stops the run early.
     """
-    cfg = point_config(case_config(plant, case, seed), 1, dtype, "structured", device)
+    cfg = point_config(case_config(plant, case, seed, overrides), 1, dtype, "structured", device)
     loop, _, _ = build_simulation(cfg)
     r_grid = loop.reference_grid(steps)
     per_op: dict[str, list[float]] = {k: [] for k in (*OPERATIONS, "plant")}
@@ -445,7 +450,15 @@ def table3(opts: BenchOptions, log: Callable[[str], None] = print) -> dict:
         for case in opts.cases:
             steps = opts.table_steps if case == "nominal" else (opts.table_steps_other or opts.table_steps)
             res = table3_case(
-                plant, case, steps, "float64", opts.device, opts.skip_first, opts.table_budget_s, opts.seed
+                plant,
+                case,
+                steps,
+                "float64",
+                opts.device,
+                opts.skip_first,
+                opts.table_budget_s,
+                opts.seed,
+                opts.overrides,
             )
             out[plant][case] = res
             log(
@@ -694,7 +707,7 @@ def throughput(opts: BenchOptions, log: Callable[[str], None] = print) -> list[d
 
     batches = sorted(set(opts.batches))
     for plant in opts.plants:
-        base = case_config(plant, opts.throughput_case, opts.seed)
+        base = case_config(plant, opts.throughput_case, opts.seed, opts.overrides)
         for dtype in opts.dtypes:
             if opts.isolate == "row":
                 for jac in opts.jacobians:
@@ -792,7 +805,7 @@ def compile_bench(opts: BenchOptions, log: Callable[[str], None] = print) -> lis
     steps' time − the eager warm-up steps' time (both include the first-call set-up).
     """
     out = []
-    base = case_config(opts.compile_plant, opts.throughput_case, opts.seed)
+    base = case_config(opts.compile_plant, opts.throughput_case, opts.seed, opts.overrides)
     for B in opts.compile_batches:
         cache = tempfile.mkdtemp(prefix="rknn_bench_inductor_")
         spec = {
@@ -843,6 +856,7 @@ def profile_step(
     device: str = "cpu",
     warmup: int = 2,
     top: int = 15,
+    overrides: Sequence[str] = (),
 ) -> dict:
     """Profile one step (after ``warmup``) with torch.profiler, and another with cProfile.
 
@@ -852,7 +866,7 @@ def profile_step(
     """
     from torch.profiler import ProfilerActivity, profile
 
-    cfg = point_config(case_config(plant, case), batch, dtype, jacobian, device)
+    cfg = point_config(case_config(plant, case, overrides=overrides), batch, dtype, jacobian, device)
     loop, _, _ = build_simulation(cfg)
     r_grid = loop.reference_grid(warmup + 3)
     tm: dict[str, float] = {}
@@ -943,6 +957,7 @@ def markdown_report(results: dict) -> str:
         "(1/5/15 min; a value above the CPU count means other processes share the cores: "
         "read ratios from the same run, not absolute times)",
         f"- date {m['date']}; wall {results.get('wall_s', math.nan):.0f} s; smoke mode: {s['smoke']}",
+        *([f"- overrides of every run: `{' '.join(s['overrides'])}`"] if s.get("overrides") else []),
         "",
     ]
     warn = load_warning(m, int(s.get("threads") or m["torch_threads"]))
@@ -1229,6 +1244,7 @@ def run_benchmark(
                 opts.device,
                 warmup=max(opts.warmup, 1),
                 top=opts.profile_top,
+                overrides=opts.overrides,
             )
             results["profile"].append(p)
             log(f"profile {opts.profile_plant} B={B}: step {p['step_ms']:.1f} ms")

@@ -25,7 +25,7 @@ that every set-point of the study can be reached in its hold at all. The case is
 the share of environments that reach each set-point (steady-state error ≤ 1 % of the set-point on
 every output over the last 20 % of the hold) and every set-point, permanent failures (environments
 still failing at the end: :func:`rknn_torch.sim.metrics.unrecovered`), non-finite steps, the share
-of steps with an input at a bound, LM restarts and recoveries.
+of steps with an input at a bound, LM restarts, recoveries and (in ``stress.json``) retargets.
 """
 
 from __future__ import annotations
@@ -193,6 +193,7 @@ def run_case(plant_name: str, case_name: str, args, overrides: list[str]) -> dic
         "controller": args.controller,
         "lm_resets": int(c.get("lm_resets", torch.zeros(1)).sum()),
         "recoveries": int(c.get("recoveries", torch.zeros(1)).sum()),
+        "retargets": int(c.get("retargets", torch.zeros(1)).sum()),
         "wall_s": wall,
         "failed_envs": (~reached_t.all(1)).nonzero().flatten().tolist()[:20],
     }
