@@ -170,10 +170,11 @@ def compare(plant, cold: Trajectory, warm: Trajectory, stretches, amps, lead: in
 
 
 def frozen(plant, network: dict, warm: torch.Tensor, steps: int | None = None) -> tuple[float, bool]:
-    """The network alone (online LM and δu off) on the plant's nominal staircase: worst
-    steady-state error over the outputs, and whether everything stayed finite."""
+    """The network alone (online LM, δu and the retarget off) on the plant's nominal staircase:
+    worst steady-state error over the outputs, and whether everything stayed finite."""
     cfg = compose_config([f"plant={plant.name}", "case=nominal", "reference=staircase", "logger=none"])
     cfg["controller"] = {**network, "init": None, "correction": False}
+    cfg["controller"]["retarget"] = {**network["retarget"], "patience": 0}  # no jump to u_ss either
     cfg["controller"]["lm"] = {**network["lm"], "epsilon": float("inf")}  # ε = ∞: no LM step, no δu
     _, _, reference = build_simulation(cfg)  # validates
     ctrl = RKNNController(plant, rknn_config(cfg), theta0=warm)

@@ -15,7 +15,7 @@ import rknn_torch as rk
 from rknn_torch.app.compose import compose_config
 from rknn_torch.app.runner import build_reference
 from rknn_torch.baselines.pid_rule import tune_pid
-from rknn_torch.config import ControllerConfig, LMConfig, RKNNConfig
+from rknn_torch.config import ControllerConfig, LMConfig, RetargetConfig, RKNNConfig
 from rknn_torch.control.features import FeatureSpec
 from rknn_torch.control.network import RKNNNetwork
 from rknn_torch.control.pid_embedding import embed_pi, features_for_pi
@@ -89,8 +89,12 @@ def test_the_network_alone_tracks_the_nominal_staircase(plant_name):
         steps=int(ref["steps"]),
         param_amplitude={},
     )
-    cc = ControllerConfig(
-        neurons=S, features=list(names), correction=False, lm=LMConfig(epsilon=float("inf"))
+    cc = ControllerConfig(  # the network alone: no LM step, no δu, no retarget
+        neurons=S,
+        features=list(names),
+        correction=False,
+        lm=LMConfig(epsilon=float("inf")),
+        retarget=RetargetConfig(patience=0),
     )
     ctrl = sc.controller(RKNNConfig(controller=cc), theta0=embed_pi(plant, names, S))
     tr = sc.simulate(ctrl).run(sc.steps)
