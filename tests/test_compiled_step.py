@@ -177,6 +177,7 @@ def test_the_parameter_estimate_is_one_tensor_after_reset_and_after_a_load():
     assert obs.p_hat is obs.estimator.p and torch.equal(obs.p_hat, state["observer"]["p_hat"])
 
 
+@pytest.mark.slow  # 11 s; CI runs it with the slow compiled-step tests
 def test_the_van_de_vusse_step_with_its_retarget_compiles_into_one_graph():
     # the reactor's default controller tracks its steady-state target and may jump (retarget):
     # both inside the one graph (aot_eager: the traced graph without code generation)
