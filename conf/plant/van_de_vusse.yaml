@@ -21,6 +21,7 @@ constant:
   value: [1.0, 407.25]
   steps: 1000
 # pretraining (pretrain.fit_start=pi): six neurons — on the reactor's validation staircases the
-# selected fit lowers the early δu share to 0.71× the cold start's with six, 0.79× with four (a
-# PI pair per output) (docs/pretraining.md)
+# selected fit lowered the early δu share to 0.71× the cold start's with six, 0.79× with four (a
+# PI pair per output), measured before the reactor's retarget; with it the selection refuses
+# every fit (the best, 0.72×, is 6 % worse in one validation environment) (docs/pretraining.md)
 pretrain_neurons: 6
