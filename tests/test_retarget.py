@@ -16,13 +16,14 @@ import pytest
 import torch
 from scipy.optimize import fsolve
 
+from rknn_torch.app.runner import summary
 from rknn_torch.config import RetargetConfig, RKNNConfig
 from rknn_torch.control import RKNNController
 from rknn_torch.control.retarget import Retarget, SteadyTarget
 from rknn_torch.plants import make_plant
 from rknn_torch.plants.steady import solve_steady_state
 from rknn_torch.scenarios.cases import Case
-from rknn_torch.sim import Simulation
+from rknn_torch.sim import Simulation, compute_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("stress", ROOT / "scripts" / "stress.py")
@@ -130,6 +131,9 @@ def test_a_van_de_vusse_step_that_parks_on_the_wrong_branch_reaches_its_set_poin
         assert ("retargets" in ctrl.counters()) == bool(patience)
         if patience:
             assert int(ctrl.counters()["retargets"][i]) >= 1
+            m = compute_metrics(traj, plant)  # the printed summary says so, with the count
+            jumps = int(ctrl.counters()["retargets"].sum())
+            assert f"retargets: {jumps} jumps" in summary({**m, "wall_s": 0.0}, "out")
     assert rel[0] > 0.01, rel  # parked without the jump
     assert rel[3] < 0.01, rel  # reached with it
 

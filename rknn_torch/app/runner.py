@@ -718,6 +718,12 @@ def summary(metrics: dict, out_dir: Path) -> str:
         f"  loop time per step: median {lm['median']:.2f} ms, max {lm['max']:.2f} ms; "
         f"non-finite steps {metrics['nonfinite_steps']['worst']:.0f}, bound violations {metrics['bound_violations']['worst']:.0f}"
     )
+    jumps = metrics.get("counters", {}).get("retargets", {})
+    if jumps.get("worst", 0.0) > 0:  # not a fault: the loop left a parked set-point (docs/robustness.md)
+        lines.append(
+            f"  retargets: {round(jumps['mean'] * metrics['batch'])} jumps to the model's steady-state input "
+            f"(worst environment {jumps['worst']:.0f}): the K-step objective parked off a set-point"
+        )
     lines.extend(warnings(metrics))
     lines.append(f"  files: {os.fspath(out_dir)}")
     return "\n".join(lines)
