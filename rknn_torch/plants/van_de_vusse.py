@@ -146,8 +146,9 @@ class VanDeVusse(Plant):
     # steps; jumping to the model's steady input lifts the stress study from 62 % to 99.2 %
     # (rknn_torch/control/retarget.py, docs/robustness.md)
     retarget_patience = 3
-    # the unclamped prediction of an input just outside the box diverged 16 times in the stress
-    # study (negative F/V); clamped to 5 % outside it, never (docs/robustness.md)
+    # the unclamped prediction of the network's input outside the box diverged 16 times in the
+    # stress study, in the first steps after a set-point change; clamped to 5 % outside the box,
+    # never (docs/robustness.md)
     prediction_margin = 0.05
     # the box random set-points are drawn from (the stress study keeps those whose steady state has
     # every input ≥ 5 % of its range inside its bounds: F/V's range is 20× its operating values, so
