@@ -102,7 +102,7 @@ class Plant(nn.Module):
                          plant's reachable states (documented and tested per plant).
         prediction_margin: the RK-NN controller's default ``controller.prediction_margin``: None
                          (the paper's unclamped K-step prediction) unless the model diverges for
-                         inputs just outside the box, as the Van de Vusse reactor's does (0.05).
+                         inputs outside the box, as the Van de Vusse reactor's does (0.05).
         retarget_patience: the RK-NN controller's default ``controller.retarget.patience``
                          (:mod:`rknn_torch.control.retarget`): 0 (off) unless the plant's
                          short-horizon objective is known to park off its set-points, as the
