@@ -83,7 +83,7 @@ def _x_scale(plant: Plant, like: torch.Tensor) -> torch.Tensor:
     alike); the 1e-2 keeps a state documented at 0 from a zero scale. Fixed per plant, not per
     guess, so residuals of different guesses and restarts are comparable.
     """
-    return torch.tensor(plant.x0, dtype=like.dtype, device=like.device).abs() + 1e-2
+    return plant.as_tensor(plant.x0, like).abs() + 1e-2
 
 
 def _scaled_system(plant: Plant, x, u, p, ys, xs):
@@ -159,7 +159,7 @@ def _damped_step(plant: Plant, z, r, jac, p, ys, xs) -> torch.Tensor:
     """One step of :func:`_newton` from ``z (M, n)`` with the residual ``r`` and its Jacobian
     ``jac`` there: the capped Newton step, then the backtracking line search (no host sync)."""
     nx, n = plant.n_x, z.shape[1]
-    alphas = torch.tensor(LINE_SEARCH, dtype=z.dtype, device=z.device)
+    alphas = plant.as_tensor(LINE_SEARCH, z)
     S, M = alphas.numel(), z.shape[0]
     dz = torch.linalg.solve_ex(jac, -r.unsqueeze(-1))[0].squeeze(-1)
     dz = torch.where(torch.isfinite(dz), dz, torch.zeros_like(dz))
