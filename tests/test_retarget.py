@@ -62,8 +62,7 @@ def _retarget(patience=3, distance=0.05):
     plant = make_plant("van_de_vusse")
     x0, u0 = plant.steady_state(1, torch.float64)
     rt = Retarget(plant, RetargetConfig(patience=patience, distance=distance), x0, u0)
-    rt.target.ok[:] = True
-    rt.u_ss = plant.scale_u(u0)  # the target: the documented input
+    rt.target.ok[:] = True  # the target: the documented input, converged
     return rt, plant.scale_u(u0)[0].tolist()
 
 
@@ -151,7 +150,7 @@ def test_the_retarget_state_is_saved_and_restored_with_the_controller():
     for _ in range(5):
         a.step(y, r)
     state = a.state_dict()
-    assert set(state["retarget"]) == {"r_last", "run", "err_start", "recovering", "count", "u_ss", "target"}
+    assert set(state["retarget"]) == {"r_last", "run", "err_start", "recovering", "count", "target"}
     b = fresh()
     b.load_state_dict(state)
     for _ in range(3):

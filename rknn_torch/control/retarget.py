@@ -108,7 +108,6 @@ class Retarget:
         self.err_start = torch.zeros(B, dtype=dt, device=dev)  # worst relative error at its start
         self.recovering = torch.zeros(B, dtype=torch.bool, device=dev)
         self.count = torch.zeros(B, dtype=torch.long, device=dev)  # jumps (counters: "retargets")
-        self.u_ss = plant.scale_u(u0)
 
     @staticmethod
     def patience(plant: Plant, config: RetargetConfig) -> int:
@@ -120,10 +119,14 @@ class Retarget:
         """On for square plants with a patience > 0."""
         return Retarget.patience(plant, config) > 0 and plant.n_u == plant.n_y
 
+    @property
+    def u_ss(self) -> torch.Tensor:
+        """The target's current input ``(B, n_u)``, scaled."""
+        return self.plant.scale_u(self.target.u)
+
     def track(self, r: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """Advance u_ss towards ``r (B, n_y)`` physical; returns it ``(B, n_u)`` scaled."""
-        self.u_ss, _ = self.target.update(r, p)
-        return self.u_ss
+        return self.target.update(r, p)[0]
 
     def row_weight(self, like: torch.Tensor) -> torch.Tensor:
         """√w per environment ``(B, 1)``: √weight while recovering, 0 otherwise."""
@@ -150,7 +153,7 @@ class Retarget:
         return jump
 
     # ---- state -------------------------------------------------------------------------------
-    _OWN = ("r_last", "run", "err_start", "recovering", "count", "u_ss")
+    _OWN = ("r_last", "run", "err_start", "recovering", "count")
     _TARGET = ("x", "u", "ok")
 
     def state_dict(self) -> dict:
