@@ -71,7 +71,7 @@ class PlantSimulator:
             try:
                 return self._compiled_advance(x, u, p)
             except Exception as err:  # noqa: BLE001 - any compile failure: integrate eagerly, say so once
-                self._compiled_advance: Callable | None = None  # compile()
+                self._compiled_advance = None
                 warn_compile_failed("plant simulation", err, "integrating eagerly")
         return self._advance(x, u, p)
 
