@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .ops import baddbmm
+
 Dynamics = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
@@ -189,7 +191,7 @@ def rk_advance_sensitivity(
         elif eye_start and i == 0:
             dk = fx
         else:
-            dk = fx @ si if fw is None else torch.baddbmm(fw, fx, si)
+            dk = fx @ si if fw is None else baddbmm(fw, fx, si)
         ks.append(f)
         dks.append(dk)
     return rk_combine(x, ks, tableau.b, h), rk_combine(s, dks, tableau.b, h)

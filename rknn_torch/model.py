@@ -23,6 +23,7 @@ from torch import nn
 
 from ._checks import check_shape
 from .integrators import RK4, ButcherTableau, get_tableau, rk_advance, rk_advance_sensitivity
+from .ops import baddbmm
 from .plants.base import HeldDynamics, Plant
 
 
@@ -145,7 +146,7 @@ class RKModel(nn.Module):
             else:
                 y, H, gu = plant.g_jac(x, u)
                 ys.append(y)
-                dys.append(H @ s if gu is None else torch.baddbmm(gu, H, s))
+                dys.append(H @ s if gu is None else baddbmm(gu, H, s))
         return torch.stack(xs, dim=1), torch.stack(ys, dim=1), torch.stack(dys, dim=1)
 
     def checked_rollout(

@@ -72,7 +72,26 @@ from ..ops import finite_rows, sum_last
 __all__ = ["RKEKF", "validate_covariance"]
 
 
-def spd_solve(S: torch.Tensor, L: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+def spd_factor(S: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """The Cholesky factor of ``S (B, n, n)`` and where it exists: ``(L, ok (B,))``.
+
+    Eager steps call ``torch.linalg.cholesky_ex``. While ``torch.compile`` traces (the compiled
+    step) and n ≤ 2, where :func:`spd_solve` uses its closed form and never reads L, the factor is
+    not formed (``L`` is None) and positive definiteness is Sylvester's criterion on finite
+    entries — s₁₁ > 0 and det S > 0 — in place of a LAPACK call that cannot be fused.
+    """
+    n = S.shape[-1]
+    if torch.compiler.is_compiling() and n <= 2:
+        a = S[:, 0, 0]
+        ok = (a > 0) & finite_rows(S)
+        if n == 2:
+            ok = ok & (a * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0] > 0)
+        return None, ok
+    L, info = torch.linalg.cholesky_ex(S)
+    return L, (info == 0) & finite_rows(L)
+
+
+def spd_solve(S: torch.Tensor, L: torch.Tensor | None, rhs: torch.Tensor) -> torch.Tensor:
     """``S⁻¹ rhs`` for symmetric positive definite ``S (B, n, n)`` with Cholesky factor ``L``.
 
     For n ≤ 2 (both paper plants measure two outputs) the closed form — 1/s, or the adjugate
@@ -313,12 +332,12 @@ class RKEKF:
         PHt = P_pr @ H.transpose(1, 2)  # (B, n_x, n_y)
         S = H @ PHt + self.R
         S = 0.5 * (S + S.transpose(1, 2))
-        L, info = torch.linalg.cholesky_ex(S)
-        chol_ok = (info == 0) & finite_rows(L)
+        L, chol_ok = spd_factor(S)
         # Environments whose S failed get an identity factor, so no NaN enters the arithmetic;
         # their results are discarded below.
-        eye_y = torch.eye(self.n_y, dtype=S.dtype, device=S.device)
-        L = torch.where(chol_ok[:, None, None], L, eye_y)
+        if L is not None:
+            eye_y = torch.eye(self.n_y, dtype=S.dtype, device=S.device)
+            L = torch.where(chol_ok[:, None, None], L, eye_y)
         # one solve for both S⁻¹ H P (the gain) and S⁻¹ ν (the NIS)
         sol = spd_solve(S, L, torch.cat([PHt.transpose(1, 2), nu.unsqueeze(-1)], dim=2))
         K = sol[:, :, : self.n_x].transpose(1, 2)  # P Hᵀ S⁻¹, (B, n_x, n_y)

@@ -72,6 +72,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..ops import baddbmm
 from .base import HeldDynamics, Plant, Signal
 from .registry import register_plant
 
@@ -247,7 +248,7 @@ class HeldVanDeVusse(HeldDynamics):
         r = k * conc
         diff = self.feed - x
         base = torch.addcmul(self.heat, self.dil, diff)
-        f = torch.baddbmm(base.unsqueeze(1), r.unsqueeze(1), self.W).squeeze(1)
+        f = baddbmm(base.unsqueeze(1), r.unsqueeze(1), self.W).squeeze(1)
         return f, t_safe, arr, k, conc, r, diff
 
     def f(self, x: torch.Tensor) -> torch.Tensor:
@@ -277,7 +278,7 @@ class HeldVanDeVusse(HeldDynamics):
         eye = self.plant.as_tensor(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), x)
         neg_dil = self._const("neg_dil", lambda: -self.dil.unsqueeze(-1) * eye)  # −F/V I
         w_t = self._const("w_t", lambda: self.W.transpose(1, 2).contiguous())  # a view: copied by each bmm
-        fx = torch.baddbmm(neg_dil, w_t, dr)  # Wᵀ ∂r/∂x − F/V I
+        fx = baddbmm(neg_dil, w_t, dr)  # Wᵀ ∂r/∂x − F/V I
         if wrt == "x":
             return f, fx, None
         if wrt == "u":
