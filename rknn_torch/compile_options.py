@@ -13,6 +13,13 @@ The pass reads its CPU limits into module globals when inductor first imports it
 :func:`small_matmul_options` sets those globals too, for the whole process (another model
 compiled with ``decompose_mm_pass`` on would see them). That reaches into a private module: where
 a torch build lacks it, the step compiles without the rewrite (slower, the same results).
+
+What inductor cannot fuse at all are library calls: the batched LU, Cholesky and ``baddbmm`` of
+2 × 2 and 3 × 3 matrices. While a graph is traced, the step's small solves, its definiteness
+check and ``baddbmm`` take elementwise forms instead (:func:`rknn_torch.ops.solve`,
+:func:`rknn_torch.ops.baddbmm`, :func:`rknn_torch.estimation.ekf.spd_factor`), which halved the
+compiled three-tank step at B = 16 384 (docs/performance.md); eager steps keep the library calls.
+On the CPU the graph's kernels are called from C++ (:func:`cpu_wrapper_options`).
 """
 
 from __future__ import annotations
@@ -45,16 +52,31 @@ def small_matmul_options() -> dict[str, Any]:
     return {"post_grad_fusion_options": {"decompose_mm_pass": limits}}
 
 
-def compile_graph(fn: Callable, **options) -> Callable:
+def compile_graph(fn: Callable, device: Any = None, **options) -> Callable:
     """``torch.compile(fn)`` as one graph (``fullgraph=True``: a graph break is an error, not a
-    silent slow path), static shapes, and with inductor the small-matmul rewrite above;
+    silent slow path), static shapes, and with inductor the small-matmul rewrite above and, for a
+    graph on the CPU (``device``), inductor's C++ wrapper (:func:`cpu_wrapper_options`);
     ``options`` override (``backend=``, ``options=``, …)."""
     import torch
 
     options = {"fullgraph": True, "dynamic": False, **options}
     if options.get("backend", "inductor") == "inductor" and "mode" not in options:
-        options["options"] = {**small_matmul_options(), **options.get("options", {})}
+        cpu = device is not None and torch.device(device).type == "cpu"
+        inductor = {**small_matmul_options(), **(cpu_wrapper_options() if cpu else {})}
+        options["options"] = {**inductor, **options.get("options", {})}
     return torch.compile(fn, **options)
+
+
+def cpu_wrapper_options() -> dict[str, Any]:
+    """Inductor options for a graph on the CPU: the C++ wrapper (``cpp_wrapper``).
+
+    By default inductor calls its kernels from generated Python, one buffer allocation and one
+    call per kernel; at B = 1, where a compiled step is a few hundred tiny kernels, that Python
+    is most of the step. The C++ wrapper makes the same calls from C++: measured on the
+    three-tank step at B = 1 (float64, one thread, interleaved processes), 0.53–0.63 ms against
+    0.69–0.76 ms per controller step, the same at B = 16 384, and no longer to compile. Not set
+    for CUDA graphs, where it has not been measured here."""
+    return {"cpp_wrapper": True}
 
 
 def warn_compile_failed(what: str, err: BaseException, instead: str) -> None:

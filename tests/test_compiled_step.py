@@ -197,3 +197,25 @@ def test_the_van_de_vusse_step_with_its_retarget_compiles_into_one_graph():
         err = relative_error(getattr(got, name), getattr(ref, name))
         assert err < 1e-9, f"{name}: compiled vs eager, relative error {err:.1e}"
     torch.testing.assert_close(ctrl.retarget.target.u, eager.retarget.target.u, rtol=1e-9, atol=0)
+
+
+def test_a_cpu_graph_gets_inductors_cpp_wrapper_and_other_devices_do_not(monkeypatch):
+    from rknn_torch import compile_options
+
+    seen = []
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: seen.append(kw) or fn)
+    compile_options.compile_graph(lambda x: x, "cpu")
+    compile_options.compile_graph(lambda x: x, None)
+    compile_options.compile_graph(lambda x: x, torch.device("cuda", 0))
+    compile_options.compile_graph(lambda x: x, "cpu", options={"cpp_wrapper": False})
+    compile_options.compile_graph(lambda x: x, "cpu", backend="aot_eager")
+    wrapper = [kw.get("options", {}).get("cpp_wrapper") for kw in seen]
+    assert wrapper == [True, None, None, False, None]
+    assert all(kw["fullgraph"] and kw["dynamic"] is False for kw in seen)
+    # the controller and the plant simulation pass their device
+    plant = make_plant("three_tank")
+    ctrl = rk.RKNNController(plant, batch=1)
+    ctrl.compile()
+    sim = PlantSimulator(plant, plant.nominal_params()).compile()
+    assert [kw.get("options", {}).get("cpp_wrapper") for kw in seen[-2:]] == [True, True]
+    assert sim._compiled_advance is not None and ctrl._compiled_core is not None

@@ -324,7 +324,7 @@ class ControllerBase:
             raise ValueError(
                 f"{self.name}: this controller's step cannot be compiled ({self.not_compilable_because})"
             )
-        self._compiled_core = compile_graph(fresh_method(self, "_core"), **options)
+        self._compiled_core = compile_graph(fresh_method(self, "_core"), self.device, **options)
         return self
 
     # ---- what a subclass provides --------------------------------------------------------------

@@ -89,7 +89,8 @@ class PlantSimulator:
         does the controller's step: one graph, the same inductor options, one warning and eager
         integration if compiling fails. Not bit-identical to the eager integration (inductor
         reorders floating-point operations); returns self."""
-        self._compiled_advance = compile_graph(self._advance, **options)
+        device = None if callable(self.params) else self.params.device
+        self._compiled_advance = compile_graph(self._advance, device, **options)
         return self
 
     def measure(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
