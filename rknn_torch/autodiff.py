@@ -115,7 +115,10 @@ class CompiledJacobians:
     B = 16 384 (hand 5.3), within 1e-13 of them (``scripts/bench_autodiff.py``). Each
     (wrt, shapes, dtype, device) compiles once per plant instance, 2–5 s on a CPU, with static
     shapes (a run's shapes do not change); each key gets its own code object, so Dynamo's
-    per-function recompile limit never falls back silently.
+    per-function recompile limit never falls back silently. The ``f`` it returns is the compiled
+    graph's: equal to the eager ``f`` in float64 on the machines measured, while in float32
+    inductor's ``sqrt`` differed from the eager kernel's by an ulp on an AVX2 CPU
+    (``tests/test_plants.py`` allows a few ulps there).
 
     It runs eagerly (:func:`torch_func_f_jac`, the earlier default, bit for bit) where a compiled
     graph cannot serve: an argument that requires grad or is wrapped by a ``torch.func``
