@@ -67,7 +67,7 @@ import torch
 from .._checks import check_float, check_shape
 from ..jacobians import check_method, output_jacobian, state_jacobian
 from ..model import RKModel, expand_params
-from ..ops import finite_rows, sum_last
+from ..ops import finite_rows, solve_small, sum_last
 
 __all__ = ["RKEKF", "validate_covariance"]
 
@@ -95,19 +95,14 @@ def spd_solve(S: torch.Tensor, L: torch.Tensor | None, rhs: torch.Tensor) -> tor
     """``S⁻¹ rhs`` for symmetric positive definite ``S (B, n, n)`` with Cholesky factor ``L``.
 
     For n ≤ 2 (both paper plants measure two outputs) the closed form — 1/s, or the adjugate
-    over the determinant — replaces ``torch.cholesky_solve``, whose batched call costs ~10 ms at
+    over the determinant (:func:`rknn_torch.ops.solve_small`; S is exactly symmetric, so it is
+    the symmetric formula) — replaces ``torch.cholesky_solve``, whose batched call costs ~10 ms at
     B = 16 384 for 2 × 2 systems on this CPU against well under 1 ms for the formula; the
     accuracy is the same order (relative error ~cond(S)·ε). Larger n uses ``L`` (unused for
     n ≤ 2). The result is meaningful only where S is positive definite (the caller's ``chol_ok``).
     """
-    n = S.shape[-1]
-    if n == 1:
-        return rhs / S
-    if n == 2:
-        a, b, d = S[:, 0:1, 0:1], S[:, 0:1, 1:2], S[:, 1:2, 1:2]
-        det = a * d - b * b
-        r0, r1 = rhs[:, 0:1], rhs[:, 1:2]
-        return torch.cat([d * r0 - b * r1, a * r1 - b * r0], dim=1) / det
+    if S.shape[-1] <= 2:
+        return solve_small(S, rhs)
     return torch.cholesky_solve(rhs, L)
 
 
