@@ -62,6 +62,8 @@ def test_the_composed_default_run_config_equals_the_schema_defaults():
         "faults",
         "checkpoint_every",
         "resume",
+        "compile",
+        "inference_mode",
     ):
         assert cfg[key] == want[key], f"{key}: composed {cfg[key]!r} ≠ schema {want[key]!r}"
 

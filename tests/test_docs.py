@@ -96,6 +96,8 @@ def short(cmd: str, tmp: Path) -> list[str]:
     elif script in ("scripts/bench.py", "scripts/bench_autodiff.py"):  # toy sizes, the same threads
         threads = rest[rest.index("--threads") : rest.index("--threads") + 2] if "--threads" in rest else []
         rest = ["--smoke", "--out", str(tmp / "out"), *threads]
+    elif script == "scripts/bench_ab.py":  # two blocks of two steps each
+        rest = [a for a in rest if a != "--out"] + ["--blocks", "2", "--block-steps", "2", "--warmup", "1"]
     elif script == "scripts/stress.py":
         rest += [
             "--batch",

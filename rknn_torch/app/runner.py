@@ -412,6 +412,8 @@ def build_simulation(
         seed=int(cfg["seed"]),
         env_ids=env_ids,
     )
+    if hasattr(ctrl, "inference_mode"):  # a controller of the ControllerBase family
+        ctrl.inference_mode = bool(cfg.get("inference_mode", True))
     if cfg.get("compile"):  # the controller's step and the simulated plant's sampling period
         if not getattr(ctrl, "compilable", False):
             why = getattr(ctrl, "not_compilable_because", "") or "it has no compile()"

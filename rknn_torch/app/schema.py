@@ -125,6 +125,8 @@ class RunConfig(CommonConfig):
     batch: int = 1
     # torch.compile the controller's step and the plant simulation (docs/performance.md)
     compile: bool = False
+    # the eager controller step under torch.inference_mode (ControllerBase.inference_mode)
+    inference_mode: bool = True
     grid: GridConfig = field(default_factory=GridConfig)
     faults: list[FaultConfig] = field(default_factory=list)  # injected sensor/actuator faults
     checkpoint_every: int = 500  # save the whole loop state every n steps (0 = never)

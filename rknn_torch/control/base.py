@@ -14,6 +14,7 @@ coordinates inside — u ∈ [0, 1] by its bounds, y by the plant's ``y_offset``
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -126,6 +127,14 @@ class ControllerBase:
     needs_state = False
     name = "controller"
     not_compilable_because: ClassVar[str] = ""
+    inference_mode: bool = True
+    """Run the eager step under ``torch.inference_mode()``: no autograd bookkeeping on any op
+    (measured: 1.3× faster per step at B = 1, docs/performance.md), the same numbers bit for bit.
+    The state the step leaves (``theta``, ``x_hat``, …) is then made of inference tensors: read
+    them, replace them (``ctrl.theta = new``), save and load them (``state_dict`` clones into
+    normal tensors), but an in-place edit outside the mode (``ctrl.theta[0, 3] = 0``) is torch's
+    ``RuntimeError``; set False (per instance) for normal tensors and the step as it was. A
+    compiled step (:meth:`compile`) never uses it: its graph's inputs stay normal tensors."""
     """Why :meth:`compile` cannot serve this controller (a law that calls outside torch); empty: it can."""
 
     def __init__(
@@ -242,7 +251,10 @@ class ControllerBase:
         else:
             state = None  # only a needs_state controller without an observer reads it
         args = (y, r_s, state, n == 0)
-        if self._compiled_core is None or n == 0:
+        if self._compiled_core is None:
+            with torch.inference_mode() if self.inference_mode else contextlib.nullcontext():
+                u_star, x_hat, out, times = self._core(*args, r=r)
+        elif n == 0:  # eager, but its state feeds the graph: normal tensors
             u_star, x_hat, out, times = self._core(*args, r=r)
         else:
             try:
