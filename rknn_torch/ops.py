@@ -63,6 +63,26 @@ def finite_rows(x: torch.Tensor) -> torch.Tensor:
     return torch.isfinite(flat @ _ones(flat.shape[1], flat))
 
 
+ONE_BY_ONE_BATCH = 2048
+"""From this batch size on, an eager step evaluates a set of candidates — δu's box faces
+(:func:`rknn_torch.control.objective.bounded_correction`), the damping fractions of the
+steady-state Newton step (:func:`rknn_torch.plants.steady.newton_step`) — one candidate after the
+other, keeping a running best, instead of all of them in one batched call. The numbers are the
+same bit for bit (each candidate is computed by the same ops on the same rows; the running best
+keeps the first of equal values, as ``argmin`` and ``argmax`` do); the working set is one
+candidate's instead of all of theirs. Measured at B = 16 384 (float64, one thread): the batched
+box faces held 1.3 KiB per environment at the peak of a three-tank step and the ten line-search
+candidates 5.3 KiB at the peak of a Van de Vusse step, and the loop was as fast or faster; below
+this size the loop's extra dispatches cost more time than the memory is worth."""
+
+
+def one_by_one(batch: int) -> bool:
+    """Whether a candidate set over ``batch`` environments is evaluated one candidate at a time
+    (:data:`ONE_BY_ONE_BATCH`; never while ``torch.compile`` traces, where the batched form is one
+    fused graph)."""
+    return batch >= ONE_BY_ONE_BATCH and not torch.compiler.is_compiling()
+
+
 SMALL_SOLVE = 2
 """Inside a compiled graph, :func:`solve` of ``n × n`` systems with n up to this is a closed form."""
 

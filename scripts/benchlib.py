@@ -304,6 +304,16 @@ def load_warning(machine: dict, threads: int) -> str | None:
     return None
 
 
+ALLOCATOR_VARS = ("GLIBC_TUNABLES", "LD_PRELOAD")
+"""Environment variables that change the C allocator, reported with the memory (besides ``MALLOC_*``)."""
+
+
+def allocator_env() -> dict[str, str]:
+    """The environment's allocator settings (``MALLOC_*``, ``GLIBC_TUNABLES``, ``LD_PRELOAD``): the
+    resident memory of a run depends on them as much as on its tensors (docs/performance.md, Memory)."""
+    return {k: v for k, v in sorted(os.environ.items()) if k.startswith("MALLOC_") or k in ALLOCATOR_VARS}
+
+
 def machine_info(device: str = "cpu") -> dict:
     """Platform, CPU, memory, torch build and threads, load average now."""
     usable = usable_cpus()
@@ -320,6 +330,7 @@ def machine_info(device: str = "cpu") -> dict:
         "cuda_available": torch.cuda.is_available(),
         "device": device,
         "load_average_start": load_average(),
+        "allocator_env": allocator_env(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S %z"),
     }
     if device.startswith("cuda") and torch.cuda.is_available():
@@ -1074,6 +1085,14 @@ def markdown_report(results: dict) -> str:
             "",
             f"Method: {mem.get('method', '')}. Cells: KiB per environment "
             "((peak(B) − peak(1)) / (B − 1)) and the peak in MiB; the B = 1 column is the reference peak.",
+            "",
+            "Allocator: "
+            + (
+                ", ".join(f"{k}={v}" for k, v in alloc.items())
+                if (alloc := (results.get("machine") or {}).get("allocator_env"))
+                else "the C library's defaults"
+            )
+            + " (a resident peak counts the freed memory the allocator keeps, not only live tensors).",
             "",
         ]
         rows = []

@@ -178,6 +178,28 @@ def test_memory_per_environment_is_the_increment_over_the_rows_b1_point():
     assert [q["kib_per_env"] for q in row["points"]] == [None, 50.0]
 
 
+def test_the_report_names_the_allocator_settings_it_ran_under(monkeypatch):
+    """The resident peak depends on the C allocator's settings (``MALLOC_MMAP_THRESHOLD_`` and
+    friends): the machine description and the memory table say which were set, or that none was."""
+    for k in [k for k in __import__("os").environ if k.startswith("MALLOC_") or k in bench.ALLOCATOR_VARS]:
+        monkeypatch.delenv(k)
+    assert bench.machine_info()["allocator_env"] == {}
+    monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "131072")
+    machine = bench.machine_info()
+    assert machine["allocator_env"] == {"MALLOC_MMAP_THRESHOLD_": "131072"}
+    point = {"plant": "a", "dtype": "float64", "jacobian": "structured", "device": "cpu", "status": "ok"}
+    mem = bench.memory_table(
+        [{**point, "batch": 1, "peak_rss_kib": 1e5}, {**point, "batch": 9, "peak_rss_kib": 2e5}]
+    )
+    mem["method"] = "fresh subprocess per point, ru_maxrss"
+    text = bench.markdown_report({"machine": machine, "settings": {"smoke": False}, "memory": mem})
+    assert "Allocator: MALLOC_MMAP_THRESHOLD_=131072 " in text
+    text = bench.markdown_report(
+        {"machine": {**machine, "allocator_env": {}}, "settings": {"smoke": False}, "memory": mem}
+    )
+    assert "Allocator: the C library's defaults " in text
+
+
 def test_options_reject_unknown_values():
     with pytest.raises(ValueError, match="isolate"):
         bench.BenchOptions(isolate="threads").validate()

@@ -134,3 +134,39 @@ def test_recovery_can_be_switched_off():
     ctrl = rk.RKNNController("three_tank", cfg)
     rk.Simulation(ctrl, rk.Case(), rk.Constant((0.2, 0.15))).run(3)
     assert int(ctrl.counters()["recoveries"].sum()) == 0
+
+
+@pytest.mark.parametrize("R", [1, 2, 3])
+def test_the_projected_correction_is_the_bounded_least_squares_step_face_by_face_as_batched(R, monkeypatch):
+    """bounded_correction against scipy's bounded least squares (``lsq_linear`` on [J_m; √η I],
+    [−ê; 0] with lo ≤ δ ≤ hi), and its two ways of comparing the faces — all 3^R in one batched
+    solve (small B) and one after the other (large B, less memory) — bit for bit the same."""
+    from scipy.optimize import lsq_linear
+
+    import rknn_torch.ops as ops
+    from rknn_torch.control import objective as ob
+
+    g = torch.Generator().manual_seed(R)
+    B = 48
+    jm = torch.randn(B, 10, R, generator=g, dtype=torch.float64)
+    jm[3] = 0.0  # no effect inside the horizon: only η keeps the step defined
+    scale = torch.logspace(-2, 1, B, dtype=torch.float64).unsqueeze(-1)  # small steps to large ones
+    e = scale * torch.randn(B, 10, generator=g, dtype=torch.float64)
+    u = 1.4 * torch.rand(B, R, generator=g, dtype=torch.float64) - 0.2  # some start outside the box
+    u[5] = torch.tensor([0.0, 1.0, 0.0][:R], dtype=torch.float64)  # on the bounds
+    monkeypatch.setattr(ops, "ONE_BY_ONE_BATCH", 10**9)
+    batched = ob.bounded_correction(e, jm, u)
+    monkeypatch.setattr(ops, "ONE_BY_ONE_BATCH", 1)
+    one_by_one = ob.bounded_correction(e, jm, u)
+    assert torch.equal(batched, one_by_one)
+    m = jm.transpose(1, 2) @ jm
+    eta = 1e-8 * (1.0 + torch.diagonal(m, dim1=1, dim2=2).sum(-1) / R)
+    at_bound = 0
+    for b in range(B):
+        a = torch.cat([jm[b], eta[b].sqrt() * torch.eye(R, dtype=torch.float64)]).numpy()
+        rhs = torch.cat([-e[b], torch.zeros(R, dtype=torch.float64)]).numpy()
+        lo, hi = (-u[b]).numpy(), (1.0 - u[b]).numpy()
+        ref = lsq_linear(a, rhs, bounds=(lo, hi), method="bvls", tol=1e-14).x
+        at_bound += int(((ref <= lo + 1e-12) | (ref >= hi - 1e-12)).any())
+        torch.testing.assert_close(one_by_one[b], torch.from_numpy(ref), rtol=1e-7, atol=1e-8)
+    assert 0 < at_bound < B, "the sample has steps at a bound and steps inside"

@@ -402,3 +402,63 @@ def test_steady_state_gain_is_batched():
     G = steady_state_gain(plant, st.x, st.u)
     assert G.shape == (2, 2, 2)
     torch.testing.assert_close(G[1], steady_state_gain(plant, st.x[1], st.u[1])[0])
+
+
+@pytest.mark.parametrize("plant", [ThreeTank(), VanDeVusse()], ids=["three_tank", "van_de_vusse"])
+def test_the_line_search_one_fraction_at_a_time_equals_the_batched_search(plant, monkeypatch):
+    """From ``ops.ONE_BY_ONE_BATCH`` environments on, the Newton step's backtracking tries its
+    fractions one after the other (a tenth of the memory): the same step bit for bit as all
+    fractions in one batched call — including a non-finite start and (Van de Vusse) environments
+    where no fraction passes the Armijo test, so the least residual is kept — and each step is the
+    rule's own choice, recomputed here environment by environment."""
+    import rknn_torch.ops as ops
+    from rknn_torch.plants.steady import LINE_SEARCH, newton_step
+
+    g = torch.Generator().manual_seed(3)
+    M = 64
+    x0 = torch.tensor(plant.x0, dtype=F64).expand(M, -1)
+    x = x0 * (1 + 0.3 * torch.randn(M, plant.n_x, generator=g, dtype=F64))
+    u = plant.unscale_u(torch.rand(M, plant.n_u, generator=g, dtype=F64))
+    y = plant.g(x0 * (1 + 0.2 * torch.randn(M, plant.n_x, generator=g, dtype=F64)), u)
+    p = plant.nominal_params().to(F64).expand(M, -1)
+    x[5] = float("nan")
+    monkeypatch.setattr(ops, "ONE_BY_ONE_BATCH", 10**9)
+    batched = newton_step(plant, x, u, y, p)
+    monkeypatch.setattr(ops, "ONE_BY_ONE_BATCH", 1)
+    looped = newton_step(plant, x, u, y, p)
+    for a, b in zip(batched, looped, strict=True):
+        assert torch.equal(torch.nan_to_num(a), torch.nan_to_num(b)) and torch.equal(a.isnan(), b.isnan())
+    # the rule, environment by environment, in plain Python: the capped Newton step from the
+    # module's residual and Jacobian, then the first fraction that lowers ‖r‖ by 1 − 1e-4 α,
+    # else the fraction of least ‖r‖
+    from rknn_torch.plants.steady import _scaled_system
+
+    xs = torch.tensor(plant.x0, dtype=F64).abs() + 1e-2
+    ys = plant.scale_y(y)
+    z_new = torch.cat([batched[0] / xs, plant.scale_u(batched[1])], dim=1)
+    passed = fallback = 0
+    for i in range(M):
+        if i == 5:
+            continue
+        xi, ui, pi, ysi = x[i : i + 1], u[i : i + 1], p[i : i + 1], ys[i : i + 1]
+        r, jac = _scaled_system(plant, xi, ui, pi, ysi, xs)
+        dz = torch.linalg.solve(jac[0], -r[0])
+        dz = dz * min(1.0, 0.5 / float(dz.abs().max()))
+        z0 = torch.cat([xi / xs, plant.scale_u(ui)], dim=1)[0]
+
+        def norm(z, pi=pi, ysi=ysi):
+            xc, uc = (z[: plant.n_x] * xs).unsqueeze(0), plant.unscale_u(z[plant.n_x :].unsqueeze(0))
+            rc = torch.cat(
+                [plant.f(xc, uc, pi) * plant.T_s / xs, plant.scale_y(plant.g(xc, uc)) - ysi], dim=1
+            )
+            v = float(rc.norm())
+            return v if np.isfinite(v) else np.inf
+
+        norms = [norm(z0 + a * dz) for a in LINE_SEARCH]
+        ok = [n <= (1 - 1e-4 * a) * float(r.norm()) for n, a in zip(norms, LINE_SEARCH, strict=True)]
+        k = ok.index(True) if any(ok) else int(np.argmin(norms))
+        passed, fallback = passed + any(ok), fallback + (not any(ok))
+        torch.testing.assert_close(z_new[i], z0 + LINE_SEARCH[k] * dz, rtol=1e-9, atol=1e-12)
+    assert passed > 0
+    if isinstance(plant, VanDeVusse):  # its far starts include steps no fraction of which passes
+        assert fallback > 0, f"the sample should have both cases: {passed} passed, {fallback} fell back"

@@ -38,7 +38,7 @@ import torch
 
 from ..jacobians import batched_jacobian, check_method
 from ..model import RKModel
-from ..ops import solve, sum_last
+from ..ops import one_by_one, solve, sum_last
 
 
 @dataclass
@@ -241,7 +241,9 @@ def bounded_correction(
     its minimiser on the box is the unconstrained minimiser of one of the box's 3^R faces (each
     input free, at its lower or at its upper bound) that is feasible; all faces are solved in one
     batched solve — the fixed inputs' rows replaced by δ_i = bound — and the feasible one of least
-    value is kept (no host sync). ``u (B, R)``: the point the step starts from (u⁻); η as in
+    value is kept (no host sync). From :data:`~rknn_torch.ops.ONE_BY_ONE_BATCH` environments on,
+    the faces are solved one after the other, with the same result bit for bit and a working set
+    of one face. ``u (B, R)``: the point the step starts from (u⁻); η as in
     :func:`correction`. For R > :data:`MAX_BOX_INPUTS` the unconstrained step is clipped into the box.
     """
     m = jm.transpose(1, 2) @ jm  # (B, R, R)
@@ -254,19 +256,61 @@ def bounded_correction(
     if R > MAX_BOX_INPUTS:
         return torch.minimum(torch.maximum(-solve(m, g), lo), hi)
     faces = _box_faces(R, u.device)  # (C, R): 0 free, 1 at the lower bound, 2 at the upper bound
+    if one_by_one(B):
+        out = _best_face_one_by_one(m, g, lo, hi, faces, eye, tol)
+    else:
+        out = _best_face_batched(m, g, lo, hi, faces, eye, tol)
+    return torch.minimum(torch.maximum(out, lo), hi)  # rounding at the faces
+
+
+def _face_system(
+    m: torch.Tensor, g: torch.Tensor, fixed: torch.Tensor, bound: torch.Tensor, eye: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The system of the faces ``fixed (…, R)`` (1 = input held at ``bound``): free rows M δ = −g,
+    fixed rows δ_i = bound_i. ``m (B, R, R)``, ``g (B, R)``, ``bound (…, B, R)``; the leading
+    dimension of ``fixed`` and ``bound`` is the faces' (absent for one face)."""
+    sys_m = m * (1.0 - fixed).unsqueeze(-2).unsqueeze(-1) + (fixed.unsqueeze(-2).unsqueeze(-1) * eye)
+    rhs = -g * (1.0 - fixed).unsqueeze(-2) + fixed.unsqueeze(-2) * bound
+    return sys_m, rhs
+
+
+def _face_value(
+    delta: torch.Tensor, m: torch.Tensor, g: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, tol: float
+) -> torch.Tensor:
+    """½ δᵀMδ + gᵀδ of the steps ``delta (…, B, R)``, +Inf where a step leaves the box or is not finite."""
+    inside = ((delta >= lo - tol) & (delta <= hi + tol)).all(-1)
+    value = 0.5 * ((delta.unsqueeze(-2) @ m).squeeze(-2) * delta).sum(-1) + (g * delta).sum(-1)
+    return torch.where(inside & torch.isfinite(value), value, torch.full_like(value, float("inf")))
+
+
+def _best_face_batched(m, g, lo, hi, faces, eye, tol) -> torch.Tensor:
+    """The feasible face of least value, all 3^R faces in one batched solve: ``δ (B, R)``."""
+    B, R = g.shape
     C = faces.shape[0]
     fixed = (faces > 0).to(m.dtype)  # (C, R)
     bound = torch.where(faces.unsqueeze(1) == 1, lo.unsqueeze(0), hi.unsqueeze(0))  # (C, B, R)
-    # free rows: M δ = −g; fixed rows: δ_i = bound_i
-    sys_m = m.unsqueeze(0) * (1.0 - fixed)[:, None, :, None] + (fixed[:, None, :, None] * eye)  # (C, B, R, R)
-    rhs = -g.unsqueeze(0) * (1.0 - fixed)[:, None, :] + fixed[:, None, :] * bound  # (C, B, R)
+    sys_m, rhs = _face_system(m, g, fixed, bound, eye)  # (C, B, R, R), (C, B, R)
     delta = solve(sys_m.reshape(C * B, R, R), rhs.reshape(C * B, R)).reshape(C, B, R)
-    inside = ((delta >= lo - tol) & (delta <= hi + tol)).all(-1)  # (C, B)
-    value = 0.5 * ((delta.unsqueeze(-2) @ m.unsqueeze(0)).squeeze(-2) * delta).sum(-1) + (g * delta).sum(-1)
-    value = torch.where(inside & torch.isfinite(value), value, torch.full_like(value, float("inf")))
-    best = value.argmin(0)  # (B,)
-    out = delta.gather(0, best.view(1, B, 1).expand(1, B, R)).squeeze(0)
-    return torch.minimum(torch.maximum(out, lo), hi)  # rounding at the faces
+    best = _face_value(delta, m, g, lo, hi, tol).argmin(0)  # (B,)
+    return delta.gather(0, best.view(1, B, 1).expand(1, B, R)).squeeze(0)
+
+
+def _best_face_one_by_one(m, g, lo, hi, faces, eye, tol) -> torch.Tensor:
+    """:func:`_best_face_batched` face by face, keeping a running minimum: ``δ (B, R)``."""
+    fixed = (faces > 0).to(m.dtype)  # (C, R)
+    best_delta = best_value = None
+    for face, fix in zip(faces, fixed, strict=True):
+        bound = torch.where(face == 1, lo, hi)  # (B, R)
+        sys_m, rhs = _face_system(m, g, fix, bound, eye)
+        delta = solve(sys_m, rhs)
+        value = _face_value(delta, m, g, lo, hi, tol)
+        if best_value is None:
+            best_delta, best_value = delta, value
+        else:
+            better = value < best_value  # strict: the first of equal values stays, as in argmin
+            best_delta = torch.where(better.unsqueeze(-1), delta, best_delta)
+            best_value = torch.where(better, value, best_value)
+    return best_delta
 
 
 _FACES: dict[tuple[int, str], torch.Tensor] = {}

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 
 from .._checks import check_float, check_shape
+from ..ops import one_by_one
 from .base import Plant
 
 RESTARTS: tuple[float, ...] = (0.25, 0.5, 0.75)
@@ -138,7 +139,9 @@ def _newton(plant: Plant, z: torch.Tensor, p, ys, xs, iterations: int, tol: floa
       ``1 − 1e-4 α``, else the one with the smallest residual. Without it the exact three-tank
       flows ``sgn(d) sqrt|d|`` (infinite slope at d = 0) stall Newton next to a steady state with
       two levels nearly equal — (0.15, 0.25) m has h3 = h1 − 0.2 mm: measured, 3e-4 after 50
-      iterations, 3e-16 with the search. All fractions are evaluated in one batched call of f.
+      iterations, 3e-16 with the search. All fractions are evaluated in one batched call of f
+      (one call per fraction from :data:`~rknn_torch.ops.ONE_BY_ONE_BATCH` environments on: the
+      same step, bit for bit).
 
     A singular or non-finite step is replaced by no step (that environment stays where it is and
     is reported as not converged).
@@ -158,26 +161,49 @@ def _newton(plant: Plant, z: torch.Tensor, p, ys, xs, iterations: int, tol: floa
 def _damped_step(plant: Plant, z, r, jac, p, ys, xs) -> torch.Tensor:
     """One step of :func:`_newton` from ``z (M, n)`` with the residual ``r`` and its Jacobian
     ``jac`` there: the capped Newton step, then the backtracking line search (no host sync)."""
-    nx, n = plant.n_x, z.shape[1]
+    n = z.shape[1]
     alphas = plant.as_tensor(LINE_SEARCH, z)
     S, M = alphas.numel(), z.shape[0]
     dz = torch.linalg.solve_ex(jac, -r.unsqueeze(-1))[0].squeeze(-1)
     dz = torch.where(torch.isfinite(dz), dz, torch.zeros_like(dz))
     dz = dz * torch.clamp(0.5 / dz.abs().amax(-1, keepdim=True).clamp_min(1e-300), max=1.0)
+    r_norm = r.norm(dim=-1)
+    if one_by_one(M):
+        return _line_search_one_by_one(plant, z, dz, alphas, r_norm, p, ys, xs)
     cand = z.unsqueeze(0) + alphas.view(S, 1, 1) * dz.unsqueeze(0)  # (S, M, n)
-    xc, uc = cand[..., :nx].reshape(S * M, nx) * xs, plant.unscale_u(cand[..., nx:].reshape(S * M, -1))
-    rc = torch.cat(
-        [
-            plant.f(xc, uc, p.repeat(S, 1)) * plant.T_s / xs,
-            plant.scale_y(plant.g(xc, uc)) - ys.repeat(S, 1),
-        ],
-        dim=1,
-    )
-    norm = rc.norm(dim=-1).view(S, M)
-    norm = torch.where(torch.isfinite(norm), norm, torch.full_like(norm, torch.inf))
-    armijo = norm <= (1.0 - 1e-4 * alphas.view(S, 1)) * r.norm(dim=-1).unsqueeze(0)
+    norm = _candidate_norm(plant, cand.reshape(S * M, n), p.repeat(S, 1), ys.repeat(S, 1), xs).view(S, M)
+    armijo = norm <= (1.0 - 1e-4 * alphas.view(S, 1)) * r_norm.unsqueeze(0)
     first = torch.where(armijo.any(0), armijo.to(torch.int8).argmax(0), norm.argmin(0))  # (M,)
     return cand[first, torch.arange(M, device=z.device)].reshape(M, n)
+
+
+def _candidate_norm(plant: Plant, zc: torch.Tensor, p, ys, xs) -> torch.Tensor:
+    """``(M,)`` 2-norm of the scaled equations at the candidates ``zc (M, n)``, +Inf where not finite."""
+    nx = plant.n_x
+    xc, uc = zc[:, :nx] * xs, plant.unscale_u(zc[:, nx:])
+    rc = torch.cat([plant.f(xc, uc, p) * plant.T_s / xs, plant.scale_y(plant.g(xc, uc)) - ys], dim=1)
+    norm = rc.norm(dim=-1)
+    return torch.where(torch.isfinite(norm), norm, torch.full_like(norm, torch.inf))
+
+
+def _line_search_one_by_one(plant: Plant, z, dz, alphas, r_norm, p, ys, xs) -> torch.Tensor:
+    """:func:`_damped_step`'s search, one fraction after the other (:func:`rknn_torch.ops.one_by_one`):
+    the first fraction that meets the Armijo test, else the first of least norm."""
+    found = best = best_norm = chosen = None
+    for k, alpha in enumerate(alphas):
+        cand = z + alphas[k : k + 1] * dz  # the batched form's z + α dz, row by row
+        norm = _candidate_norm(plant, cand, p, ys, xs)
+        armijo = norm <= (1.0 - 1e-4 * alpha) * r_norm
+        if k == 0:
+            found, chosen, best, best_norm = armijo, cand, cand, norm
+            continue
+        take = armijo & ~found  # the first fraction that passes
+        chosen = torch.where(take.unsqueeze(-1), cand, chosen)
+        found = found | armijo
+        better = norm < best_norm  # strict: the first of equal norms stays, as in argmin
+        best = torch.where(better.unsqueeze(-1), cand, best)
+        best_norm = torch.where(better, norm, best_norm)
+    return torch.where(found.unsqueeze(-1), chosen, best)
 
 
 def newton_step(
