@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from rknn_torch.app.compose import compose_config
@@ -35,6 +36,7 @@ def test_the_example_plant_has_no_hand_partials_and_gets_them_from_torch_func():
     assert quadruple_tank.QuadrupleTank.f_jac is Plant.f_jac, "the example relies on the torch.func default"
 
 
+@pytest.mark.slow  # ~35 s (CI runs it)
 def test_the_run_script_runs_the_example_plant_from_its_own_files(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": f"{EXAMPLE}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
@@ -52,6 +54,7 @@ def test_the_run_script_runs_the_example_plant_from_its_own_files(tmp_path):
     assert set(m["outputs"]) == {"h1", "h2"} and m["steps"] == 40 and m["nonfinite_steps"]["worst"] == 0
 
 
+@pytest.mark.slow  # ~45 s (CI runs it)
 def test_the_example_plant_tracks_its_staircase_in_every_case(tmp_path):
     # measured (steady-state error, worst stretch): nominal 0.0002 % over 300 steps (two levels),
     # noise 0.02 % and uncertain (γ1 drifting, estimated) 0.005 % over 200; bound 1 %

@@ -121,6 +121,7 @@ def test_everything_the_run_prints_goes_to_run_log(tmp_path):
     assert "run three_tank_nominal_staircase: 5 steps" in res.stdout
 
 
+@pytest.mark.slow  # ~45 s of subprocess runs (CI runs it)
 def test_ctrl_c_saves_the_step_prints_the_resume_command_and_the_resumed_run_is_exact(tmp_path):
     """SIGINT stops between two steps, writes checkpoint.pt with the trajectory so far, prints the
     exact resume command and exits with status 130; the resumed run, in the same directory, gives
