@@ -70,6 +70,7 @@ def test_the_example_plant_tracks_its_staircase_in_every_case(tmp_path):
         assert m["nonfinite_steps"]["worst"] == 0 and m["bound_violations"]["worst"] == 0
 
 
+@pytest.mark.slow  # ~9 s (CI runs it)
 def test_the_comparison_script_runs_the_example_plant_with_every_controller(tmp_path):
     from compare import main
 

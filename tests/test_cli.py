@@ -187,6 +187,7 @@ class BrokenTank(ThreeTank):
 """
 
 
+@pytest.mark.slow  # ~13 s of subprocess runs (CI runs it)
 def test_a_failed_sweep_job_leaves_its_error_gets_a_summary_row_and_the_sweep_ends_with_status_1(tmp_path):
     """A job that fails while it runs (not a bad setting: those stop the sweep before it starts)
     writes error.txt, the other jobs run, summary.md has its row, and the command exits 1."""

@@ -41,7 +41,14 @@ def close(a, b, what: str, rtol: float = 1e-12) -> None:
     assert err < rtol, f"{what}: relative error {err:.1e}"
 
 
-@pytest.mark.parametrize("name", ["cstr", "van_de_vusse", "three_tank"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param("cstr", marks=pytest.mark.slow),
+        pytest.param("van_de_vusse", marks=pytest.mark.slow),
+        "three_tank",
+    ],
+)  # 7–12 s each: the three tanks by default, all three in CI
 def test_the_compiled_default_equals_the_hand_partials(name):
     hand = make_plant(name)
     pl = generic(type(hand))

@@ -114,6 +114,7 @@ def test_the_run_config_key_compiles_the_controller_and_the_plant_simulation():
     assert loop.controller._compiled_core is None and loop.sim._compiled_advance is None, "off by default"
 
 
+@pytest.mark.slow  # ~11 s (CI runs it with the slow compiled-step tests)
 def test_the_compiled_plant_simulation_follows_the_eager_one():
     plant = make_plant("three_tank", flow_eps=0.0)  # the exact flows of the simulated truth
     x, u = plant.steady_state(3)

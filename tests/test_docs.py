@@ -188,7 +188,8 @@ COMMANDS = [
     for page, cmd in shell_commands()
 ]
 """The README's commands run by default; docs/'s (dozens, a few seconds each) are marked slow and
-run by CI (``.ci/run``: ``python -m pytest -m slow tests/test_docs.py``)."""
+run by CI (``.ci/run``: ``python -m pytest -m slow tests/test_docs.py``). So are docs/'s Python
+blocks (``PYTHON``)."""
 
 
 @pytest.mark.parametrize(("page", "cmd"), COMMANDS)
@@ -206,10 +207,14 @@ def test_a_documented_shell_command_runs(page, cmd, tmp_path):
     assert "Traceback" not in res.stderr, res.stderr[-3000:]
 
 
-PYTHON = blocks("python")
+PYTHON = [
+    pytest.param(page, i, code, marks=() if page == "README.md" else pytest.mark.slow, id=f"{page}#{i}")
+    for page, i, code in blocks("python")
+]
+"""The README's Python blocks run by default, docs/'s (15, 2–20 s each) with the slow tests (CI runs them)."""
 
 
-@pytest.mark.parametrize(("page", "i", "code"), PYTHON, ids=[f"{p}#{i}" for p, i, _ in PYTHON])
+@pytest.mark.parametrize(("page", "i", "code"), PYTHON)
 def test_a_documented_python_block_runs(page, i, code, tmp_path):
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, f"{page}, python block {i} failed\n{res.stderr[-3000:]}"

@@ -20,9 +20,8 @@ DRIFT = {
 }
 
 
-@pytest.mark.parametrize(
-    "plant", [pytest.param(p, marks=pytest.mark.slow) if p == "van_de_vusse" else p for p in sorted(DRIFT)]
-)  # the reactor's run: ~25 s (slow; CI runs it)
+@pytest.mark.slow  # 10–25 s per plant (CI runs it)
+@pytest.mark.parametrize("plant", sorted(DRIFT))
 def test_the_output_disturbance_model_makes_an_unmodelled_drift_offset_free(plant):
     name, nominal, r, steps = DRIFT[plant]
     T_s = rk.make_plant(plant).T_s

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -74,6 +75,7 @@ def test_the_vectorised_sweep_runs_with_the_default_logger(tmp_path):
     )
 
 
+@pytest.mark.slow  # ~8 s (CI runs it)
 def test_figures_show_units_bounds_readings_and_zoomed_switches_and_report_overlays(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     base = [
