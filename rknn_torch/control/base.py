@@ -127,15 +127,15 @@ class ControllerBase:
     needs_state = False
     name = "controller"
     not_compilable_because: ClassVar[str] = ""
+    """Why :meth:`compile` cannot serve this controller (a law that calls outside torch); empty: it can."""
     inference_mode: bool = True
     """Run the eager step under ``torch.inference_mode()``: no autograd bookkeeping on any op
-    (measured: 1.3× faster per step at B = 1, docs/performance.md), the same numbers bit for bit.
-    The state the step leaves (``theta``, ``x_hat``, …) is then made of inference tensors: read
-    them, replace them (``ctrl.theta = new``), save and load them (``state_dict`` clones into
-    normal tensors), but an in-place edit outside the mode (``ctrl.theta[0, 3] = 0``) is torch's
-    ``RuntimeError``; set False (per instance) for normal tensors and the step as it was. A
-    compiled step (:meth:`compile`) never uses it: its graph's inputs stay normal tensors."""
-    """Why :meth:`compile` cannot serve this controller (a law that calls outside torch); empty: it can."""
+    (measured: the Table 3 total 1.1–1.3× lower at B = 1, docs/performance.md), the same numbers
+    bit for bit. The state the step leaves (``theta``, ``x_hat``, …) is then made of inference
+    tensors: read them, replace them (``ctrl.theta = new``), save and load them (``state_dict``
+    clones into normal tensors), but an in-place edit outside the mode (``ctrl.theta[0, 3] = 0``)
+    is torch's ``RuntimeError``; set False (per instance) for normal tensors and the step as it
+    was. A compiled step (:meth:`compile`) never uses it: its graph's inputs stay normal tensors."""
 
     def __init__(
         self,
