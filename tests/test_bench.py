@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 import benchlib as bench
@@ -181,7 +182,7 @@ def test_memory_per_environment_is_the_increment_over_the_rows_b1_point():
 def test_the_report_names_the_allocator_settings_it_ran_under(monkeypatch):
     """The resident peak depends on the C allocator's settings (``MALLOC_MMAP_THRESHOLD_`` and
     friends): the machine description and the memory table say which were set, or that none was."""
-    for k in [k for k in __import__("os").environ if k.startswith("MALLOC_") or k in bench.ALLOCATOR_VARS]:
+    for k in [k for k in os.environ if k.startswith("MALLOC_") or k in bench.ALLOCATOR_VARS]:
         monkeypatch.delenv(k)
     assert bench.machine_info()["allocator_env"] == {}
     monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "131072")

@@ -112,12 +112,17 @@ def _scaled_system(plant: Plant, x, u, p, ys, xs):
     return r, jac
 
 
-def _residual(plant: Plant, z: torch.Tensor, p, ys, xs) -> torch.Tensor:
-    """``(M,)`` max-norm of the scaled equations at ``z`` (inf where non-finite)."""
+def _scaled_equations(plant: Plant, z: torch.Tensor, p, ys, xs) -> torch.Tensor:
+    """``(M, n_x + n_y)`` the scaled equations ``[f T_s / xs, scale_y(g) − ys]`` at ``z`` (the
+    residual of :func:`_scaled_system`, without its Jacobian)."""
     nx = plant.n_x
     x, u = z[:, :nx] * xs, plant.unscale_u(z[:, nx:])
-    r = torch.cat([plant.f(x, u, p) * plant.T_s / xs, plant.scale_y(plant.g(x, u)) - ys], dim=1)
-    res = r.abs().amax(-1)
+    return torch.cat([plant.f(x, u, p) * plant.T_s / xs, plant.scale_y(plant.g(x, u)) - ys], dim=1)
+
+
+def _residual(plant: Plant, z: torch.Tensor, p, ys, xs) -> torch.Tensor:
+    """``(M,)`` max-norm of the scaled equations at ``z`` (inf where non-finite)."""
+    res = _scaled_equations(plant, z, p, ys, xs).abs().amax(-1)
     return torch.where(torch.isfinite(res), res, torch.full_like(res, torch.inf))
 
 
@@ -179,10 +184,7 @@ def _damped_step(plant: Plant, z, r, jac, p, ys, xs) -> torch.Tensor:
 
 def _candidate_norm(plant: Plant, zc: torch.Tensor, p, ys, xs) -> torch.Tensor:
     """``(M,)`` 2-norm of the scaled equations at the candidates ``zc (M, n)``, +Inf where not finite."""
-    nx = plant.n_x
-    xc, uc = zc[:, :nx] * xs, plant.unscale_u(zc[:, nx:])
-    rc = torch.cat([plant.f(xc, uc, p) * plant.T_s / xs, plant.scale_y(plant.g(xc, uc)) - ys], dim=1)
-    norm = rc.norm(dim=-1)
+    norm = _scaled_equations(plant, zc, p, ys, xs).norm(dim=-1)
     return torch.where(torch.isfinite(norm), norm, torch.full_like(norm, torch.inf))
 
 
