@@ -17,7 +17,14 @@ pretraining with the defaults, ≤ 30 s a plant):
   random feasible operating points, three simultaneous multi-output steps, the first at the
   start, seed 99) — other references than the pretraining's and the paper's;
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
-  alone) on the nominal staircase: steady-state error and whether everything stays finite.
+  alone) on the nominal staircase: steady-state error and whether everything stays finite;
+- **the zero-δu limit** (``--no-limit`` to skip): the loop every weight set tends to as its δu
+  goes to 0, run beside the cold start on each experiment. Weights with δu = 0 put the network's
+  u⁻ at the K-step optimum and the LM step leaves it there, so u* is the converged K-step NMPC
+  (:mod:`rknn_torch.baselines.nmpc_rk`, monotone Gauss–Newton, ``LIMIT_ITERATIONS`` steps per
+  sample; ``tests/test_warmstart_limit.py``). Exact only where the RK-NN loop's objective is the
+  NMPC's (no retarget rows, no prediction margin, no terminal rows): not on the Van de Vusse
+  reactor, whose row says so.
 
 Reported (worst over the environments): the δu share over the first 20 % of the run counted
 only over steps where no input is at a bound (``du_share_early_unsaturated`` of metrics.json),
@@ -34,6 +41,7 @@ import importlib.util
 import math
 import sys
 import time
+from datetime import datetime
 from pathlib import Path
 
 import torch
@@ -45,14 +53,23 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
 import rknn_torch.app.pretrain as pt  # noqa: E402
 from rknn_torch.app.compose import compose_config  # noqa: E402
 from rknn_torch.app.runner import adopt_init_network, build_case, build_simulation, rknn_config  # noqa: E402
+from rknn_torch.baselines import baseline_metrics  # noqa: E402
+from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
 from rknn_torch.checkpoint import read_controller  # noqa: E402
+from rknn_torch.config import prediction_margin  # noqa: E402
 from rknn_torch.control import RKNNController  # noqa: E402
+from rknn_torch.control.objective import bounded_correction, correction  # noqa: E402
+from rknn_torch.control.retarget import Retarget  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
 from rknn_torch.sim import Simulation, Trajectory  # noqa: E402
 from rknn_torch.sim.metrics import compute_metrics, flatten_metrics  # noqa: E402
 from rknn_torch.sim.trajectory import slice_trajectory  # noqa: E402
 
 ZERO = 1e-9
+#: monotone Gauss–Newton steps per sample of the zero-δu limit (measured on the three-tank
+#: staircase: 5, 20 and 50 give the same per-change ISE; the plain iteration, monotone=False,
+#: cycles there and does not reach the limit)
+LIMIT_ITERATIONS = 5
 PLANTS = ("three_tank", "van_de_vusse", "cstr")
 EXPERIMENTS = {
     "three_tank": [
@@ -138,13 +155,18 @@ def side_by_side(
     return c, w.run(steps)
 
 
-def compare(plant, cold: Trajectory, warm: Trajectory, stretches, amps, lead: int) -> dict:
+def compare(
+    plant, cold: Trajectory, warm: Trajectory, stretches, amps, lead: int, baseline: bool = False
+) -> dict:
+    """Warm (or, ``baseline``, a controller without a network: no δu share) against cold."""
     mc = compute_metrics(cold, plant, stretches, amps, lead=lead)
     mw = compute_metrics(warm, plant, stretches, amps, lead=lead)
+    if baseline:
+        baseline_metrics(mw)
     out = {"early": {}, "switch": None, "final": None}
     for sig in plant.inputs:
         c = mc["inputs"][sig.name]["du_share_early_unsaturated"]["worst"]
-        w = mw["inputs"][sig.name]["du_share_early_unsaturated"]["worst"]
+        w = mw["inputs"][sig.name].get("du_share_early_unsaturated", {}).get("worst", 0.0)
         out["early"][sig.name] = (c, w, ratio(c, w))
     worst_sw = None
     for sig in plant.outputs:
@@ -167,6 +189,62 @@ def compare(plant, cold: Trajectory, warm: Trajectory, stretches, amps, lead: in
             worst = (r, key)
     out["final"] = worst
     return out
+
+
+def limit_is_exact(plant, plain: dict) -> bool:
+    """Whether the run's RK-NN objective is the NMPC's: no retarget rows, no prediction margin,
+    no terminal rows, δu at u⁻ (the paper's order)."""
+    cc = rknn_config(plain).controller
+    return (
+        not Retarget.available(plant, cc.retarget)
+        and prediction_margin(cc, plant) is None
+        and cc.terminal_weight == 0
+        and cc.correction_order == "paper"
+    )
+
+
+def zero_du_limit(cold_plain: dict, B: int) -> Trajectory:
+    """The converged K-step NMPC on the cold half's environments (ids 0…B−1, the same noise)."""
+    sim, _, _ = build_simulation(
+        {**cold_plain, "batch": B}, "nmpc_rk", NMPCConfig(iterations=LIMIT_ITERATIONS, monotone=True)
+    )
+    steps = int(cold_plain["steps"] if cold_plain["steps"] is not None else cold_plain["reference"]["steps"])
+    return sim.run(steps)
+
+
+def cold_departure(plant, cold_plain: dict) -> tuple[float, float, int]:
+    """On the cold start's nominal staircase (one environment): ``(median, max, n)`` of
+    ‖u* − u_opt‖_A ÷ ‖δu‖_A over the n steps where the inputs, the network's u⁻ and the optimum
+    u_opt of the step's K-step objective (Gauss–Newton to convergence) all lie inside the bounds.
+    1 means the LM step took the whole of δu: the applied input is u_opt + δu."""
+    cfg = {**cold_plain, "batch": 1, "controller": {**cold_plain["controller"], "init": None}}
+    loop, _, _ = build_simulation(cfg)
+    steps = int(cfg["steps"] if cfg["steps"] is not None else cfg["reference"]["steps"])
+    traj, samples = pt.collect(loop, steps)
+    ctrl = loop.controller
+    problem, c = samples.problem(ctrl)
+    theta = torch.cat([traj.theta[0, :1], traj.theta[0, :-1]])  # Θ before each step
+    u_minus = ctrl.network.control(theta, c)
+    e, jm = problem.residual_and_jacobian(u_minus)
+    du = bounded_correction(e, jm, u_minus, ctrl.config.controller.correction_reg)
+    u_opt = u_minus.clone()
+    for _ in range(30):
+        e, jm = problem.residual_and_jacobian(u_opt)
+        u_opt = u_opt + correction(e, jm, 1e-12)
+    _, jm = problem.residual_and_jacobian(u_opt)
+    a = jm.transpose(1, 2) @ jm
+
+    def norm(v: torch.Tensor) -> torch.Tensor:
+        return (v.unsqueeze(1) @ a @ v.unsqueeze(-1)).reshape(-1).clamp_min(0.0).sqrt()
+
+    u_star = plant.scale_u(traj.u[0])
+    inside = [((v > 0) & (v < 1)).all(-1) for v in (u_star, u_minus, u_opt)]
+    keep = inside[0] & inside[1] & inside[2] & (norm(du) > 1e-9)
+    keep[0] = False  # no Θ before the first step
+    if not bool(keep.any()):  # a short run may have no such step
+        return math.nan, math.nan, 0
+    r = norm(u_star - u_opt)[keep] / norm(du)[keep]
+    return float(r.median()), float(r.max()), int(keep.sum())
 
 
 def frozen(plant, network: dict, warm: torch.Tensor, steps: int | None = None) -> tuple[float, bool]:
@@ -215,6 +293,26 @@ def heldout(
     return compare(plant, cold, warm_t, holds, {}, int(cfg["controller"]["horizon"]))
 
 
+def limit_row(plant, cold_plain, cold, B, reference, t_grid, amps, exp) -> str:
+    """The table row of the zero-δu limit against the cold start, for one experiment."""
+    label = f"| {plant.name} | `{exp}`: zero-δu limit (K-step NMPC) |"
+    if not limit_is_exact(plant, cold_plain):
+        return f"{label} – | not the NMPC here (retarget or margin rows) | – |"
+    lim = zero_du_limit(cold_plain, B)
+    res = compare(
+        plant, cold, lim, reference.stretches(t_grid), amps, int(cold_plain["controller"]["horizon"]), True
+    )
+    sw, fin = worst_cells(res)
+    return f"{label} 0 (δu ≡ 0) | {sw} | {fin} |"
+
+
+def worst_cells(res: dict) -> tuple[str, str]:
+    """The table's "worst set-point change" and "worst final metric" cells of a comparison."""
+    sw = "–" if res["switch"] is None else f"{res['switch'][0]:.2f} ({res['switch'][1]})"
+    fin = "–" if res["final"] is None else f"{res['final'][0]:.2f} ({res['final'][1]})"
+    return sw, fin
+
+
 def fmt_ratio(r) -> str:
     return "–" if r is None else f"{r:.2f}"
 
@@ -231,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--steps", type=int, default=None, help="shorten every run (experiments, held-out, frozen)"
     )
+    ap.add_argument("--no-limit", action="store_true", help="skip the zero-δu limit rows")
     ap.add_argument(
         "--pretrain", nargs="*", default=[], metavar="KEY=VALUE", help="overrides of the pretraining it runs"
     )
@@ -248,7 +347,10 @@ def main(argv: list[str] | None = None) -> int:
         plant = make_plant(name)
         if name not in ckpts:
             t0 = time.perf_counter()
-            out = ROOT / "outputs" / "pretrain" / f"{time.strftime('%Y-%m-%d_%H-%M-%S')}_{name}"
+            # to the microsecond, as Hydra's run directories: two comparisons started in the same
+            # second must not share (and overwrite) a checkpoint
+            stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S-%f")
+            out = ROOT / "outputs" / "pretrain" / f"{stamp}_{name}"
             cfg = compose_config([f"plant={name}", "logger=none", *args.pretrain], config_name="pretrain")
             ckpts[name] = str(pt.pretrain(cfg, out, quiet=True))
             notes.append(f"{name}: pretrained with the defaults in {time.perf_counter() - t0:.0f} s")
@@ -282,9 +384,10 @@ def main(argv: list[str] | None = None) -> int:
             early = ", ".join(
                 f"{u} {fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items()
             )
-            sw = "–" if res["switch"] is None else f"{res['switch'][0]:.2f} ({res['switch'][1]})"
-            fin = "–" if res["final"] is None else f"{res['final'][0]:.2f} ({res['final'][1]})"
+            sw, fin = worst_cells(res)
             lines.append(f"| {name} | `{exp}` (B = {args.batch}) | {early} | {sw} | {fin} |")
+            if not args.no_limit:
+                lines.append(limit_row(plant, cold_plain, cold, args.batch, reference, t_grid, amps, exp))
             print(f"{exp}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         plain = compose_config(
             [f"plant={name}", "logger=none", f"controller.init={ckpts[name]}", *args.overrides]
@@ -293,11 +396,19 @@ def main(argv: list[str] | None = None) -> int:
         cold_plain = compose_config([f"plant={name}", "logger=none", *args.overrides])
         res = heldout(plant, cold_plain, plain, warm, steps=args.steps)
         early = ", ".join(f"{u} {fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items())
-        sw = "–" if res["switch"] is None else f"{res['switch'][0]:.2f} ({res['switch'][1]})"
-        fin = "–" if res["final"] is None else f"{res['final'][0]:.2f} ({res['final'][1]})"
+        sw, fin = worst_cells(res)
         lines.append(
             f"| {name} | held-out staircase (stress draws, seed 99, B = 8) | {early} | {sw} | {fin} |"
         )
+        if not args.no_limit and limit_is_exact(plant, cold_plain):
+            nominal = compose_config(
+                [f"plant={name}", "case=nominal", "reference=staircase", "logger=none", *args.overrides]
+            )
+            med, top, n = cold_departure(plant, nominal)
+            notes.append(
+                f"{name}: cold start on the nominal staircase, ‖u* − u_opt‖_A ÷ ‖δu‖_A over {n} "
+                f"unsaturated steps: median {med:.4f}, max {top:.4f}"
+            )
         sse, ok = frozen(plant, plain["controller"], warm, steps=args.steps)
         notes.append(
             f"{name}: frozen network (warm weights, LM and δu off) on the nominal staircase: steady-state "

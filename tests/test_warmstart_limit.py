@@ -1,0 +1,164 @@
+"""What any warm start can do to the RK-NN step (docs/pretraining.md, "The zero-δu limit").
+
+With correction_order "paper" the loop applies u* = u⁺ + δu(u⁻): δu the Gauss–Newton step of the
+K-step objective F at the network's u⁻, u⁺ the network's output after one LM step on Θ. Two
+statements hold for every weight set Θ, and are checked here against scipy's least-squares
+optimum u_opt of the same objective (an optimiser independent of the controller's code):
+
+- **the limit**: weights with δu = 0 put u⁻ at u_opt, and the LM step leaves it there, so
+  u* = u_opt — the loop becomes the K-step NMPC (:mod:`rknn_torch.baselines.nmpc_rk`);
+- **the departure bound**: on a step where no input and no bound row is active, u* − u_opt = P·δu
+  to first order, P = G(GᵀAG + μD)⁻¹GᵀA (A = J_mᵀJ_m, G = ∂u/∂Θ), a contraction in the A-norm:
+  ‖u* − u_opt‖_A ≤ ‖δu‖_A. A warm start with half the δu may depart from the NMPC's input by at
+  most half as much.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import least_squares
+
+import rknn_torch.app.pretrain as pt
+from rknn_torch.app.runner import build_simulation
+from rknn_torch.control.lm import LMState, lm_update
+from rknn_torch.control.objective import bounded_correction
+
+STEPS = 60  # the first 60 s of the three-tank nominal staircase: a set-point step and its settling
+
+
+@pytest.fixture(scope="module")
+def cold_samples():
+    from benchlib import case_config
+
+    loop, _, _ = build_simulation(case_config("three_tank", "nominal"))
+    traj, samples = pt.collect(loop, STEPS)
+    return loop.controller, traj, samples
+
+
+def scipy_optimum(problem, u0: torch.Tensor) -> torch.Tensor:
+    """``(M, R)`` the least-squares minimiser of each sample's residual ê(u), from u0 (scipy)."""
+    out = []
+    for m in range(u0.shape[0]):
+        one = _one(problem, m)
+
+        def fun(v, one=one):
+            return one.residual(torch.as_tensor(v, dtype=torch.float64)[None])[0].numpy()
+
+        sol = least_squares(fun, u0[m].numpy(), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        out.append(sol.x)
+    return torch.as_tensor(np.stack(out))
+
+
+def _one(problem, m: int):
+    from dataclasses import replace
+
+    return replace(
+        problem,
+        x=problem.x[m : m + 1],
+        p=problem.p[m : m + 1],
+        r=problem.r[m : m + 1],
+        u_prev=problem.u_prev[m : m + 1],
+    )
+
+
+def a_norm(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    return (v.unsqueeze(1) @ a @ v.unsqueeze(-1)).reshape(-1).clamp_min(0.0).sqrt()
+
+
+def interior(u: torch.Tensor, margin: float = 0.02) -> torch.Tensor:
+    return ((u > margin) & (u < 1.0 - margin)).all(-1)
+
+
+def test_weights_without_correction_make_the_loop_the_k_step_nmpc(cold_samples):
+    ctrl, traj, samples = cold_samples
+    net, lm_cfg = ctrl.network, ctrl.config.controller.lm
+    problem, c = samples.problem(ctrl)
+    theta_minus = torch.cat([traj.theta[0, :1], traj.theta[0, :-1]])  # Θ before each step
+    u_opt = scipy_optimum(problem, net.control(theta_minus, c))
+    steps = [n for n in range(5, STEPS, 9) if bool(interior(u_opt[n : n + 1]))][:3]
+    assert len(steps) == 3, "the staircase's first minute should have unsaturated optima"
+    for n in steps:
+        one = _one(problem, n)
+        fit = pt.pooled_lm(net, one, c[n : n + 1], theta_minus[n : n + 1], 300, tol=1e-14, patience=10)
+        u = net.control(fit.theta, c[n : n + 1])  # the network's u⁻ at the LM's stationary Θ
+        torch.testing.assert_close(u, u_opt[n : n + 1], rtol=0, atol=1e-7)
+        e, jm = one.residual_and_jacobian(u)
+        du = bounded_correction(e, jm, u, ctrl.config.controller.correction_reg)
+        assert float(du.abs().max()) < 1e-7, f"step {n}: δu {du.tolist()} at the optimum"
+        state = LMState.new(1, lm_cfg, torch.float64, "cpu")
+        res = lm_update(net, one, fit.theta, c[n : n + 1], state, lm_cfg)
+        torch.testing.assert_close(res.u, u, rtol=0, atol=1e-7)  # u⁺ = u⁻: u* = u_opt
+
+
+@pytest.mark.parametrize("scale", [0.0, 0.3, 1.0])
+def test_the_applied_input_departs_from_the_nmpc_by_at_most_du(cold_samples, scale):
+    ctrl, traj, samples = cold_samples
+    net, cc = ctrl.network, ctrl.config.controller
+    problem, c = samples.problem(ctrl)
+    M, lay = c.shape[0], net.layout
+    theta = torch.cat([traj.theta[0, :1], traj.theta[0, :-1]]).clone()
+    gen = torch.Generator().manual_seed(7)
+    w = slice(0, lay.R * lay.S)  # the output weights W (eq. 68's first block)
+    theta[:, w] += scale * 0.02 * torch.randn(M, w.stop - w.start, generator=gen, dtype=torch.float64)
+    u_minus = net.control(theta, c)
+    e, jm = problem.residual_and_jacobian(u_minus)
+    du = bounded_correction(e, jm, u_minus, cc.correction_reg)
+    res = lm_update(
+        net, problem, theta, c, LMState.new(M, cc.lm, torch.float64, "cpu"), cc.lm, u=u_minus, e=e, jm=jm
+    )
+    u_star = res.u + du
+    u_opt = scipy_optimum(problem, u_minus)
+    _, jm_opt = problem.residual_and_jacobian(u_opt)
+    a = jm_opt.transpose(1, 2) @ jm_opt
+    keep = interior(u_minus) & interior(u_opt) & interior(u_star) & interior(res.u)
+    assert int(keep.sum()) >= 20, f"only {int(keep.sum())} unsaturated samples"
+    dep, size = a_norm(a, u_star - u_opt)[keep], a_norm(a, du)[keep]
+    ratio = dep / size
+    assert bool(
+        (ratio <= 1.01).all()
+    )  # measured ≤ 1.0024 (second-order terms), f"departure ÷ δu up to {float(ratio.max()):.4f}"
+    assert float(ratio.median()) > 0.1, "the LM step should move u⁺ (else the bound says nothing)"
+
+
+def _compare_script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "warmstart_compare.py"
+    spec = importlib.util.spec_from_file_location("warmstart_compare", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_compare_script_runs_the_limit_only_where_it_is_the_nmpc():
+    from rknn_torch.app.compose import compose_config
+    from rknn_torch.plants import make_plant
+
+    wc = _compare_script()
+
+    def exact(plant: str, *over: str) -> bool:
+        return wc.limit_is_exact(make_plant(plant), compose_config([f"plant={plant}", "logger=none", *over]))
+
+    assert exact("three_tank") and exact("cstr")
+    assert not exact("van_de_vusse")  # its retarget rows and prediction margin
+    assert not exact("van_de_vusse", "controller.retarget.patience=0")  # the margin stays (null: the plant's)
+    assert not exact("three_tank", "controller.correction_order=post")
+    assert not exact("three_tank", "controller.terminal_weight=1.0")
+
+
+def test_the_cold_start_applies_the_optimum_plus_its_whole_du():
+    """What docs/pretraining.md reads off the bound: the cold start's LM step takes all of δu
+    (P ≈ I), so its applied input is u_opt + δu, and a warm start with half its δu must apply an
+    input at least half a cold δu away from the cold start's."""
+    from rknn_torch.app.compose import compose_config
+    from rknn_torch.plants import make_plant
+
+    wc = _compare_script()
+    cfg = compose_config(
+        ["plant=three_tank", "case=nominal", "reference=staircase", "logger=none", "steps=120"]
+    )
+    med, top, n = wc.cold_departure(make_plant("three_tank"), cfg)
+    assert n >= 40 and 0.99 <= med <= 1.0 + 1e-6 and top <= 1.05, (med, top, n)
