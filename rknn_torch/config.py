@@ -205,9 +205,14 @@ class ControllerConfig:
             from .control.features import FeatureSpec
 
             try:
-                FeatureSpec(tuple(self.features), plant.n_y, plant.n_u)
+                spec = FeatureSpec(tuple(self.features), plant.n_y, plant.n_u)
             except ValueError as err:
                 raise ConfigError(f"{prefix}.features: {err}") from None
+            if spec.preview_steps > self.horizon:
+                raise ConfigError(
+                    f"{prefix}.features: {list(self.features)} preview {spec.preview_steps} steps, "
+                    f"beyond the horizon {prefix}.horizon = {self.horizon}"
+                )
 
 
 @dataclass

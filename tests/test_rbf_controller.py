@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from rknn_torch.control.features import FeatureSpec
+from rknn_torch.control.features import FeatureSpec, preview_features
 from rknn_torch.control.network import RKNNNetwork
 from rknn_torch.control.objective import PredictionProblem
 from rknn_torch.control.rbf import SIGMA_MIN, RBFLayout, rbf_forward, sigma_from_raw
@@ -356,13 +356,42 @@ def test_features_put_u_prev_first_and_match_hand_computed_errors():
     )
 
 
-@pytest.mark.parametrize("bad", ["x1", "e0", "de", "u1", "d3e1"])
+def test_preview_error_features_are_hand_computed_references_ahead_minus_the_output():
+    spec = FeatureSpec(("e1", "pe1_1", "pe2_3", "pe1_3"), n_y=2, n_u=2)
+    assert spec.preview_steps == 3 and spec.n_features == 6
+    u_prev = torch.tensor([[0.3, 0.7]], dtype=DT)
+    y = torch.tensor([[0.1, -0.2]], dtype=DT)
+    r = torch.tensor([[0.5, 0.4]], dtype=DT)
+    e_hist = torch.tensor([[[0.4, 0.6], [0.5, 0.9], [0.8, 1.0]]], dtype=DT)
+    # r[n+1..n+3]: r1 = 0.5, 0.5, 0.9 (a step at n+3), r2 = 0.4, 0.4, 0.4
+    ahead = torch.tensor([[[0.5, 0.4], [0.5, 0.4], [0.9, 0.4]]], dtype=DT)
+    c = spec.build(u_prev, y, r, e_hist, ahead)
+    # pe1_1 = 0.5 − 0.1; pe2_3 = 0.4 + 0.2; pe1_3 = 0.9 − 0.1
+    np.testing.assert_allclose(c[0].numpy(), [0.3, 0.7, 0.4, 0.4, 0.6, 0.8], rtol=0, atol=1e-15)
+    with pytest.raises(ValueError, match="preview 3 steps; given the references of 2"):
+        spec.build(u_prev, y, r, e_hist, ahead[:, :2])
+    with pytest.raises(ValueError, match="preview 3 steps"):
+        spec.build(u_prev, y, r, e_hist)
+    assert FeatureSpec(ThreeTank.features, n_y=2, n_u=2).preview_steps == 0
+    assert preview_features(2, 2) == ("pe1_1", "pe1_2", "pe2_1", "pe2_2")
+
+
+def test_a_preview_beyond_the_horizon_is_refused_before_any_work():
+    from rknn_torch.config import ConfigError, RKNNConfig
+
+    cfg = RKNNConfig()
+    cfg.controller.features = ["y1", "pe1_6"]
+    with pytest.raises(ConfigError, match="preview 6 steps, beyond the horizon controller.horizon = 5"):
+        cfg.validate(ThreeTank())
+
+
+@pytest.mark.parametrize("bad", ["x1", "e0", "de", "u1", "d3e1", "pe1", "pe1_0", "pe0_2", "pe1_x"])
 def test_bad_feature_name_raises_value_error_naming_it(bad):
     with pytest.raises(ValueError, match=repr(bad)):
         FeatureSpec(("y1", bad), n_y=2, n_u=2)
 
 
-@pytest.mark.parametrize("bad", ["y3", "d2e3", "e10"])
+@pytest.mark.parametrize("bad", ["y3", "d2e3", "e10", "pe3_1"])
 def test_feature_output_index_beyond_n_y_raises_value_error_naming_it(bad):
     with pytest.raises(ValueError, match=repr(bad)):
         FeatureSpec(("y1", bad), n_y=2, n_u=2)

@@ -122,6 +122,11 @@ class RKNNController(ControllerBase):
         # the network and the objective's weights
         names = cc.features if cc.features is not None else pl.controller_features()
         self.features = FeatureSpec(tuple(names), pl.n_y, pl.n_u)
+        if self.features.preview_steps > cc.horizon:
+            raise ValueError(
+                f"controller.features: {list(names)} preview {self.features.preview_steps} steps, "
+                f"beyond the horizon K = {cc.horizon}"
+            )
         t_c = hp["T_c"].reshape(B, 1) if "T_c" in hp else cc.T_c
         self.network = RKNNNetwork(pl.n_u, self.features.n_features, cc.neurons, t_c)
         if "lam" in hp:
@@ -250,7 +255,7 @@ class RKNNController(ControllerBase):
         if ctx.first:  # no history yet: differences start at 0
             self.e_hist = e_now.unsqueeze(1).expand(-1, 3, -1).clone()
         u_base = self.u_net if cc.u_prev_source == "network" else self.u_prev
-        c = self.features.build(u_base, y_feat_s, r_s[:, 0], self.e_hist)
+        c = self.features.build(u_base, y_feat_s, r_s[:, 0], self.e_hist, r_s[:, 1:])
         g = None
         if cc.lm.jacobian == "structured":  # u⁻ and G = ∂u⁻/∂Θ in one pass (the LM's first step needs G)
             u_minus, g = self.network.control_jacobian(self.theta, c, self.config.model.derivatives)
