@@ -329,7 +329,7 @@ def test_open_loop_simulation_matches_solve_ivp(plant):
 # ---- scenario config ------------------------------------------------------------------------------
 def test_conf_plant_cstr_yaml_fits_the_schema_the_operating_range_and_the_dynamics(plant, range_grid):
     raw = OmegaConf.load(CONF)
-    optional = {"pretrain_neurons"}  # a schema default (None) that a plant file may override
+    optional = {"pretrain_neurons", "pretrain_preview"}  # schema defaults a plant file may override
     assert set(raw) - optional == set(OmegaConf.load(CONF.with_name("van_de_vusse.yaml"))) - optional, (
         "expected van_de_vusse's keys"
     )

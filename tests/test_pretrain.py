@@ -434,6 +434,41 @@ def test_the_pi_start_gives_the_checkpoint_its_network_and_a_pi_candidate(tmp_pa
     assert loop.controller.network.layout.S == 6 and loop.controller.features.names == tuple(ck["features"])
 
 
+@pytest.mark.parametrize(
+    ("plant", "override", "preview"),
+    [
+        ("cstr", None, True),
+        ("cstr", "pretrain.preview_features=false", False),
+        ("three_tank", None, False),
+        ("three_tank", "pretrain.preview_features=true", True),
+    ],
+)
+def test_the_preview_errors_join_the_checkpoints_features_where_the_plant_or_the_setting_says(
+    tmp_path, plant, override, preview
+):
+    """``pretrain.preview_features`` (null: the plant's ``pretrain_preview``, true for the CSTR)
+    adds pe<q>_<k>, k = 1..K, to a PI-started checkpoint's network; a run that loads it builds
+    them from the references ahead (its features reproduce r[n+k] − y[n] of its own trajectory)."""
+    tiny = [f"plant={plant}", *TINY[1:-1], "pretrain.validate_batch=0"] + ([override] if override else [])
+    path = pt.pretrain(compose_cfg("pretrain", tiny), tmp_path, quiet=True)
+    feats = list(torch.load(path, weights_only=False)["features"])
+    pe = [f"pe{q}_{k}" for q in (1, 2) for k in range(1, 6)]
+    assert (feats[-10:] == pe) is preview and (any(f.startswith("pe") for f in feats) is preview), feats
+    if not preview:
+        return
+    cfg = plain(
+        compose_cfg("config", [f"plant={plant}", "logger=none", f"controller.init={path}", "steps=12"])
+    )
+    loop, pl, _ = build_simulation(cfg)
+    traj, samples = pt.collect(loop, 12)
+    c = samples.c.reshape(12, -1)
+    y = pl.scale_y(traj.y[0])  # the EKF's filtered output = the truth here (nominal, no noise) to 1e-6
+    r = pl.scale_y(traj.r[0])
+    R, j = pl.n_u, feats.index("pe1_3")
+    torch.testing.assert_close(c[:9, R + j], r[3:12, 0] - c[:9, R + feats.index("y1")], rtol=0, atol=1e-12)
+    assert float((c[:9, R + feats.index("y1")] - y[:9, 0]).abs().max()) < 1e-3
+
+
 def test_a_pretraining_that_keeps_the_cold_start_says_so_and_so_does_the_run(tmp_path):
     """No fitted candidate to choose from (select_scales=[]; the unfitted PI law and the enlarged
     network's cold start do not beat the cold start here): the configured network's cold start is

@@ -23,3 +23,9 @@ sinusoid:
 constant:
   value: [0.9, 139.0]  # mol/l, °C: a step from the steady state
   steps: 400  # 2 h
+# pretraining (pretrain.fit_start=pi): six neurons and the preview errors pe<q>_<k> among the
+# features. Measured (scripts/warmstart_compare.py, B = 64): the early δu share of F on the noise
+# staircase 0.18× the cold start's (0.41× without the previews, four neurons), the frozen network's
+# steady-state error 0.12 % (69.7 %) (docs/pretraining.md)
+pretrain_neurons: 6
+pretrain_preview: true

@@ -47,7 +47,9 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
    gain-ratio rule of :mod:`rknn_torch.control.lm`. With ``fit_start=pi`` (the default) the
    collecting loop starts from the generic PI law written into the network
    (:func:`rknn_torch.control.pid_embedding.embed_pi`; the network grows to
-   max(S, 2 n_y, ``plant.pretrain_neurons``) neurons and gets the e, Δe features the law needs)
+   max(S, 2 n_y, ``plant.pretrain_neurons``) neurons and gets the e, Δe features the law needs,
+   and with ``preview_features`` — null: the plant's ``pretrain_preview`` — the preview errors
+   pe<q>_<k>, k = 1..K, that let it see a set-point change the K-step objective already scores)
    and the fit runs twice, from the enlarged network's cold start and from the PI law; the one
    with the lower loss is the round's result and both are selection candidates. Otherwise it
    starts from the cold start of a default run (``fit_start=cold``) or the best of that and every
@@ -149,6 +151,11 @@ class PretrainSettings:
     # (rknn_torch/control/pid_embedding.py; the network grows to ≥ 2 n_y neurons and gets the
     # e<q>, de<q> features it needs, and the checkpoint carries them)
     fit_start: str = "pi"
+    # with fit_start=pi and controller.preview: also the preview errors pe<q>_<k> = r_q[n+k] − y_q[n],
+    # k = 1..K, of every output (rknn_torch/control/features.py), so the network can see a
+    # set-point change coming, as the K-step objective does; None → the plant's choice
+    # (``pretrain_preview`` in conf/plant/<plant>.yaml: true for the CSTR, docs/pretraining.md)
+    preview_features: bool | None = None
     newton_iterations: int = 30  # steady-state solves
     validate_batch: int = 16  # scenarios of the validation / selection loop (0 = keep the fit)
     validate_steps: int = 240  # long enough for two or three set-point changes
@@ -687,11 +694,16 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     network_note = None
     base_plain = None  # the configured network, when the PI start enlarges it
     if st.fit_start == "pi":  # the network the PI law needs (the checkpoint carries it)
+        from ..control.features import preview_features
         from ..control.pid_embedding import embed_pi, features_for_pi
 
         cc = plain["controller"]
         S = max(int(cc["neurons"]), 2 * plant.n_y, int(plain["plant"].get("pretrain_neurons") or 0))
         feats = list(features_for_pi(plant, cc["features"]))
+        preview = st.preview_features
+        preview = bool(plain["plant"].get("pretrain_preview", False)) if preview is None else preview
+        if preview and cc["preview"]:
+            feats += [f for f in preview_features(plant.n_y, int(cc["horizon"])) if f not in feats]
         if S != cc["neurons"] or feats != list(cc["features"] or plant.controller_features()):
             network_note = f"network for the PI start: S = {S} neurons, features {feats}"
             base_plain = plain

@@ -41,6 +41,8 @@ class PlantConfig:
     # the network a pretraining with the PI start (pretrain.fit_start=pi) gives this plant's
     # checkpoint: at least this many neurons (None: 2 n_y, one antisymmetric pair per output)
     pretrain_neurons: int | None = None
+    # … and the preview errors pe<q>_<k> among its features (pretrain.preview_features=null)
+    pretrain_preview: bool = False
 
 
 @dataclass
