@@ -60,9 +60,11 @@ PAPER = [
 ]
 
 
-def run_one(controller: str, cfg: dict, steps: int, nmpc_iterations: int):
+def run_one(controller: str, cfg: dict, steps: int, nmpc_iterations: int, nmpc_monotone: bool = False):
     """``(trajectory, plant, metrics)`` of one controller on one composed config."""
-    settings = NMPCConfig(iterations=nmpc_iterations) if controller == "nmpc_rk" else None
+    settings = (
+        NMPCConfig(iterations=nmpc_iterations, monotone=nmpc_monotone) if controller == "nmpc_rk" else None
+    )
     sim, plant, reference = build_simulation(cfg, controller, settings)
     wall = time.perf_counter()
     traj = sim.run(steps)
@@ -188,6 +190,11 @@ def main(argv: list[str] | None = None) -> dict:
         help="a directory with your own config groups (plant/, experiment/), searched after conf/",
     )
     ap.add_argument("--nmpc-iterations", type=int, default=NMPCConfig.iterations)
+    ap.add_argument(
+        "--nmpc-monotone",
+        action="store_true",
+        help="the NMPC rejects steps that do not lower F (backtracking)",
+    )
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument(
         "--reuse",
@@ -236,7 +243,7 @@ def main(argv: list[str] | None = None) -> dict:
                 traj, m = Trajectory(**d["traj"]), d["metrics"]
                 plant = make_plant(cfg["plant"]["name"])
             else:
-                traj, plant, m = run_one(ctrl, cfg, steps, args.nmpc_iterations)
+                traj, plant, m = run_one(ctrl, cfg, steps, args.nmpc_iterations, args.nmpc_monotone)
                 torch.save(
                     {"traj": {f.name: getattr(traj, f.name) for f in fields(traj)}, "metrics": m}, saved
                 )

@@ -121,6 +121,8 @@ def short(cmd: str, tmp: Path) -> list[str]:
             "100",
         ]
         rest += ["--out", str(tmp / "out")]
+    elif script == "scripts/feature_gap.py":  # toy sizes
+        rest += ["--plants", "cstr", "--neurons", "2", "--batch", "4", "--steps", "30", "--fit-samples", "64"]
     elif script == "scripts/warmstart_compare.py":
         rest = [*rest, "--steps", "20", "--pretrain", *TINY_PRETRAIN]
         rest = rest if "--out" not in rest else rest[: rest.index("--out")] + rest[rest.index("--out") + 2 :]
