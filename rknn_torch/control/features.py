@@ -26,8 +26,8 @@ references r[n+1..n+K] (``controller.preview``), but the paper's features see r[
 network of them cannot know that a set-point change is coming, so δu has to make every move
 the objective starts ahead of a change. Measured on the pretraining's random staircases (CSTR,
 S = 8, held-out environments): the pooled fit with the K preview errors of each output closes
-90 % of the gap between holding u and the K-step optimum, without them 45 %
-(docs/pretraining.md). Without ``controller.preview`` the horizon's references are r[n], and
+92 % of the gap between holding u and the K-step optimum, without them 45 %
+(``scripts/feature_gap.py``, docs/pretraining.md). Without ``controller.preview`` the horizon's references are r[n], and
 ``pe{q}_{k}`` = e_q[n].
 
 Decision: y[n] in Ω is the EKF's filtered output g(x̃[n]) by default (``source="filtered"``);
