@@ -201,18 +201,18 @@ class ControllerConfig:
             return
         lam = self.lam_values(plant.n_u, prefix)
         require(all(v >= 0 for v in lam), f"{prefix}.lam", "≥ 0", self.lam)
-        if self.features is not None:
-            from .control.features import FeatureSpec
+        from .control.features import FeatureSpec
 
-            try:
-                spec = FeatureSpec(tuple(self.features), plant.n_y, plant.n_u)
-            except ValueError as err:
-                raise ConfigError(f"{prefix}.features: {err}") from None
-            if spec.preview_steps > self.horizon:
-                raise ConfigError(
-                    f"{prefix}.features: {list(self.features)} preview {spec.preview_steps} steps, "
-                    f"beyond the horizon {prefix}.horizon = {self.horizon}"
-                )
+        names = self.features if self.features is not None else plant.controller_features()
+        try:
+            spec = FeatureSpec(tuple(names), plant.n_y, plant.n_u)
+        except ValueError as err:
+            raise ConfigError(f"{prefix}.features: {err}") from None
+        if spec.preview_steps > self.horizon:  # pe<q>_<k> reads r[n+k] of the horizon
+            raise ConfigError(
+                f"{prefix}.features: {list(names)} preview {spec.preview_steps} steps, "
+                f"beyond the horizon {prefix}.horizon = {self.horizon}"
+            )
 
 
 @dataclass

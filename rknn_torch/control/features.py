@@ -27,8 +27,8 @@ network of them cannot know that a set-point change is coming, so δu has to mak
 the objective starts ahead of a change. Measured on the pretraining's random staircases (CSTR,
 S = 8, held-out environments): the pooled fit with the K preview errors of each output closes
 92 % of the gap between holding u and the K-step optimum, without them 45 %
-(``scripts/feature_gap.py``, docs/pretraining.md). Without ``controller.preview`` the horizon's references are r[n], and
-``pe{q}_{k}`` = e_q[n].
+(``scripts/feature_gap.py``, docs/pretraining.md). Without ``controller.preview`` the horizon's
+references are r[n], and ``pe{q}_{k}`` = e_q[n].
 
 Decision: y[n] in Ω is the EKF's filtered output g(x̃[n]) by default (``source="filtered"``);
 the paper writes y[n] but its noise cases (σ = 0.05 m on 0.15 m levels) would feed the network

@@ -122,11 +122,6 @@ class RKNNController(ControllerBase):
         # the network and the objective's weights
         names = cc.features if cc.features is not None else pl.controller_features()
         self.features = FeatureSpec(tuple(names), pl.n_y, pl.n_u)
-        if self.features.preview_steps > cc.horizon:
-            raise ValueError(
-                f"controller.features: {list(names)} preview {self.features.preview_steps} steps, "
-                f"beyond the horizon K = {cc.horizon}"
-            )
         t_c = hp["T_c"].reshape(B, 1) if "T_c" in hp else cc.T_c
         self.network = RKNNNetwork(pl.n_u, self.features.n_features, cc.neurons, t_c)
         if "lam" in hp:
