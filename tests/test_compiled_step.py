@@ -90,6 +90,32 @@ def test_a_compiled_step_follows_the_eager_step_with_the_estimator_on(backend):
     assert float(got.times_ms["misc"][5:].min()) > 0.0
 
 
+def test_a_compiled_step_with_preview_error_features_follows_the_eager_step():
+    # pe<q>_<k> reads the references ahead inside the graph; a staircase step within the horizon
+    def preview_controller():
+        sc = rk.paper("tts_nominal_staircase")
+        base = sc.controller(batch=2).config
+        paper = base.controller.features or make_plant("three_tank").controller_features()
+        feats = (*paper, "pe1_1", "pe1_2")
+        cc = dataclasses.replace(base.controller, horizon=2, features=feats)
+        return sc, sc.controller(batch=2, config=dataclasses.replace(base, controller=cc))
+
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    sc, eager = preview_controller()
+    ref = run(sc, eager)
+    sc, ctrl = preview_controller()
+    ctrl.compile(backend="aot_eager")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would warn
+        got = run(sc, ctrl)
+    assert ctrl._compiled_core is not None and ctrl.features.preview_steps == 2
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1
+    for name in ("u", "x_hat", "theta", "F"):
+        err = relative_error(getattr(got, name), getattr(ref, name))
+        assert err < 1e-9, f"{name}: compiled vs eager, relative error {err:.1e}"
+
+
 def test_a_step_that_fails_to_compile_warns_once_and_runs_eagerly():
     def failing_backend(gm, example_inputs):
         raise RuntimeError("this backend cannot compile")

@@ -71,15 +71,20 @@ class FeatureSpec:
     n_u: int
 
     def __post_init__(self) -> None:
+        parsed = []
         for name in self.names:
             try:
-                _, q, _ = _parse(name)
+                kind, q, k = _parse(name)
             except ValueError as err:
                 raise ValueError(f"{err} (q = 1..{self.n_y})") from None
+            parsed.append((kind, q, k))
             if q > self.n_y:
                 raise ValueError(f"feature {name!r} refers to output {q}, but the plant has {self.n_y}")
         if len(set(self.names)) != len(self.names):
             raise ValueError(f"feature list has duplicates: {list(self.names)}")
+        # parsed once: build() runs every step, and inside a compiled step (no regex, no generator)
+        object.__setattr__(self, "_parsed", tuple(parsed))
+        object.__setattr__(self, "_preview_steps", max([k for _, _, k in parsed], default=0))
 
     @property
     def n_features(self) -> int:
@@ -90,7 +95,7 @@ class FeatureSpec:
     def preview_steps(self) -> int:
         """The largest k of the ``pe{q}_{k}`` features (0 without any): the references ahead that
         :meth:`build` needs."""
-        return max((_parse(n)[2] for n in self.names), default=0)
+        return self._preview_steps
 
     def build(
         self,
@@ -125,8 +130,7 @@ class FeatureSpec:
             "d2e": e0 - 2.0 * e1 + e2,
         }
         cols = [u_prev]
-        for name in self.names:
-            kind, q, k = _parse(name)
+        for kind, q, k in self._parsed:
             if kind == "pe":
                 cols.append(r_ahead[:, k - 1, q - 1 : q] - y[:, q - 1 : q])
             else:
