@@ -116,9 +116,8 @@ def test_the_applied_input_departs_from_the_nmpc_by_at_most_du(cold_samples, sca
     assert int(keep.sum()) >= 20, f"only {int(keep.sum())} unsaturated samples"
     dep, size = a_norm(a, u_star - u_opt)[keep], a_norm(a, du)[keep]
     ratio = dep / size
-    assert bool(
-        (ratio <= 1.01).all()
-    )  # measured ≤ 1.0024 (second-order terms), f"departure ÷ δu up to {float(ratio.max()):.4f}"
+    # measured ≤ 1.0024: the second-order terms the bound leaves out
+    assert bool((ratio <= 1.01).all()), f"departure ÷ δu up to {float(ratio.max()):.4f}"
     assert float(ratio.median()) > 0.1, "the LM step should move u⁺ (else the bound says nothing)"
 
 
