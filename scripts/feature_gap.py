@@ -39,7 +39,8 @@ from rknn_torch.plants import make_plant  # noqa: E402
 
 
 def samples_of(name: str, batch: int, steps: int):
-    """``(controller, samples, u_opt (M, R), env (M,))`` of the cold collecting loop."""
+    """``(config, controller, samples, u_opt (M, R), env (M,))`` of the cold collecting loop: u_opt
+    each sample's optimum of its K-step objective, env each sample's environment."""
     plain = compose_config([f"plant={name}", "logger=none"], config_name="pretrain")
     st = pt.PretrainSettings(**plain["pretrain"])
     plant = make_plant(name)
@@ -70,6 +71,7 @@ def preview_errors(ctrl, samples) -> torch.Tensor:
 
 
 def gap_closed(plain, ctrl, samples, u_opt, env, c: torch.Tensor, neurons: int, fit_samples: int) -> float:
+    """The gap closed (module docstring) by a network of ``neurons`` on the features ``c (M, N)``."""
     R, N = ctrl.plant.n_u, c.shape[1]
     cc = plain["controller"]
     net = RKNNNetwork(R, N, neurons, T_c=float(cc["T_c"]))
