@@ -33,7 +33,7 @@ import rknn_torch.app.pretrain as pt  # noqa: E402
 from rknn_torch.app.compose import compose_config  # noqa: E402
 from rknn_torch.control import RKNNNetwork  # noqa: E402
 from rknn_torch.control.features import FeatureSpec, preview_features  # noqa: E402
-from rknn_torch.control.objective import correction, objective  # noqa: E402
+from rknn_torch.control.objective import objective, stationary_point  # noqa: E402
 from rknn_torch.noise import counter_normal  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
 
@@ -52,12 +52,9 @@ def samples_of(name: str, batch: int, steps: int):
     _, samples = pt.collect(loop, steps)
     ctrl = loop.controller
     problem, c = samples.problem(ctrl)
-    u = c[:, : plant.n_u].clone()
-    for _ in range(30):  # Gauss–Newton to the optimum of every sample's objective
-        e, jm = problem.residual_and_jacobian(u)
-        u = u + correction(e, jm, 1e-12)
+    u_opt = stationary_point(problem, c[:, : plant.n_u])  # every sample's K-step optimum
     env = torch.arange(len(samples)) // steps
-    return plain, ctrl, samples, u, env
+    return plain, ctrl, samples, u_opt, env
 
 
 def preview_errors(ctrl, samples) -> torch.Tensor:

@@ -51,14 +51,14 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
 import rknn_torch.app.pretrain as pt  # noqa: E402
-from rknn_torch.app.compose import compose_config  # noqa: E402
+from rknn_torch.app.compose import compose_config, run_steps  # noqa: E402
 from rknn_torch.app.runner import adopt_init_network, build_case, build_simulation, rknn_config  # noqa: E402
 from rknn_torch.baselines import baseline_metrics  # noqa: E402
 from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
 from rknn_torch.checkpoint import read_controller  # noqa: E402
 from rknn_torch.config import prediction_margin  # noqa: E402
 from rknn_torch.control import RKNNController  # noqa: E402
-from rknn_torch.control.objective import bounded_correction, correction  # noqa: E402
+from rknn_torch.control.objective import bounded_correction, stationary_point  # noqa: E402
 from rknn_torch.control.retarget import Retarget  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
 from rknn_torch.sim import Simulation, Trajectory  # noqa: E402
@@ -140,7 +140,7 @@ def side_by_side(
         {**cold_plain, "batch": B, "controller": {**cold_plain["controller"], "init": None}}
     )
     cold = cold_sim.controller.theta
-    steps = int(warm_plain["steps"] if warm_plain["steps"] is not None else warm_plain["reference"]["steps"])
+    steps = run_steps(warm_plain)
     per_env = isinstance(reference, torch.Tensor) and reference.dim() == 3  # per-environment references
     if _network(cold_plain) == _network(warm_plain):
         ids = torch.arange(B).repeat(2)
@@ -208,8 +208,7 @@ def zero_du_limit(cold_plain: dict, B: int) -> Trajectory:
     sim, _, _ = build_simulation(
         {**cold_plain, "batch": B}, "nmpc_rk", NMPCConfig(iterations=LIMIT_ITERATIONS, monotone=True)
     )
-    steps = int(cold_plain["steps"] if cold_plain["steps"] is not None else cold_plain["reference"]["steps"])
-    return sim.run(steps)
+    return sim.run(run_steps(cold_plain))
 
 
 def cold_departure(plant, cold_plain: dict) -> tuple[float, float, int]:
@@ -219,18 +218,14 @@ def cold_departure(plant, cold_plain: dict) -> tuple[float, float, int]:
     1 means the LM step took the whole of δu: the applied input is u_opt + δu."""
     cfg = {**cold_plain, "batch": 1, "controller": {**cold_plain["controller"], "init": None}}
     loop, _, _ = build_simulation(cfg)
-    steps = int(cfg["steps"] if cfg["steps"] is not None else cfg["reference"]["steps"])
-    traj, samples = pt.collect(loop, steps)
+    traj, samples = pt.collect(loop, run_steps(cfg))
     ctrl = loop.controller
     problem, c = samples.problem(ctrl)
     theta = torch.cat([traj.theta[0, :1], traj.theta[0, :-1]])  # Θ before each step
     u_minus = ctrl.network.control(theta, c)
     e, jm = problem.residual_and_jacobian(u_minus)
     du = bounded_correction(e, jm, u_minus, ctrl.config.controller.correction_reg)
-    u_opt = u_minus.clone()
-    for _ in range(30):
-        e, jm = problem.residual_and_jacobian(u_opt)
-        u_opt = u_opt + correction(e, jm, 1e-12)
+    u_opt = stationary_point(problem, u_minus)
     _, jm = problem.residual_and_jacobian(u_opt)
     a = jm.transpose(1, 2) @ jm
 

@@ -23,7 +23,7 @@ from scipy.optimize import least_squares
 import rknn_torch.app.pretrain as pt
 from rknn_torch.app.runner import build_simulation
 from rknn_torch.control.lm import LMState, lm_update
-from rknn_torch.control.objective import bounded_correction
+from rknn_torch.control.objective import bounded_correction, stationary_point
 
 STEPS = 60  # the first 60 s of the three-tank nominal staircase: a set-point step and its settling
 
@@ -79,6 +79,9 @@ def test_weights_without_correction_make_the_loop_the_k_step_nmpc(cold_samples):
     u_opt = scipy_optimum(problem, net.control(theta_minus, c))
     steps = [n for n in range(5, STEPS, 9) if bool(interior(u_opt[n : n + 1]))][:3]
     assert len(steps) == 3, "the staircase's first minute should have unsaturated optima"
+    # the scripts' optimum (objective.stationary_point) is scipy's where it is inside the bounds
+    gn = stationary_point(problem, net.control(theta_minus, c))
+    torch.testing.assert_close(gn[steps], u_opt[steps], rtol=0, atol=1e-7)
     for n in steps:
         one = _one(problem, n)
         fit = pt.pooled_lm(net, one, c[n : n + 1], theta_minus[n : n + 1], 300, tol=1e-14, patience=10)

@@ -221,6 +221,20 @@ def correction(e: torch.Tensor, jm: torch.Tensor, reg: float = 1e-8) -> torch.Te
     return -solve(m + eta[:, None, None] * eye, rhs)
 
 
+def stationary_point(
+    problem: PredictionProblem, u: torch.Tensor, iterations: int = 30, reg: float = 1e-12
+) -> torch.Tensor:
+    """``(B, R)`` u after ``iterations`` plain Gauss–Newton steps u ← u + δu(u) (eqs. 10–13) from
+    ``u (B, R)``: the stationary point of F where they converge — the K-step optimum u_opt the
+    zero-δu analysis compares with (scripts/warmstart_compare.py, scripts/feature_gap.py). No
+    bounds and no line search: an analysis tool, not a step of the loop (the NMPC baseline's
+    iteration clips and may backtrack)."""
+    for _ in range(iterations):
+        e, jm = problem.residual_and_jacobian(u)
+        u = u + correction(e, jm, reg)
+    return u
+
+
 MAX_BOX_INPUTS = 4
 """:func:`bounded_correction` enumerates the 3^R faces of the input box; beyond R = 4 it clips."""
 
