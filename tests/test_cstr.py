@@ -329,14 +329,13 @@ def test_open_loop_simulation_matches_solve_ivp(plant):
 # ---- scenario config ------------------------------------------------------------------------------
 def test_conf_plant_cstr_yaml_fits_the_schema_the_operating_range_and_the_dynamics(plant, range_grid):
     raw = OmegaConf.load(CONF)
-    optional = {"pretrain_neurons", "pretrain_preview"}  # schema defaults a plant file may override
+    # schema defaults a plant file may override
+    optional = {"pretrain_neurons", "pretrain_preview", "pretrain_imitation"}
     assert set(raw) - optional == set(OmegaConf.load(CONF.with_name("van_de_vusse.yaml"))) - optional, (
         "expected van_de_vusse's keys"
     )
-    try:  # the Hydra schema is moving to rknn_torch.app (refactor in flight); either place will do
-        from rknn_torch.app.schema import PlantConfig
-    except ImportError:  # pragma: no cover - before the move
-        from rknn_torch.app.schema import PlantConfig
+    from rknn_torch.app.schema import PlantConfig
+
     cfg = OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(PlantConfig), raw))  # a typo fails here
     assert cfg["name"] == "cstr"
     assert len(cfg["noise_std"]) == plant.n_y and all(s > 0 for s in cfg["noise_std"])

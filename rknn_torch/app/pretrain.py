@@ -44,8 +44,11 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
 
    with the structured Jacobian of the runs (J_s = J_m,s G_s, eq. 6), the normal equations
    summed over samples (Z × Z), the relative damping μ·(trace/Z + floor) and Nielsen's
-   gain-ratio rule of :mod:`rknn_torch.control.lm`. With ``fit_start=pi`` (the default) the
-   collecting loop starts from the generic PI law written into the network
+   gain-ratio rule of :mod:`rknn_torch.control.lm`. ``fit_imitation`` = β > 0 adds
+   β·mean_s ‖f_NN(Θ, C_s) − u_box,s‖² (:class:`Imitation`: u_box each sample's optimum over the
+   input box; measured, no built-in plant is better for it on every aim, docs/pretraining.md).
+   With ``fit_start=pi`` (the default) the collecting loop starts from the generic PI law
+   written into the network
    (:func:`rknn_torch.control.pid_embedding.embed_pi`; the network grows to
    max(S, 2 n_y, ``plant.pretrain_neurons``) neurons and gets the e, Δe features the law needs,
    and with ``preview_features`` — null: the plant's ``pretrain_preview`` — the preview errors
@@ -110,7 +113,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..checkpoint import load_controller, save_controller
 from ..config import SimConfig
 from ..control import RKNNController, RKNNNetwork
-from ..control.objective import PredictionProblem, objective
+from ..control.objective import PredictionProblem, objective, stationary_point
 from ..jacobians import batched_jacobian
 from ..noise import counter_normal
 from ..plants import Plant, make_plant
@@ -156,6 +159,10 @@ class PretrainSettings:
     # set-point change coming, as the K-step objective does; None → the plant's choice
     # (``pretrain_preview`` in conf/plant/<plant>.yaml: true for the CSTR, docs/pretraining.md)
     preview_features: bool | None = None
+    # β of the fit's imitation term β·mean ‖u⁻ − u_opt‖² (scaled inputs, u_opt each sample's K-step
+    # optimum over the input box), added to the pooled K-step loss; 0: the K-step loss alone.
+    # None → the plant's ``pretrain_imitation`` (0 unless conf/plant/<plant>.yaml sets it)
+    fit_imitation: float | None = None
     newton_iterations: int = 30  # steady-state solves
     validate_batch: int = 16  # scenarios of the validation / selection loop (0 = keep the fit)
     validate_steps: int = 240  # long enough for two or three set-point changes
@@ -488,16 +495,73 @@ def collect(loop: Simulation, steps: int, progress=None) -> tuple[Trajectory, Sa
 
 
 # ---- the pooled fit ---------------------------------------------------------------------------
+@dataclass
+class Imitation:
+    """The imitation term of the pooled fit, β·mean_s ‖u⁻_s − u_opt,s‖² (scaled inputs).
+
+    ``u_opt (M, R)``: each sample's optimum of its K-step objective over the input box
+    (:func:`~rknn_torch.control.objective.stationary_point` with ``bounded=True``). Why: the K-step
+    loss weighs u⁻'s error in the norm of A = J_mᵀJ_m, so a fit may leave u⁻ far from u_opt along
+    directions where F is flat, and δu ≈ u_opt − u⁻ is measured in plain |·| (the δu share); the
+    term weighs every direction alike (docs/pretraining.md, "The fit's metric").
+    """
+
+    u_opt: torch.Tensor
+    beta: float
+
+
+def imitation_targets(problem: PredictionProblem, iterations: int = 30) -> torch.Tensor:
+    """``u_opt (M, R)``: every sample's K-step optimum over the scaled input box, by box-constrained
+    Gauss–Newton from the sample's u[n−1] (the residual's own ``u_prev``)."""
+    return stationary_point(problem, problem.u_prev, iterations, bounded=True)
+
+
 def pooled_loss(
-    controller: RKNNNetwork, problem: PredictionProblem, c: torch.Tensor, theta: torch.Tensor
+    controller: RKNNNetwork,
+    problem: PredictionProblem,
+    c: torch.Tensor,
+    theta: torch.Tensor,
+    imitation: Imitation | None = None,
 ) -> torch.Tensor:
-    """Mean K-step objective of each candidate ``theta (C, Z)`` over the samples: ``(C,)``."""
+    """Mean K-step objective (plus the ``imitation`` term, if any) of each candidate
+    ``theta (C, Z)`` over the samples: ``(C,)``."""
     M = c.shape[0]
     out = []
     for th in theta:
         u = controller.control(th.unsqueeze(0).expand(M, -1), c)
-        out.append(objective(problem.residual(u)).mean())
+        loss = objective(problem.residual(u)).mean()
+        if imitation is not None:
+            loss = loss + imitation.beta * objective(u - imitation.u_opt).mean()
+        out.append(loss)
     return torch.stack(out)
+
+
+def pooled_normal_equations(
+    controller: RKNNNetwork,
+    problem: PredictionProblem,
+    c: torch.Tensor,
+    theta: torch.Tensor,
+    free: torch.Tensor,
+    imitation: Imitation | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(L, H (Z, Z), g (Z,))`` of the pooled loss at ``theta (1, Z)``: L as :func:`pooled_loss`,
+    H = mean_s G_sᵀ(J_m,sᵀJ_m,s [+ βI])G_s and g = mean_s G_sᵀ(J_m,sᵀê_s [+ β(u⁻_s − u_opt,s)]) — the
+    Gauss–Newton half-Hessian and half-gradient in the ``free`` entries of Θ (J_s = J_m,s G_s, eq. 6)."""
+    M = c.shape[0]
+    u, g = controller.control_jacobian(theta.expand(M, -1), c, problem.derivatives)  # G (eqs. 72–76)
+    g = g[..., free]  # (M, R, Z_free)
+    e, jm = problem.residual_and_jacobian(u)
+    m = jm.transpose(1, 2) @ jm  # (M, R, R)
+    gu = (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)  # (M, R)
+    loss = objective(e).mean()
+    if imitation is not None:
+        d = u - imitation.u_opt
+        m = m + imitation.beta * torch.eye(m.shape[-1], dtype=m.dtype, device=m.device)
+        gu = gu + imitation.beta * d
+        loss = loss + imitation.beta * objective(d).mean()
+    H = torch.einsum("mrz,mrq,mqy->zy", g, m, g) / M
+    grad = torch.einsum("mrz,mr->z", g, gu) / M
+    return loss, H, grad
 
 
 @dataclass
@@ -518,15 +582,16 @@ def pooled_lm(
     callback=None,
     free: torch.Tensor | None = None,
     patience: int = 5,
+    imitation: Imitation | None = None,
 ) -> FitResult:
-    """LM on ``L(Θ) = mean_s ‖ê_s(f_NN(Θ, C_s))‖²`` for one ``theta (1, Z)`` (module docstring).
+    """LM on ``L(Θ) = mean_s ‖ê_s(f_NN(Θ, C_s))‖²`` for one ``theta (1, Z)`` (module docstring),
+    plus β·mean_s ‖f_NN(Θ, C_s) − u_opt,s‖² with an ``imitation`` term.
 
     ``free``: indices of the entries of Θ that are fitted (default all); the others stay fixed.
     Stops after ``iterations`` or once ``patience`` accepted steps in a row lowered L by less
     than the fraction ``tol`` (from the cold start, W = 0, the first steps move W alone and
     can be tiny).
     """
-    M = c.shape[0]
     free = torch.arange(theta.shape[-1]) if free is None else free
     Z = free.numel()
     mu, nu = mu0, 2.0
@@ -535,14 +600,7 @@ def pooled_lm(
     small = 0  # consecutive accepted steps with a relative decrease below tol
 
     def local(t: torch.Tensor):
-        tb = t.expand(M, -1)
-        u, g = controller.control_jacobian(tb, c, problem.derivatives)  # G = ∂u/∂Θ (eqs. 72–76)
-        g = g[..., free]  # (M, R, Z_free)
-        e, jm = problem.residual_and_jacobian(u)
-        m = jm.transpose(1, 2) @ jm  # (M, R, R)
-        H = torch.einsum("mrz,mrq,mqy->zy", g, m, g) / M
-        grad = torch.einsum("mrz,mr->z", g, (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)) / M
-        return objective(e).mean(), H, grad
+        return pooled_normal_equations(controller, problem, c, t, free, imitation)
 
     f_old, H, grad = local(th)
     eye = torch.eye(Z, dtype=th.dtype, device=th.device)
@@ -551,7 +609,7 @@ def pooled_lm(
         step = -torch.linalg.solve(H + lam * eye, grad)
         cand = th.clone()
         cand[0, free] += step
-        f_new = pooled_loss(controller, problem, c, cand)[0]
+        f_new = pooled_loss(controller, problem, c, cand, imitation)[0]
         predicted = -(2.0 * grad @ step + step @ H @ step)
         ratio = float((f_old - f_new) / predicted.clamp_min(1e-300))
         accepted = bool(torch.isfinite(f_new)) and float(predicted) > 0 and ratio > 1e-4
@@ -632,6 +690,14 @@ def validate_pretrain(plain: dict) -> None:
     need(st["fit_mu0"] > 0, "fit_mu0", "> 0")
     need(st["fit_start"] in ("cold", "best", "pi"), "fit_start", "'cold', 'best' or 'pi'")
     need(st["fit_samples"] >= 0, "fit_samples", "≥ 0 (0 = all)")
+    need(
+        st["fit_imitation"] is None or (math.isfinite(st["fit_imitation"]) and st["fit_imitation"] >= 0),
+        "fit_imitation",
+        "null or a finite β ≥ 0",
+    )
+    beta = plain["plant"].get("pretrain_imitation") or 0.0
+    if not (math.isfinite(beta) and beta >= 0):
+        raise ConfigError(f"plant.pretrain_imitation: must be a finite β ≥ 0, got {beta!r}")
     need(st["validate_batch"] >= 0, "validate_batch", "≥ 0")
     need(st["validate_steps"] >= 1, "validate_steps", "≥ 1")
     need(st["select_ise_tol"] >= 0, "select_ise_tol", "≥ 0")
@@ -753,12 +819,15 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         gen = torch.Generator().manual_seed(seed + rnd)
         idx = torch.randperm(M, generator=gen)[: st.fit_samples] if 0 < st.fit_samples < M else None
         prob, c = samples.problem(ctrl, idx)
+        beta = st.fit_imitation
+        beta = float(plain["plant"].get("pretrain_imitation") or 0.0) if beta is None else float(beta)
+        imitation = Imitation(imitation_targets(prob), beta) if beta > 0 else None
         # candidates: [each environment's final Θ (fit_start=best)], the cold start, the previous fit
         finals = [ctrl.theta] if st.fit_start == "best" else []
         extra = [t.to(ctrl.theta) for t in (pi_theta, theta) if t is not None]
         cands = torch.cat([*finals, cold_theta.to(ctrl.theta), *extra])
         n_fin = finals[0].shape[0] if finals else 0
-        scores = pooled_loss(ctrl.network, prob, c, cands)
+        scores = pooled_loss(ctrl.network, prob, c, cands, imitation)
         scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, math.inf))
         best = int(scores.argmin())
         starts = [best]
@@ -784,6 +853,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
                 damping_floor=plain["controller"]["lm"]["damping_floor"],
                 tol=st.fit_tol,
                 callback=fit_cb,
+                imitation=imitation,
             )
             if bar is not None:  # early stop: keep the bar's total honest
                 bar.update(st.fit_iterations - len(fit.history))
@@ -802,6 +872,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
                 "fit_s": time.perf_counter() - tf,
                 "samples": M,
                 "fit_samples": int(c.shape[0]),
+                "fit_imitation": beta,
                 "fits": [
                     {"start": f[0], "loss_start": f[2], "loss_final": f[3], "fit_iterations": f[4]}
                     for f in fits

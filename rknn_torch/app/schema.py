@@ -43,6 +43,8 @@ class PlantConfig:
     pretrain_neurons: int | None = None
     # … and the preview errors pe<q>_<k> among its features (pretrain.preview_features=null)
     pretrain_preview: bool = False
+    # … and β of the fit's imitation term (pretrain.fit_imitation=null; 0: the K-step loss alone)
+    pretrain_imitation: float = 0.0
 
 
 @dataclass

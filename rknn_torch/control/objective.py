@@ -222,16 +222,22 @@ def correction(e: torch.Tensor, jm: torch.Tensor, reg: float = 1e-8) -> torch.Te
 
 
 def stationary_point(
-    problem: PredictionProblem, u: torch.Tensor, iterations: int = 30, reg: float = 1e-12
+    problem: PredictionProblem,
+    u: torch.Tensor,
+    iterations: int = 30,
+    reg: float = 1e-12,
+    bounded: bool = False,
 ) -> torch.Tensor:
     """``(B, R)`` u after ``iterations`` plain Gauss–Newton steps u ← u + δu(u) (eqs. 10–13) from
     ``u (B, R)``: the stationary point of F where they converge — the K-step optimum u_opt the
-    zero-δu analysis compares with (scripts/warmstart_compare.py, scripts/feature_gap.py). No
-    bounds and no line search: an analysis tool, not a step of the loop (the NMPC baseline's
-    iteration clips and may backtrack)."""
+    zero-δu analysis compares with (scripts/warmstart_compare.py, scripts/feature_gap.py).
+    ``bounded``: each step is the box-constrained one of :func:`bounded_correction` (the loop's δu),
+    so the point converged to is the optimum of F over the scaled input box [0, 1] — the target of
+    the pretraining's imitation term. No line search: an analysis tool, not a step of the loop (the
+    NMPC baseline's iteration clips and may backtrack)."""
     for _ in range(iterations):
         e, jm = problem.residual_and_jacobian(u)
-        u = u + correction(e, jm, reg)
+        u = u + (bounded_correction(e, jm, u, reg) if bounded else correction(e, jm, reg))
     return u
 
 
