@@ -15,12 +15,18 @@ u⁻) and the K-step optimum u_opt (Gauss–Newton to convergence) that the fitt
     gap closed = (F(hold) − F(fit)) ÷ (F(hold) − F(u_opt)),   F the mean K-step objective
 
 100 % would be a network whose u⁻ is the optimum (δu = 0, the zero-δu limit); 0 % holding u.
+Beside it, the distance the δu share sees: mean |u⁻ − u_box| ÷ mean |u[n−1] − u_box|, u_box the
+optimum over the input box (what the loop's box-constrained δu moves to), for the K-step fit and
+for the fit with the pretraining's imitation term β·mean ‖u⁻ − u_box‖² added
+(``pretrain.fit_imitation``, ``--beta``): below 1, the network predicts the optimum better than
+holding u does.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -57,6 +63,14 @@ def samples_of(name: str, batch: int, steps: int):
     return plain, ctrl, samples, u_opt, env
 
 
+@dataclass
+class Reach:
+    """What a fitted network reaches on the held-out environments (module docstring)."""
+
+    gap: float  # the gap closed, K-step objective
+    distance: float  # mean |u⁻ − u_box| ÷ mean |u[n−1] − u_box|
+
+
 def preview_errors(ctrl, samples) -> torch.Tensor:
     """``(M, Q·K)`` the features pe<q>_<k> of every sample, as a run's loop builds them."""
     pl, K = ctrl.plant, ctrl.config.controller.horizon
@@ -67,8 +81,11 @@ def preview_errors(ctrl, samples) -> torch.Tensor:
     return spec.build(samples.c[:, :R], y, unused[:, 0], unused, samples.r)[:, R:]
 
 
-def gap_closed(plain, ctrl, samples, u_opt, env, c: torch.Tensor, neurons: int, fit_samples: int) -> float:
-    """The gap closed (module docstring) by a network of ``neurons`` on the features ``c (M, N)``."""
+def reach(
+    plain, ctrl, samples, u_opt, env, c: torch.Tensor, neurons: int, fit_samples: int, beta: float = 0.0
+) -> Reach:
+    """What a network of ``neurons`` on the features ``c (M, N)``, fitted by the pooled LM (with the
+    imitation term of weight ``beta`` when > 0), reaches on the held-out environments."""
     R, N = ctrl.plant.n_u, c.shape[1]
     cc = plain["controller"]
     net = RKNNNetwork(R, N, neurons, T_c=float(cc["T_c"]))
@@ -81,15 +98,19 @@ def gap_closed(plain, ctrl, samples, u_opt, env, c: torch.Tensor, neurons: int, 
     train = (env % 4 != 0).nonzero().squeeze(-1)
     train = train[torch.randperm(train.numel(), generator=torch.Generator().manual_seed(0))[:fit_samples]]
     test = (env % 4 == 0).nonzero().squeeze(-1)
-    fit = pt.pooled_lm(net, samples.problem(ctrl, train)[0], c[train], theta0, 100)
+    train_problem = samples.problem(ctrl, train)[0]
+    imitation = pt.Imitation(pt.imitation_targets(train_problem), beta) if beta > 0 else None
+    fit = pt.pooled_lm(net, train_problem, c[train], theta0, 100, imitation=imitation)
     problem = samples.problem(ctrl, test)[0]
 
     def loss(u: torch.Tensor) -> float:
         return float(objective(problem.residual(u)).mean())
 
     hold, best = loss(c[test, :R]), loss(u_opt[test])
-    reached = loss(net.control(fit.theta.expand(test.numel(), -1), c[test]))
-    return (hold - reached) / (hold - best)
+    u = net.control(fit.theta.expand(test.numel(), -1), c[test])
+    u_box = pt.imitation_targets(problem)
+    distance = float((u - u_box).abs().mean() / (c[test, :R] - u_box).abs().mean())
+    return Reach(gap=(hold - loss(u)) / (hold - best), distance=distance)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -99,23 +120,35 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=64, help="environments of the collecting loop")
     ap.add_argument("--steps", type=int, default=300, help="its steps")
     ap.add_argument("--fit-samples", type=int, default=4096)
+    ap.add_argument("--beta", type=float, default=100.0, help="β of the imitation term")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    b = f"{args.beta:g}"
     lines = [
-        "| plant | S | the plant's features | … + preview errors `pe<q>_<k>` |",
-        "|---|---|---|---|",
+        "| plant | S | features | gap closed | distance to u_box | with imitation (β = "
+        f"{b}): gap closed | … distance |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name in args.plants:
         plain, ctrl, samples, u_opt, env = samples_of(name, args.batch, args.steps)
         with_preview = torch.cat([samples.c, preview_errors(ctrl, samples)], 1)
         for S in args.neurons:
-            plain_gap = gap_closed(plain, ctrl, samples, u_opt, env, samples.c, S, args.fit_samples)
-            prev_gap = gap_closed(plain, ctrl, samples, u_opt, env, with_preview, S, args.fit_samples)
-            lines.append(f"| {name} | {S} | {100 * plain_gap:.0f} % | {100 * prev_gap:.0f} % |")
-            print(lines[-1], file=sys.stderr)
+            for label, c in (("the plant's", samples.c), ("+ `pe<q>_<k>`", with_preview)):
+                k = reach(plain, ctrl, samples, u_opt, env, c, S, args.fit_samples)
+                i = reach(plain, ctrl, samples, u_opt, env, c, S, args.fit_samples, args.beta)
+                lines.append(
+                    f"| {name} | {S} | {label} | {100 * k.gap:.0f} % | {k.distance:.2f} | "
+                    f"{100 * i.gap:.0f} % | {i.distance:.2f} |"
+                )
+                print(lines[-1], file=sys.stderr)
     cmd = "python scripts/feature_gap.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    print("\n".join([*lines, "", f"- gap closed on held-out environments; command: `{cmd.strip()}`"]))
+    notes = [
+        "- on held-out environments: gap closed in the K-step objective, distance = mean |u⁻ − u_box| ÷ "
+        "mean |u[n−1] − u_box|",
+        f"- command: `{cmd.strip()}`",
+    ]
+    print("\n".join([*lines, "", *notes]))
     return 0
 
 

@@ -326,7 +326,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--no-limit", action="store_true", help="skip the zero-δu limit rows")
     ap.add_argument(
-        "--pretrain", nargs="*", default=[], metavar="KEY=VALUE", help="overrides of the pretraining it runs"
+        "--pretrain",
+        nargs="*",
+        action="extend",
+        default=[],
+        metavar="KEY=VALUE",
+        help="overrides of the pretraining it runs (repeatable)",
     )
     args = ap.parse_args(argv)
     if args.steps is not None:
@@ -348,7 +353,8 @@ def main(argv: list[str] | None = None) -> int:
             out = ROOT / "outputs" / "pretrain" / f"{stamp}_{name}"
             cfg = compose_config([f"plant={name}", "logger=none", *args.pretrain], config_name="pretrain")
             ckpts[name] = str(pt.pretrain(cfg, out, quiet=True))
-            notes.append(f"{name}: pretrained with the defaults in {time.perf_counter() - t0:.0f} s")
+            how = f"with {' '.join(args.pretrain)}" if args.pretrain else "with the defaults"
+            notes.append(f"{name}: pretrained {how} in {time.perf_counter() - t0:.0f} s")
             print(notes[-1], file=sys.stderr)
         ck = read_controller(ckpts[name])
         summary = (ck.get("config") or {}).get("pretrain_summary") or {}
