@@ -45,8 +45,10 @@ from rknn_torch.plants import make_plant  # noqa: E402
 
 
 def samples_of(name: str, batch: int, steps: int):
-    """``(config, controller, samples, u_opt (M, R), env (M,))`` of the cold collecting loop: u_opt
-    each sample's optimum of its K-step objective, env each sample's environment."""
+    """``(config, controller, samples, u_opt (M, R), u_box (M, R), env (M,))`` of the cold
+    collecting loop: u_opt each sample's optimum of its K-step objective (unbounded; the bound
+    rows of F keep it near the box), u_box its optimum over the input box, env each sample's
+    environment."""
     plain = compose_config([f"plant={name}", "logger=none"], config_name="pretrain")
     st = pt.PretrainSettings(**plain["pretrain"])
     plant = make_plant(name)
@@ -59,8 +61,9 @@ def samples_of(name: str, batch: int, steps: int):
     ctrl = loop.controller
     problem, c = samples.problem(ctrl)
     u_opt = stationary_point(problem, c[:, : plant.n_u])  # every sample's K-step optimum
+    u_box = pt.imitation_targets(problem)
     env = torch.arange(len(samples)) // steps
-    return plain, ctrl, samples, u_opt, env
+    return plain, ctrl, samples, u_opt, u_box, env
 
 
 @dataclass
@@ -82,7 +85,16 @@ def preview_errors(ctrl, samples) -> torch.Tensor:
 
 
 def reach(
-    plain, ctrl, samples, u_opt, env, c: torch.Tensor, neurons: int, fit_samples: int, beta: float = 0.0
+    plain,
+    ctrl,
+    samples,
+    u_opt,
+    u_box,
+    env,
+    c: torch.Tensor,
+    neurons: int,
+    fit_samples: int,
+    beta: float = 0.0,
 ) -> Reach:
     """What a network of ``neurons`` on the features ``c (M, N)``, fitted by the pooled LM (with the
     imitation term of weight ``beta`` when > 0), reaches on the held-out environments."""
@@ -99,7 +111,7 @@ def reach(
     train = train[torch.randperm(train.numel(), generator=torch.Generator().manual_seed(0))[:fit_samples]]
     test = (env % 4 == 0).nonzero().squeeze(-1)
     train_problem = samples.problem(ctrl, train)[0]
-    imitation = pt.Imitation(pt.imitation_targets(train_problem), beta) if beta > 0 else None
+    imitation = pt.Imitation(u_box[train], beta) if beta > 0 else None
     fit = pt.pooled_lm(net, train_problem, c[train], theta0, 100, imitation=imitation)
     problem = samples.problem(ctrl, test)[0]
 
@@ -108,8 +120,8 @@ def reach(
 
     hold, best = loss(c[test, :R]), loss(u_opt[test])
     u = net.control(fit.theta.expand(test.numel(), -1), c[test])
-    u_box = pt.imitation_targets(problem)
-    distance = float((u - u_box).abs().mean() / (c[test, :R] - u_box).abs().mean())
+    box = u_box[test]
+    distance = float((u - box).abs().mean() / (c[test, :R] - box).abs().mean())
     return Reach(gap=(hold - loss(u)) / (hold - best), distance=distance)
 
 
@@ -123,20 +135,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--beta", type=float, default=100.0, help="β of the imitation term")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
+    if not args.beta > 0:
+        ap.error(f"--beta: the imitation term's weight must be > 0, got {args.beta:g}")
     torch.set_num_threads(args.threads)
-    b = f"{args.beta:g}"
     lines = [
-        "| plant | S | features | gap closed | distance to u_box | with imitation (β = "
-        f"{b}): gap closed | … distance |",
+        f"| plant | S | features | gap closed | distance | with imitation (β = {args.beta:g}): gap closed | … distance |",
         "|---|---|---|---|---|---|---|",
     ]
     for name in args.plants:
-        plain, ctrl, samples, u_opt, env = samples_of(name, args.batch, args.steps)
+        plain, ctrl, samples, u_opt, u_box, env = samples_of(name, args.batch, args.steps)
         with_preview = torch.cat([samples.c, preview_errors(ctrl, samples)], 1)
         for S in args.neurons:
             for label, c in (("the plant's", samples.c), ("+ `pe<q>_<k>`", with_preview)):
-                k = reach(plain, ctrl, samples, u_opt, env, c, S, args.fit_samples)
-                i = reach(plain, ctrl, samples, u_opt, env, c, S, args.fit_samples, args.beta)
+                k = reach(plain, ctrl, samples, u_opt, u_box, env, c, S, args.fit_samples)
+                i = reach(plain, ctrl, samples, u_opt, u_box, env, c, S, args.fit_samples, args.beta)
                 lines.append(
                     f"| {name} | {S} | {label} | {100 * k.gap:.0f} % | {k.distance:.2f} | "
                     f"{100 * i.gap:.0f} % | {i.distance:.2f} |"

@@ -1,13 +1,15 @@
 """The pretraining fit's imitation term (rknn_torch.app.pretrain: ``Imitation``, ``pretrain.fit_imitation``).
 
 The pooled K-step loss weighs the error of the network's u⁻ in the norm of A = J_mᵀJ_m; the
-imitation term β·mean ‖u⁻ − u_opt‖² weighs every input direction alike. Checked here against
+imitation term β·mean ‖u⁻ − u_box‖² weighs every input direction alike. Checked here against
 references independent of the code under test: scipy's box-constrained least squares for the
-target u_opt, torch.func's Jacobian of the stacked residual for the fit's normal equations.
+target u_box (the K-step optimum over the input box), torch.func's Jacobian of the stacked
+residual for the fit's normal equations.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -45,7 +47,7 @@ def _one(problem, m: int):
 def test_the_imitation_target_is_scipys_optimum_over_the_input_box(samples):
     ctrl, _, smp = samples
     problem, _ = smp.problem(ctrl)
-    u_opt = pt.imitation_targets(problem)
+    u_box = pt.imitation_targets(problem)
     ref = []
     for m in range(len(smp)):
         one = _one(problem, m)
@@ -62,8 +64,8 @@ def test_the_imitation_target_is_scipys_optimum_over_the_input_box(samples):
     assert int((~at_bound).sum()) >= 3, "… and leave it inside the box on the other steps"
     # scipy's trust-region reflective stops on its ftol up to ~1e-7 from the point (measured
     # 1.4e-7, where the bounded Gauss–Newton's objective is the lower of the two)
-    torch.testing.assert_close(u_opt, ref, rtol=0, atol=1e-6)
-    f_gn, f_ref = objective(problem.residual(u_opt)), objective(problem.residual(ref))
+    torch.testing.assert_close(u_box, ref, rtol=0, atol=1e-6)
+    f_gn, f_ref = objective(problem.residual(u_box)), objective(problem.residual(ref))
     worse = float((f_gn - f_ref).max())
     assert worse <= 1e-14, f"the target's objective above scipy's by {worse:.2e}"
     # the unbounded stationary point leaves the box where the bound is active: the box matters
@@ -71,9 +73,11 @@ def test_the_imitation_target_is_scipys_optimum_over_the_input_box(samples):
     assert float((free[at_bound] - ref[at_bound]).abs().max()) > 1e-3
 
 
-def test_the_fits_normal_equations_are_gauss_newtons_of_the_stacked_residual(samples):
-    """L, H and g of the pooled loss with the imitation term, against torch.func on the residual
-    [ê_s; √β(u⁻_s − u_opt,s)]_s / √M: L = ‖ρ‖², H = JᵀJ, g = Jᵀρ (J = ∂ρ/∂Θ)."""
+@pytest.mark.parametrize("beta, subset", [(30.0, False), (0.0, False), (0.5, True)])
+def test_the_fits_normal_equations_are_gauss_newtons_of_the_stacked_residual(samples, beta, subset):
+    """L, H and g of the pooled loss (with the imitation term when β > 0; in a subset of Θ's
+    entries), against torch.func on the residual [ê_s; √β(u⁻_s − u_box,s)]_s / √M: L = ‖ρ‖²,
+    H = JᵀJ, g = Jᵀρ (J = ∂ρ/∂Θ_free)."""
     ctrl, _, smp = samples
     idx = torch.arange(0, STEPS, 3)
     problem, c = smp.problem(ctrl, idx)
@@ -82,45 +86,44 @@ def test_the_fits_normal_equations_are_gauss_newtons_of_the_stacked_residual(sam
     theta = ctrl.theta[:1].clone()
     w = slice(0, net.layout.R * net.layout.S)
     theta[:, w] = 0.05 * torch.randn(1, w.stop - w.start, generator=gen, dtype=torch.float64)
-    u_opt = pt.imitation_targets(problem) + 0.01  # any target: the identity does not need the optimum
-    beta = 30.0
-    imitation = pt.Imitation(u_opt, beta)
-    free = torch.arange(theta.shape[-1])
+    u_box = pt.imitation_targets(problem) + 0.01  # any target: the identity does not need the optimum
+    imitation = pt.Imitation(u_box, beta) if beta else None
+    Z = theta.shape[-1]
+    free = torch.arange(0, Z, 2) if subset else torch.arange(Z)  # every other entry: W, ρ and σ
     M = c.shape[0]
 
-    def rho(t: torch.Tensor) -> torch.Tensor:
+    def rho(t_free: torch.Tensor) -> torch.Tensor:
+        t = theta.clone()
+        t[:, free] = t_free
         u = net.control(t.expand(M, -1), c)
-        e = problem.residual(u)
-        return torch.cat([e, beta**0.5 * (u - u_opt)], 1).reshape(-1) / M**0.5
+        rows = [problem.residual(u)] + ([beta**0.5 * (u - u_box)] if beta else [])
+        return torch.cat(rows, 1).reshape(-1) / M**0.5
 
     loss, H, g = pt.pooled_normal_equations(net, problem, c, theta, free, imitation)
-    J = torch.func.jacrev(rho)(theta)[:, 0]  # (rows, Z)
-    r = rho(theta)
+    J = torch.func.jacrev(rho)(theta[:, free])[:, 0]  # (rows, Z_free)
+    r = rho(theta[:, free])
     torch.testing.assert_close(loss, (r * r).sum(), rtol=1e-12, atol=0)
     torch.testing.assert_close(H, J.T @ J, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(g, J.T @ r, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(pt.pooled_loss(net, problem, c, theta, imitation)[0], loss, rtol=1e-12, atol=0)
-    # without the term: the K-step loss's own, which the imitation term changes
-    loss0, H0, _ = pt.pooled_normal_equations(net, problem, c, theta, free)
-    torch.testing.assert_close(loss0, objective(problem.residual(net.control(theta.expand(M, -1), c))).mean())
-    assert float((H - H0).abs().max()) > 1e-6 * float(H0.abs().max())
 
 
 def test_the_imitation_term_brings_the_fitted_u_nearer_the_optimum(samples):
     """The point of the term: the pooled fit from the cold start, with β = 100, leaves the network's
-    u⁻ nearer u_opt in |·| than the K-step fit alone does, on the same samples."""
+    u⁻ nearer u_box in |·| than the K-step fit alone does, on the samples it is fitted to (whether
+    that carries over to other references is what scripts/feature_gap.py measures)."""
     ctrl, _, smp = samples
     problem, c = smp.problem(ctrl)
-    u_opt = pt.imitation_targets(problem)
+    u_box = pt.imitation_targets(problem)
     net, theta0 = ctrl.network, ctrl.theta[:1].clone()
     dist = {}
     for beta in (0.0, 100.0):
-        imitation = pt.Imitation(u_opt, beta) if beta else None
+        imitation = pt.Imitation(u_box, beta) if beta else None
         fit = pt.pooled_lm(net, problem, c, theta0, 40, imitation=imitation)
-        dist[beta] = float((net.control(fit.theta.expand(len(smp), -1), c) - u_opt).abs().mean())
-    hold = float((problem.u_prev - u_opt).abs().mean())
-    assert dist[100.0] < 0.9 * dist[0.0], f"|u⁻ − u_opt|: imitation {dist[100.0]:.4g}, K-step {dist[0.0]:.4g}"
-    assert dist[100.0] < hold, f"|u⁻ − u_opt| {dist[100.0]:.4g} ≥ holding u's {hold:.4g}"
+        dist[beta] = float((net.control(fit.theta.expand(len(smp), -1), c) - u_box).abs().mean())
+    hold = float((problem.u_prev - u_box).abs().mean())
+    assert dist[100.0] < 0.9 * dist[0.0], f"|u⁻ − u_box|: imitation {dist[100.0]:.4g}, K-step {dist[0.0]:.4g}"
+    assert dist[100.0] < hold, f"|u⁻ − u_box| {dist[100.0]:.4g} ≥ holding u's {hold:.4g}"
 
 
 TINY = [
@@ -142,10 +145,24 @@ TINY = [
         (["plant=cstr", "pretrain.fit_imitation=20"], 20.0),
     ],
 )
-def test_the_setting_takes_the_plants_beta_unless_given_and_the_summary_records_it(tmp_path, overrides, beta):
-    pt.pretrain(compose_cfg("pretrain", [*overrides, *TINY]), tmp_path, quiet=True)
-    import json
+def test_the_setting_takes_the_plants_beta_unless_given_and_the_summary_records_it(
+    tmp_path, monkeypatch, overrides, beta
+):
+    """The β in force reaches every fit (and its targets are the samples' box optima), and the
+    summary records it."""
+    seen = []
+    fit = pt.pooled_lm
 
+    def spy(controller, problem, c, theta, *args, imitation=None, **kwargs):
+        seen.append(imitation)
+        if imitation is not None:
+            torch.testing.assert_close(imitation.u_box, pt.imitation_targets(problem), rtol=0, atol=0)
+        return fit(controller, problem, c, theta, *args, imitation=imitation, **kwargs)
+
+    monkeypatch.setattr(pt, "pooled_lm", spy)
+    pt.pretrain(compose_cfg("pretrain", [*overrides, *TINY]), tmp_path, quiet=True)
+    assert seen, "no fit ran"
+    assert all((0.0 if i is None else i.beta) == beta for i in seen), [i and i.beta for i in seen]
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["rounds"][0]["fit_imitation"] == beta
 
@@ -153,6 +170,10 @@ def test_the_setting_takes_the_plants_beta_unless_given_and_the_summary_records_
 def test_a_negative_beta_is_refused_before_work(tmp_path):
     with pytest.raises(ConfigError, match=r"pretrain\.fit_imitation: must be null or a finite β ≥ 0, got -1"):
         pt.pretrain(compose_cfg("pretrain", ["pretrain.fit_imitation=-1", *TINY]), tmp_path)
+    with pytest.raises(
+        ConfigError, match=r"pretrain\.fit_imitation: must be null or a finite β ≥ 0, got inf"
+    ):
+        pt.pretrain(compose_cfg("pretrain", ["pretrain.fit_imitation=inf", *TINY]), tmp_path)
     with pytest.raises(ConfigError, match=r"plant\.pretrain_imitation: must be a finite β ≥ 0"):
         pt.pretrain(compose_cfg("pretrain", ["plant.pretrain_imitation=-2", *TINY]), tmp_path)
     assert not (tmp_path / "controller.pt").exists()

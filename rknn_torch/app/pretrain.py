@@ -159,8 +159,9 @@ class PretrainSettings:
     # set-point change coming, as the K-step objective does; None → the plant's choice
     # (``pretrain_preview`` in conf/plant/<plant>.yaml: true for the CSTR, docs/pretraining.md)
     preview_features: bool | None = None
-    # β of the fit's imitation term β·mean ‖u⁻ − u_opt‖² (scaled inputs, u_opt each sample's K-step
-    # optimum over the input box), added to the pooled K-step loss; 0: the K-step loss alone.
+    # β of the fit's imitation term β·mean ‖u⁻ − u_box‖² (scaled inputs, u_box each sample's K-step
+    # optimum over the input box), added to the pooled K-step loss; 0: the K-step loss alone. With
+    # β > 0 the fit's losses (summary, TensorBoard fit/loss) include the term.
     # None → the plant's ``pretrain_imitation`` (0 unless conf/plant/<plant>.yaml sets it)
     fit_imitation: float | None = None
     newton_iterations: int = 30  # steady-state solves
@@ -497,21 +498,28 @@ def collect(loop: Simulation, steps: int, progress=None) -> tuple[Trajectory, Sa
 # ---- the pooled fit ---------------------------------------------------------------------------
 @dataclass
 class Imitation:
-    """The imitation term of the pooled fit, β·mean_s ‖u⁻_s − u_opt,s‖² (scaled inputs).
+    """The imitation term of the pooled fit, β·mean_s ‖u⁻_s − u_box,s‖² (scaled inputs).
 
-    ``u_opt (M, R)``: each sample's optimum of its K-step objective over the input box
+    ``u_box (M, R)``: each sample's optimum of its K-step objective over the input box
     (:func:`~rknn_torch.control.objective.stationary_point` with ``bounded=True``). Why: the K-step
-    loss weighs u⁻'s error in the norm of A = J_mᵀJ_m, so a fit may leave u⁻ far from u_opt along
-    directions where F is flat, and δu ≈ u_opt − u⁻ is measured in plain |·| (the δu share); the
+    loss weighs u⁻'s error in the norm of A = J_mᵀJ_m, so a fit may leave u⁻ far from u_box along
+    directions where F is flat, and δu ≈ u_box − u⁻ is measured in plain |·| (the δu share); the
     term weighs every direction alike (docs/pretraining.md, "The fit's metric").
     """
 
-    u_opt: torch.Tensor
+    u_box: torch.Tensor
     beta: float
 
 
+def imitation_beta(st: PretrainSettings, plant_cfg: dict) -> float:
+    """β of the fit's imitation term: ``pretrain.fit_imitation``, or the plant's
+    ``pretrain_imitation`` when that is null."""
+    beta = st.fit_imitation
+    return float(plant_cfg.get("pretrain_imitation", 0.0) if beta is None else beta)
+
+
 def imitation_targets(problem: PredictionProblem, iterations: int = 30) -> torch.Tensor:
-    """``u_opt (M, R)``: every sample's K-step optimum over the scaled input box, by box-constrained
+    """``u_box (M, R)``: every sample's K-step optimum over the scaled input box, by box-constrained
     Gauss–Newton from the sample's u[n−1] (the residual's own ``u_prev``)."""
     return stationary_point(problem, problem.u_prev, iterations, bounded=True)
 
@@ -531,7 +539,7 @@ def pooled_loss(
         u = controller.control(th.unsqueeze(0).expand(M, -1), c)
         loss = objective(problem.residual(u)).mean()
         if imitation is not None:
-            loss = loss + imitation.beta * objective(u - imitation.u_opt).mean()
+            loss = loss + imitation.beta * objective(u - imitation.u_box).mean()
         out.append(loss)
     return torch.stack(out)
 
@@ -545,7 +553,7 @@ def pooled_normal_equations(
     imitation: Imitation | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(L, H (Z, Z), g (Z,))`` of the pooled loss at ``theta (1, Z)``: L as :func:`pooled_loss`,
-    H = mean_s G_sᵀ(J_m,sᵀJ_m,s [+ βI])G_s and g = mean_s G_sᵀ(J_m,sᵀê_s [+ β(u⁻_s − u_opt,s)]) — the
+    H = mean_s G_sᵀ(J_m,sᵀJ_m,s [+ βI])G_s and g = mean_s G_sᵀ(J_m,sᵀê_s [+ β(u⁻_s − u_box,s)]) — the
     Gauss–Newton half-Hessian and half-gradient in the ``free`` entries of Θ (J_s = J_m,s G_s, eq. 6)."""
     M = c.shape[0]
     u, g = controller.control_jacobian(theta.expand(M, -1), c, problem.derivatives)  # G (eqs. 72–76)
@@ -555,7 +563,7 @@ def pooled_normal_equations(
     gu = (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)  # (M, R)
     loss = objective(e).mean()
     if imitation is not None:
-        d = u - imitation.u_opt
+        d = u - imitation.u_box
         m = m + imitation.beta * torch.eye(m.shape[-1], dtype=m.dtype, device=m.device)
         gu = gu + imitation.beta * d
         loss = loss + imitation.beta * objective(d).mean()
@@ -585,7 +593,7 @@ def pooled_lm(
     imitation: Imitation | None = None,
 ) -> FitResult:
     """LM on ``L(Θ) = mean_s ‖ê_s(f_NN(Θ, C_s))‖²`` for one ``theta (1, Z)`` (module docstring),
-    plus β·mean_s ‖f_NN(Θ, C_s) − u_opt,s‖² with an ``imitation`` term.
+    plus β·mean_s ‖f_NN(Θ, C_s) − u_box,s‖² with an ``imitation`` term.
 
     ``free``: indices of the entries of Θ that are fitted (default all); the others stay fixed.
     Stops after ``iterations`` or once ``patience`` accepted steps in a row lowered L by less
@@ -695,8 +703,8 @@ def validate_pretrain(plain: dict) -> None:
         "fit_imitation",
         "null or a finite β ≥ 0",
     )
-    beta = plain["plant"].get("pretrain_imitation") or 0.0
-    if not (math.isfinite(beta) and beta >= 0):
+    beta = plain["plant"].get("pretrain_imitation", 0.0)
+    if not (isinstance(beta, (int, float)) and math.isfinite(beta) and beta >= 0):
         raise ConfigError(f"plant.pretrain_imitation: must be a finite β ≥ 0, got {beta!r}")
     need(st["validate_batch"] >= 0, "validate_batch", "≥ 0")
     need(st["validate_steps"] >= 1, "validate_steps", "≥ 1")
@@ -757,6 +765,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     env_ids = torch.arange(st.batch)
     theta_start = None
     pi_theta = None
+    beta = imitation_beta(st, plain["plant"])
     network_note = None
     base_plain = None  # the configured network, when the PI start enlarges it
     if st.fit_start == "pi":  # the network the PI law needs (the checkpoint carries it)
@@ -819,8 +828,6 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         gen = torch.Generator().manual_seed(seed + rnd)
         idx = torch.randperm(M, generator=gen)[: st.fit_samples] if 0 < st.fit_samples < M else None
         prob, c = samples.problem(ctrl, idx)
-        beta = st.fit_imitation
-        beta = float(plain["plant"].get("pretrain_imitation") or 0.0) if beta is None else float(beta)
         imitation = Imitation(imitation_targets(prob), beta) if beta > 0 else None
         # candidates: [each environment's final Θ (fit_start=best)], the cold start, the previous fit
         finals = [ctrl.theta] if st.fit_start == "best" else []

@@ -232,9 +232,11 @@ def stationary_point(
     ``u (B, R)``: the stationary point of F where they converge — the K-step optimum u_opt the
     zero-δu analysis compares with (scripts/warmstart_compare.py, scripts/feature_gap.py).
     ``bounded``: each step is the box-constrained one of :func:`bounded_correction` (the loop's δu),
-    so the point converged to is the optimum of F over the scaled input box [0, 1] — the target of
-    the pretraining's imitation term. No line search: an analysis tool, not a step of the loop (the
-    NMPC baseline's iteration clips and may backtrack)."""
+    so where the steps converge the point is a stationary point of F over the scaled input box
+    [0, 1] — the target of the pretraining's imitation term (for R > ``MAX_BOX_INPUTS`` the steps are
+    only clipped into the box). Full steps, no line search and no convergence test (measured on the
+    built-in plants' samples: the last of 30 steps below 1e-8): an analysis tool, not a step of the
+    loop (the NMPC baseline's iteration clips and may backtrack)."""
     for _ in range(iterations):
         e, jm = problem.residual_and_jacobian(u)
         u = u + (bounded_correction(e, jm, u, reg) if bounded else correction(e, jm, reg))
