@@ -38,3 +38,17 @@ def closed_loop(
         dtype=dtype,
     )
     return Simulation(ctrl, case, reference, faults=faults, seed=seed, env_ids=env_ids, sim=sim)
+
+
+def one_sample(problem, m: int):
+    """The :class:`~rknn_torch.control.objective.PredictionProblem` of sample ``m`` alone (batch 1):
+    what a scipy reference, one sample at a time, optimises."""
+    from dataclasses import replace
+
+    return replace(
+        problem,
+        x=problem.x[m : m + 1],
+        p=problem.p[m : m + 1],
+        r=problem.r[m : m + 1],
+        u_prev=problem.u_prev[m : m + 1],
+    )

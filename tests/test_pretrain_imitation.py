@@ -10,11 +10,11 @@ residual for the fit's normal equations.
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
+from helpers import one_sample
 from scipy.optimize import least_squares
 from test_pretrain import compose_cfg
 
@@ -34,23 +34,13 @@ def samples():
     return loop.controller, traj, smp
 
 
-def _one(problem, m: int):
-    return replace(
-        problem,
-        x=problem.x[m : m + 1],
-        p=problem.p[m : m + 1],
-        r=problem.r[m : m + 1],
-        u_prev=problem.u_prev[m : m + 1],
-    )
-
-
 def test_the_imitation_target_is_scipys_optimum_over_the_input_box(samples):
     ctrl, _, smp = samples
     problem, _ = smp.problem(ctrl)
     u_box = pt.imitation_targets(problem)
     ref = []
     for m in range(len(smp)):
-        one = _one(problem, m)
+        one = one_sample(problem, m)
 
         def fun(v, one=one):
             return one.residual(torch.as_tensor(v, dtype=torch.float64)[None])[0].numpy()

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from helpers import one_sample
 from scipy.optimize import least_squares
 
 import rknn_torch.app.pretrain as pt
@@ -41,7 +42,7 @@ def scipy_optimum(problem, u0: torch.Tensor) -> torch.Tensor:
     """``(M, R)`` the least-squares minimiser of each sample's residual ê(u), from u0 (scipy)."""
     out = []
     for m in range(u0.shape[0]):
-        one = _one(problem, m)
+        one = one_sample(problem, m)
 
         def fun(v, one=one):
             return one.residual(torch.as_tensor(v, dtype=torch.float64)[None])[0].numpy()
@@ -49,18 +50,6 @@ def scipy_optimum(problem, u0: torch.Tensor) -> torch.Tensor:
         sol = least_squares(fun, u0[m].numpy(), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
         out.append(sol.x)
     return torch.as_tensor(np.stack(out))
-
-
-def _one(problem, m: int):
-    from dataclasses import replace
-
-    return replace(
-        problem,
-        x=problem.x[m : m + 1],
-        p=problem.p[m : m + 1],
-        r=problem.r[m : m + 1],
-        u_prev=problem.u_prev[m : m + 1],
-    )
 
 
 def a_norm(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -83,7 +72,7 @@ def test_weights_without_correction_make_the_loop_the_k_step_nmpc(cold_samples):
     gn = stationary_point(problem, net.control(theta_minus, c))
     torch.testing.assert_close(gn[steps], u_opt[steps], rtol=0, atol=1e-7)
     for n in steps:
-        one = _one(problem, n)
+        one = one_sample(problem, n)
         fit = pt.pooled_lm(net, one, c[n : n + 1], theta_minus[n : n + 1], 300, tol=1e-14, patience=10)
         u = net.control(fit.theta, c[n : n + 1])  # the network's u⁻ at the LM's stationary Θ
         torch.testing.assert_close(u, u_opt[n : n + 1], rtol=0, atol=1e-7)
