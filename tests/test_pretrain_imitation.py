@@ -155,6 +155,8 @@ def test_the_setting_takes_the_plants_beta_unless_given_and_the_summary_records_
     assert all((0.0 if i is None else i.beta) == beta for i in seen), [i and i.beta for i in seen]
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["rounds"][0]["fit_imitation"] == beta
+    printed = pt.format_summary(summary, tmp_path / "controller.pt")
+    assert (f"losses with the imitation term β = {beta:g}" in printed) is (beta > 0), printed
 
 
 def test_a_negative_beta_is_refused_before_work(tmp_path):

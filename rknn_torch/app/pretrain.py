@@ -1102,9 +1102,12 @@ def format_summary(summary: dict, path: Path) -> str:
             f"from {f['start']} {f['loss_start']:.4g} → {f['loss_final']:.4g} ({f['fit_iterations']} LM iterations)"
             for f in r.get("fits", [r])
         )
+        term = (
+            f", losses with the imitation term β = {r['fit_imitation']:g}" if r.get("fit_imitation") else ""
+        )
         lines.append(
             f"  round {i + 1}: {r['samples']} samples (collect {r['collect_s']:.1f} s), fit on {r['fit_samples']} "
-            f"(loss cold {r['loss_cold']:.4g}; {fits}; {r['fit_s']:.1f} s)"
+            f"(loss cold {r['loss_cold']:.4g}; {fits}; {r['fit_s']:.1f} s{term})"
         )
     v = summary.get("validation")
     if v:
