@@ -41,8 +41,8 @@ def closed_loop(
 
 
 def one_sample(problem, m: int):
-    """The :class:`~rknn_torch.control.objective.PredictionProblem` of sample ``m`` alone (batch 1):
-    what a scipy reference, one sample at a time, optimises."""
+    """The :class:`~rknn_torch.control.objective.PredictionProblem` of sample (or environment)
+    ``m`` alone, as a batch of one: what a reference that works one sample at a time sees."""
     from dataclasses import replace
 
     return replace(

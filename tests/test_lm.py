@@ -13,6 +13,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from helpers import one_sample
 
 from rknn_torch.control.lm import LMConfig, LMState, lm_direction, lm_update
 from rknn_torch.control.network import RKNNNetwork
@@ -57,20 +58,9 @@ def make_case(plant_name: str, batch: int = 3, seed: int = 0, ref_offset: float 
     return ctrl, problem, theta, c
 
 
-def sub_problem(problem: PredictionProblem, b: int) -> PredictionProblem:
-    """Environment b alone, as a batch of one."""
-    return dataclasses.replace(
-        problem,
-        x=problem.x[b : b + 1],
-        p=problem.p[b : b + 1],
-        r=problem.r[b : b + 1],
-        u_prev=problem.u_prev[b : b + 1],
-    )
-
-
 def explicit_jacobian(ctrl, problem, theta, c, b: int) -> tuple[np.ndarray, np.ndarray]:
     """``(J (QK+R, Z), ê (QK+R,))`` of environment b by plain autograd, composed end to end."""
-    sp = sub_problem(problem, b)
+    sp = one_sample(problem, b)
     cb = c[b : b + 1]
 
     def fn(th: torch.Tensor) -> torch.Tensor:
@@ -249,7 +239,7 @@ def test_accepted_step_lowers_mu_by_nielsen_factor(plant):
         j, e = explicit_jacobian(ctrl, problem, theta, c, b)
         d = reference_step_svd(j, e, mu0)
         f_old = e @ e
-        e_new = sub_problem(problem, b).residual(
+        e_new = one_sample(problem, b).residual(
             ctrl.control(theta[b : b + 1] + torch.from_numpy(d), c[b : b + 1])
         )
         f_new = float((e_new**2).sum())
