@@ -510,6 +510,10 @@ class Imitation:
     u_box: torch.Tensor
     beta: float
 
+    def penalty(self, u: torch.Tensor) -> torch.Tensor:
+        """β·mean_s ‖u_s − u_box,s‖² of the samples' inputs ``u (M, R)``: a scalar."""
+        return self.beta * objective(u - self.u_box).mean()
+
 
 def imitation_beta(st: PretrainSettings, plant_cfg: dict) -> float:
     """β of the fit's imitation term: ``pretrain.fit_imitation``, or the plant's
@@ -539,7 +543,7 @@ def pooled_loss(
         u = controller.control(th.unsqueeze(0).expand(M, -1), c)
         loss = objective(problem.residual(u)).mean()
         if imitation is not None:
-            loss = loss + imitation.beta * objective(u - imitation.u_box).mean()
+            loss = loss + imitation.penalty(u)
         out.append(loss)
     return torch.stack(out)
 
@@ -563,10 +567,9 @@ def pooled_normal_equations(
     gu = (jm.transpose(1, 2) @ e.unsqueeze(-1)).squeeze(-1)  # (M, R)
     loss = objective(e).mean()
     if imitation is not None:
-        d = u - imitation.u_box
         m = m + imitation.beta * torch.eye(m.shape[-1], dtype=m.dtype, device=m.device)
-        gu = gu + imitation.beta * d
-        loss = loss + imitation.beta * objective(d).mean()
+        gu = gu + imitation.beta * (u - imitation.u_box)
+        loss = loss + imitation.penalty(u)
     H = torch.einsum("mrz,mrq,mqy->zy", g, m, g) / M
     grad = torch.einsum("mrz,mr->z", g, gu) / M
     return loss, H, grad
