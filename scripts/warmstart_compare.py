@@ -29,9 +29,11 @@ pretraining with the defaults, ≤ 30 s a plant):
 Reported (worst over the environments): the δu share over the first 20 % of the run counted
 only over steps where no input is at a bound (``du_share_early_unsaturated`` of metrics.json),
 warm ÷ cold per input; the ISE of every set-point change separately (``ise_per_stretch``), the
-largest warm ÷ cold; every final metric of metrics.json (ISE, IAE, late RMSE, steady-state error,
-late δu share, parameter error), the largest warm ÷ cold; and the frozen test. Ratios of
-quantities that are zero to round-off for the cold start (below 1e-9) are not formed.
+largest warm ÷ cold; the final metrics of metrics.json in two groups, the largest warm ÷ cold of
+each: tracking (ISE, IAE, late RMSE, steady-state error) and the rest (late δu share, parameter
+error), apart because a ratio of the cold start's tiny late δu share can hide a worse tracking
+metric; and the frozen test. Ratios of quantities that are zero to round-off for the cold start
+(below 1e-9) are not formed.
 """
 
 from __future__ import annotations
@@ -86,13 +88,21 @@ EXPERIMENTS = {
     ],
     "cstr": ["cstr_nominal_staircase", "cstr_noise_staircase", "cstr_uncertain"],
 }
-FINAL = (
-    "/ise/worst",
-    "/iae/worst",
-    "/rmse_late/worst",
-    "/steady_state_rel_error/worst",
-    "du_share_late/worst",
-)
+#: the final metrics of metrics.json that measure tracking …
+TRACKING = ("/ise/worst", "/iae/worst", "/rmse_late/worst", "/steady_state_rel_error/worst")
+#: … and the others: the late δu share and the estimator's parameter error. Two columns, because
+#: a ratio of late δu shares (often ~1e-5 for the cold start) can hide a worse tracking metric.
+OTHER = ("du_share_late/worst",)
+
+
+def is_tracking(key: str) -> bool:
+    """A flattened metrics.json key of the tracking group (outputs only)."""
+    return key.startswith("outputs/") and key.endswith(TRACKING)
+
+
+def is_other(key: str) -> bool:
+    """A flattened metrics.json key of the other group: late δu share, parameter error (worst)."""
+    return key.endswith(OTHER) or (key.startswith("params/") and key.endswith("/worst"))
 
 
 def _stress():
@@ -163,7 +173,7 @@ def compare(
     mw = compute_metrics(warm, plant, stretches, amps, lead=lead)
     if baseline:
         baseline_metrics(mw)
-    out = {"early": {}, "switch": None, "final": None}
+    out = {"early": {}, "switch": None, "tracking": None, "other": None}
     for sig in plant.inputs:
         c = mc["inputs"][sig.name]["du_share_early_unsaturated"]["worst"]
         w = mw["inputs"][sig.name].get("du_share_early_unsaturated", {}).get("worst", 0.0)
@@ -178,17 +188,22 @@ def compare(
                 worst_sw = (r, f"{sig.name}, change {k}")
     out["switch"] = worst_sw
     fc, fw = flatten_metrics(mc), flatten_metrics(mw)
+    out["tracking"] = worst_ratio(fc, fw, is_tracking)
+    out["other"] = worst_ratio(fc, fw, is_other)
+    return out
+
+
+def worst_ratio(cold: dict, warm: dict, keep) -> tuple[float, str] | None:
+    """The largest warm ÷ cold over the flattened metrics whose key ``keep`` accepts, with its key;
+    None if no ratio is formed (a cold value ≤ ``ZERO`` or a missing or non-finite one)."""
     worst = None
-    for key, c in fc.items():
-        if not any(key.endswith(s) for s in FINAL) and not key.startswith("params/"):
+    for key, c in cold.items():
+        if not keep(key):
             continue
-        if key.startswith("params/") and not key.endswith("/worst"):
-            continue
-        r = ratio(c, fw.get(key))
+        r = ratio(c, warm.get(key))
         if r is not None and (worst is None or r > worst[0]):
             worst = (r, key)
-    out["final"] = worst
-    return out
+    return worst
 
 
 def limit_is_exact(plant, plain: dict) -> bool:
@@ -292,20 +307,23 @@ def limit_row(plant, cold_plain, cold, B, reference, t_grid, amps, exp) -> str:
     """The table row of the zero-δu limit against the cold start, for one experiment."""
     label = f"| {plant.name} | `{exp}`: zero-δu limit (K-step NMPC) |"
     if not limit_is_exact(plant, cold_plain):
-        return f"{label} – | not the NMPC here (retarget or margin rows) | – |"
+        return f"{label} – | not the NMPC here (retarget or margin rows) | – | – |"
     lim = zero_du_limit(cold_plain, B)
     res = compare(
         plant, cold, lim, reference.stretches(t_grid), amps, int(cold_plain["controller"]["horizon"]), True
     )
-    sw, fin = worst_cells(res)
-    return f"{label} 0 (δu ≡ 0) | {sw} | {fin} |"
+    sw, trk, oth = worst_cells(res)
+    return f"{label} 0 (δu ≡ 0) | {sw} | {trk} | {oth} |"
 
 
-def worst_cells(res: dict) -> tuple[str, str]:
-    """The table's "worst set-point change" and "worst final metric" cells of a comparison."""
-    sw = "–" if res["switch"] is None else f"{res['switch'][0]:.2f} ({res['switch'][1]})"
-    fin = "–" if res["final"] is None else f"{res['final'][0]:.2f} ({res['final'][1]})"
-    return sw, fin
+def worst_cells(res: dict) -> tuple[str, str, str]:
+    """The table's "worst set-point change", "worst tracking metric" and "worst other final
+    metric" cells of a comparison."""
+
+    def cell(w):
+        return "–" if w is None else f"{w[0]:.2f} ({w[1]})"
+
+    return cell(res["switch"]), cell(res["tracking"]), cell(res["other"])
 
 
 def fmt_ratio(r) -> str:
@@ -339,8 +357,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     ckpts = dict(kv.split("=", 1) for kv in args.checkpoint)
     lines = [
-        "| plant | run | early δu share, warm ÷ cold (unsaturated steps, per input) | worst set-point change ISE, warm ÷ cold | worst final metric, warm ÷ cold |",
-        "|---|---|---|---|---|",
+        "| plant | run | early δu share, warm ÷ cold (unsaturated steps, per input) | worst set-point change ISE, warm ÷ cold | worst final tracking metric, warm ÷ cold | worst late δu share or parameter error, warm ÷ cold |",
+        "|---|---|---|---|---|---|",
     ]
     notes = []
     for name in args.plants:
@@ -385,8 +403,8 @@ def main(argv: list[str] | None = None) -> int:
             early = ", ".join(
                 f"{u} {fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items()
             )
-            sw, fin = worst_cells(res)
-            lines.append(f"| {name} | `{exp}` (B = {args.batch}) | {early} | {sw} | {fin} |")
+            sw, trk, oth = worst_cells(res)
+            lines.append(f"| {name} | `{exp}` (B = {args.batch}) | {early} | {sw} | {trk} | {oth} |")
             if not args.no_limit:
                 lines.append(limit_row(plant, cold_plain, cold, args.batch, reference, t_grid, amps, exp))
             print(f"{exp}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
@@ -397,9 +415,9 @@ def main(argv: list[str] | None = None) -> int:
         cold_plain = compose_config([f"plant={name}", "logger=none", *args.overrides])
         res = heldout(plant, cold_plain, plain, warm, steps=args.steps)
         early = ", ".join(f"{u} {fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items())
-        sw, fin = worst_cells(res)
+        sw, trk, oth = worst_cells(res)
         lines.append(
-            f"| {name} | held-out staircase (stress draws, seed 99, B = 8) | {early} | {sw} | {fin} |"
+            f"| {name} | held-out staircase (stress draws, seed 99, B = 8) | {early} | {sw} | {trk} | {oth} |"
         )
         if not args.no_limit and limit_is_exact(plant, cold_plain):
             nominal = compose_config(

@@ -153,3 +153,33 @@ def test_the_cold_start_applies_the_optimum_plus_its_whole_du():
     )
     med, top, n = wc.cold_departure(make_plant("three_tank"), cfg)
     assert n >= 40 and 0.99 <= med <= 1.0 + 1e-6 and top <= 1.05, (med, top, n)
+
+
+def test_the_compare_script_reports_tracking_apart_from_the_late_du_share():
+    """A 100× ratio of tiny late δu shares must not hide a 15× worse ISE: two columns."""
+    from rknn_torch.sim.metrics import flatten_metrics
+
+    wc = _compare_script()
+
+    def metrics(ise: float, rmse: float, share: float, p: float) -> dict:
+        agg = lambda v: {"mean": v, "worst": v}  # noqa: E731
+        return {
+            "outputs": {"T_R": {"ise": agg(ise), "rmse_late": agg(rmse), "iae": agg(1.0)}},
+            "inputs": {"F": {"du_share_late": agg(share), "saturated_share": agg(0.5)}},
+            "params": {"beta": {"rmse_late": agg(p)}},
+        }
+
+    cold = flatten_metrics(metrics(ise=1e-5, rmse=1e-3, share=1e-5, p=0.1))
+    warm = flatten_metrics(metrics(ise=1.5e-4, rmse=2e-3, share=1e-3, p=0.4))
+    tracking = wc.worst_ratio(cold, warm, wc.is_tracking)
+    other = wc.worst_ratio(cold, warm, wc.is_other)
+    assert tracking[1] == "outputs/T_R/ise/worst" and abs(tracking[0] - 15.0) < 1e-9
+    # the parameter error (rmse_late, like the outputs') belongs to the second group, not the first
+    assert other[1] == "inputs/F/du_share_late/worst" and abs(other[0] - 100.0) < 1e-9
+    assert not wc.is_tracking("params/beta/rmse_late/worst") and wc.is_other("params/beta/rmse_late/worst")
+    assert not wc.is_tracking("inputs/F/saturated_share/worst") and not wc.is_other(
+        "inputs/F/saturated_share/worst"
+    )
+    # a cold value at round-off forms no ratio
+    tiny = flatten_metrics(metrics(ise=1e-12, rmse=1e-12, share=1e-5, p=0.1))
+    assert wc.worst_ratio(tiny, warm, wc.is_tracking)[1] == "outputs/T_R/iae/worst"
