@@ -18,6 +18,9 @@ pretraining with the defaults, ≤ 30 s a plant):
   start, seed 99) — other references than the pretraining's and the paper's;
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
+- **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
+  pulls u toward the nominal model's steady input at rest, which δu has to push against where
+  the plant's parameters are not the model's (the uncertain cases);
 - **the zero-δu limit** (``--no-limit`` to skip): the loop every weight set tends to as its δu
   goes to 0, run beside the cold start on each experiment. Weights with δu = 0 put the network's
   u⁻ at the K-step optimum and the LM step leaves it there, so u* is the converged K-step NMPC
@@ -60,6 +63,7 @@ from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
 from rknn_torch.checkpoint import read_controller  # noqa: E402
 from rknn_torch.config import prediction_margin  # noqa: E402
 from rknn_torch.control import RKNNController  # noqa: E402
+from rknn_torch.control.diagnostics import rest_gain  # noqa: E402
 from rknn_torch.control.objective import bounded_correction, stationary_point  # noqa: E402
 from rknn_torch.control.retarget import Retarget  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
@@ -432,6 +436,12 @@ def main(argv: list[str] | None = None) -> int:
         notes.append(
             f"{name}: frozen network (warm weights, LM and δu off) on the nominal staircase: steady-state "
             f"error {100 * sse:.2f} % (worst output), {'bounded' if ok else 'NOT finite'}"
+        )
+        gain = rest_gain(RKNNController(plant, rknn_config(plain), theta0=warm))
+        notes.append(
+            f"{name}: rest gain of the warm network (its step per unit of u[n−1] − u_ss at the nominal "
+            f"rest point, scaled; 0: offset-free, −1: resets u to the model's u_ss in one step): "
+            f"diagonal {', '.join(f'{v:.2f}' for v in gain.diagonal().tolist())}"
         )
     cmd = "python scripts/warmstart_compare.py " + " ".join(sys.argv[1:] if argv is None else argv)
     md = "\n".join([*lines, "", *[f"- {n}" for n in notes], f"- command: `{cmd.strip()}`"])

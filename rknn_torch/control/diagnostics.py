@@ -1,0 +1,42 @@
+"""Diagnostics of an RK-NN network's weights, independent of any run.
+
+:func:`rest_gain` measures how much a network relies on the nominal model's steady state. A
+pretrained network (docs/pretraining.md) learns, besides the transient law, where the nominal
+model's inputs rest: at zero tracking error it steps u[n−1] toward u_ss, the model's steady
+input for the reference. Where the plant's parameters differ from the model's (an uncertain
+case), the input the plant needs is not u_ss, and the correction term δu has to push against the
+network on every step. A network that is offset-free at rest (the cold start, W = 0, and the
+embedded PI law of :mod:`~rknn_torch.control.pid_embedding`: their step is zero wherever the
+errors are) has gain 0 and does not fight a shifted steady input.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .rknn_controller import RKNNController
+
+
+def rest_gain(ctrl: RKNNController, env: int = 0) -> torch.Tensor:
+    """The network's pull toward the nominal steady input: ``(R, R)``, scaled inputs.
+
+    At the plant's documented steady state (x_ss, u_ss) — the outputs at the reference,
+    y = r = g(x_ss, u_ss) over the whole horizon, every error and its differences zero — the
+    network's step u⁻ − u[n−1] (eqs. 62–63, weights Θ of environment ``env``) as a function of
+    u[n−1] alone; returned is its Jacobian at u[n−1] = u_ss. 0: offset-free at rest; −I: the
+    network resets u to u_ss in one step. In scaled units, so the inputs compare.
+    """
+    plant = ctrl.plant
+    dt = ctrl.theta.dtype
+    x, u = plant.steady_state(1, dt)
+    u_s = plant.scale_u(u).to(ctrl.theta)
+    y_s = plant.scale_y(plant.g(x, u)).to(ctrl.theta)
+    e_hist = torch.zeros(1, 3, plant.n_y, dtype=dt, device=ctrl.theta.device)
+    r_ahead = y_s[:, None].expand(1, max(ctrl.features.preview_steps, 1), plant.n_y)
+    theta = ctrl.theta[env : env + 1]
+
+    def step(u_prev: torch.Tensor) -> torch.Tensor:
+        c = ctrl.features.build(u_prev[None], y_s, y_s, e_hist, r_ahead)
+        return (ctrl.network.control(theta, c) - u_prev[None])[0]
+
+    return torch.autograd.functional.jacobian(step, u_s[0])

@@ -1,0 +1,83 @@
+"""The rest gain of a network's weights (rknn_torch/control/diagnostics.py).
+
+References: central finite differences of the network's step (eqs. 62–63) built here from the
+features of the rest point, and two networks whose step is zero at rest whatever u[n−1] is — the
+cold start (W = 0) and the embedded PI law (its antisymmetric pairs cancel where e = Δe = 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from rknn_torch.config import ControllerConfig, RKNNConfig
+from rknn_torch.control import RKNNController
+from rknn_torch.control.diagnostics import rest_gain
+from rknn_torch.control.features import preview_features
+from rknn_torch.control.pid_embedding import embed_pi, features_for_pi
+from rknn_torch.plants import make_plant
+
+DT = torch.float64
+
+
+def _controller(plant, features, neurons, theta0=None, batch=1):
+    cc = dataclasses.replace(ControllerConfig(), neurons=neurons, features=list(features))
+    return RKNNController(plant, RKNNConfig(controller=cc), batch=batch, theta0=theta0)
+
+
+def _step_at_rest(ctrl, u_s, env=0):
+    """u⁻ − u[n−1] at the rest point's features, written out here: C = [u; y_ss…; 0…; pe = 0]."""
+    plant = ctrl.plant
+    x, u = plant.steady_state(1, DT)
+    y_s = plant.scale_y(plant.g(x, u))
+    cols = [u_s]
+    for name in ctrl.features.names:
+        if name.startswith("y"):
+            cols.append(y_s[:, int(name[1:]) - 1 :][:, :1])
+        elif name.startswith("r"):
+            cols.append(y_s[:, int(name[1:]) - 1 :][:, :1])
+        else:  # e, de, d2e, pe: every error is zero at rest
+            cols.append(torch.zeros(1, 1, dtype=DT))
+    c = torch.cat(cols, 1)
+    return ctrl.network.control(ctrl.theta[env : env + 1], c) - u_s
+
+
+@pytest.mark.parametrize("plant_name", ["three_tank", "cstr"])
+def test_the_rest_gain_is_the_derivative_of_the_networks_step(plant_name):
+    plant = make_plant(plant_name)
+    names = [*plant.controller_features(), *preview_features(plant.n_y, 3)]
+    ctrl = _controller(plant, names, 3, batch=2)
+    g = torch.Generator().manual_seed(3)
+    lay = ctrl.network.layout
+    theta = ctrl.theta.clone()
+    theta[:, : lay.R * lay.S] = 0.5 * torch.randn(2, lay.R * lay.S, generator=g, dtype=DT)  # W ≠ 0
+    ctrl.theta = theta
+    x, u = plant.steady_state(1, DT)
+    u_ss = plant.scale_u(u)
+    for env in (0, 1):
+        gain = rest_gain(ctrl, env=env)
+        assert gain.shape == (plant.n_u, plant.n_u)
+        h = 1e-6
+        fd = torch.stack(
+            [
+                (_step_at_rest(ctrl, u_ss + h * e, env) - _step_at_rest(ctrl, u_ss - h * e, env))[0] / (2 * h)
+                for e in torch.eye(plant.n_u, dtype=DT)
+            ],
+            dim=1,
+        )
+        assert float(fd.abs().max()) > 1e-3, "random output weights must give a gain to compare"
+        torch.testing.assert_close(gain, fd, rtol=1e-6, atol=1e-9)
+    assert not torch.allclose(rest_gain(ctrl, env=0), rest_gain(ctrl, env=1)), "env selects the weights"
+
+
+@pytest.mark.parametrize("plant_name", ["three_tank", "van_de_vusse", "cstr"])
+def test_networks_that_hold_every_rest_point_have_no_rest_gain(plant_name):
+    plant = make_plant(plant_name)
+    cold = RKNNController(plant, batch=1)  # W = 0: the network holds u[n−1]
+    assert float(rest_gain(cold).abs().max()) == 0.0
+    names = features_for_pi(plant)
+    S = 2 * plant.n_y
+    pi = _controller(plant, names, S, theta0=embed_pi(plant, names, S))
+    assert float(rest_gain(pi).abs().max()) < 1e-10
