@@ -84,6 +84,15 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
    them, so a default run warm-started from such a checkpoint is its cold start, bit for bit,
    rather than something worse, and the summary says so in one line ("warm start = cold start").
 
+   With ``validate_param_shift`` = s > 0 the same candidates run once more on the same staircases
+   with the truth's uncertain parameters at offset ± s·amplitude of the plant's ``uncertain:``
+   section (half the environments at each end, constant; the plant's estimator on), and must pass
+   the early-ISE and worst-environment tests there as well. A fitted network learns where the
+   nominal model's inputs rest (its rest gain, :func:`rknn_torch.control.diagnostics.rest_gain`);
+   on a plant whose parameters are not the model's, δu then pushes against it on every step. The
+   documented range is design knowledge (a robust design would use it too); the law's time course
+   is the true plant's and is not used.
+
 ``pretrain.rounds`` > 1 repeats 1–2 with the fitted Θ as every environment's start (data from
 the warm-started loop, DAgger-style).
 
@@ -175,6 +184,12 @@ class PretrainSettings:
     # a candidate must lower the early δu share by at least this fraction of the cold start's: a
     # difference of a few percent on 16 staircases is noise, not a reason to load other weights
     select_min_gain: float = 0.05
+    # s > 0: every candidate also runs on the validation staircases with the truth's uncertain
+    # parameters (the plant's ``uncertain:`` section) held at offset ± s·amplitude (half the
+    # environments at each end) and the plant's estimator on, and must pass the early-ISE and
+    # worst-environment tests there too — a warm start must not buy its gain with the nominal
+    # model. Only the documented range is used, never the law's time course. In [0, 1]; 0: off.
+    validate_param_shift: float = 0.0
 
 
 @dataclass
@@ -393,21 +408,41 @@ def run_cold_start(ctrl: RKNNController, seed: int = 0) -> torch.Tensor:
     )
 
 
-def nominal_model_truth(ctrl: RKNNController) -> PlantSimulator:
-    """The "true plant" of pretraining: the controller's own RK model with the nominal parameters."""
+def nominal_model_truth(ctrl: RKNNController, params: torch.Tensor | None = None) -> PlantSimulator:
+    """The "true plant" of pretraining: the controller's own RK model with the nominal parameters
+    (or ``params (B, n_p)``, the validation's shifted ones: :func:`shifted_params`)."""
     pl = ctrl.model.plant
     return PlantSimulator(
         pl,
-        pl.nominal_params(ctrl.batch, ctrl.dtype, ctrl.device),
+        pl.nominal_params(ctrl.batch, ctrl.dtype, ctrl.device) if params is None else params,
         substeps=ctrl.model.substeps,
         tableau=ctrl.model.tableau,
     )
 
 
+def shifted_params(plant: Plant, laws: dict, shift: float, env_ids: torch.Tensor) -> torch.Tensor:
+    """The nominal parameters ``(B, n_p)`` with each parameter of ``laws`` (the plant's
+    ``uncertain:`` section, {name: {offset, amplitude, …}}) held at offset + shift·amplitude in the
+    environments of even id and at offset − shift·amplitude in the others: both ends of the
+    documented range, constant over the run. Only the range is used, not the law's time course."""
+    p = plant.nominal_params(env_ids.shape[0], torch.float64).clone()
+    sign = 1.0 - 2.0 * (env_ids % 2).to(torch.float64)
+    for name, law in laws.items():
+        j = plant.param_names.index(name)
+        p[:, j] = float(law["offset"]) + shift * float(law["amplitude"]) * sign
+    return p
+
+
 def make_loop(
-    plain: dict, plant: Plant, scenario: Scenario, env_ids: torch.Tensor, theta0: torch.Tensor | None
+    plain: dict,
+    plant: Plant,
+    scenario: Scenario,
+    env_ids: torch.Tensor,
+    theta0: torch.Tensor | None,
+    params: torch.Tensor | None = None,
 ) -> Simulation:
-    """A closed loop over the scenario's environments with the nominal model as the truth."""
+    """A closed loop over the scenario's environments with the nominal model as the truth (with
+    ``params``, the model with those parameters)."""
     from .runner import build_case, rknn_config
 
     case = build_case(plain["case"])
@@ -435,7 +470,7 @@ def make_loop(
         x0=x0,
         u0=u0,
     )
-    sim.sim = nominal_model_truth(ctrl)
+    sim.sim = nominal_model_truth(ctrl, None if params is None else params.to(ctrl.theta))
     return sim
 
 
@@ -714,6 +749,17 @@ def validate_pretrain(plain: dict) -> None:
     need(st["select_ise_tol"] >= 0, "select_ise_tol", "≥ 0")
     need(st["select_worst_tol"] >= 0, "select_worst_tol", "≥ 0")
     need(0 <= st["select_min_gain"] < 1, "select_min_gain", "in [0, 1)")
+    need(0.0 <= st["validate_param_shift"] <= 1.0, "validate_param_shift", "in [0, 1]")
+    if st["validate_param_shift"] > 0:
+        laws, est = plain["plant"].get("uncertain") or {}, plain["plant"].get("uncertain_estimate") or []
+        if not laws or not est:
+            raise ConfigError(
+                f"pretrain.validate_param_shift: plant {plain['plant']['name']!r} documents no uncertain "
+                "parameters (plant.uncertain and plant.uncertain_estimate) to shift"
+            )
+        for name, law in laws.items():
+            if not (isinstance(law, dict) and {"offset", "amplitude"} <= set(law)):
+                raise ConfigError(f"plant.uncertain.{name}: needs an offset and an amplitude, got {law!r}")
     n_y = make_plant(plain["plant"]["name"]).n_y
     for key in ("r_min", "r_max"):
         need(st[key] is None or len(st[key]) == n_y, key, f"null or {n_y} values")
@@ -752,6 +798,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     bar = None
     n_fits = 2 if st.fit_start == "pi" else 1  # the PI start fits from the cold start and from the PI law
     n_val = 2 if st.fit_start == "pi" else 1  # … and validates against the configured network's cold start
+    n_val *= 2 if st.validate_param_shift > 0 else 1  # … and again with the parameters shifted
     total = st.rounds * (st.steps + n_fits * st.fit_iterations) + (
         n_val * st.validate_steps if st.validate_batch else 0
     )
@@ -1012,6 +1059,44 @@ def validation_fitness(
     return fitness, ratio, eligible
 
 
+def _estimating(plain: dict, estimate: list[str]) -> dict:
+    """``plain`` with the parameter estimator on for ``estimate`` (the uncertain case's list)."""
+    return {**plain, "case": {**plain["case"], "estimate": estimate}}
+
+
+def _run_candidates(
+    plain, plant, scen, ids, cands, st, tick, base_plain=None, params=None, base_cold=None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Every candidate Θ of ``cands`` in one closed loop on the validation scenario (environment
+    ids ``ids`` (n,)), with ``params (n, n_p)`` the truth's parameters (None: nominal). Returns the
+    early ISE ``(C, n, Q)``, early δu share ``(C, n, R)`` and whole-run ISE ``(C, n, Q)`` — with
+    ``base_plain``, a row 0 more: the configured network's cold start in a loop of its own on the
+    same references and environment ids — and that row's Θ (None without ``base_plain``; given as
+    ``base_cold``, not drawn again)."""
+    n, C = ids.shape[0], len(cands)
+    rep = Scenario(reference=scen.reference.repeat(C, 1, 1), x0=scen.x0.repeat(C, 1), u0=scen.u0.repeat(C, 1))
+    theta0 = torch.cat([c.expand(n, -1) for c in cands]).to(torch.float64)
+    rep_params = None if params is None else params.repeat(C, 1)
+    traj = make_loop(plain, plant, rep, ids.repeat(C), theta0, rep_params).run(
+        st.validate_steps, progress=tick
+    )
+    em = early_metrics(traj, plant.T_s)
+    ise = em["ise"].reshape(C, n, -1)
+    share = em["du_share"].reshape(C, n, -1)
+    full = early_metrics(traj, plant.T_s, ise_steps=st.validate_steps)["ise"].reshape(C, n, -1)  # whole run
+    if base_plain is None:
+        return ise, share, full, None
+    if base_cold is None:
+        base_cold = run_cold_start(make_loop(base_plain, plant, scen, ids, None).controller)
+    base = make_loop(base_plain, plant, scen, ids, base_cold.expand(n, -1).clone(), params)
+    bt = base.run(st.validate_steps, progress=tick)
+    bem = early_metrics(bt, plant.T_s)
+    ise = torch.cat([bem["ise"][None], ise])
+    share = torch.cat([bem["du_share"][None], share])
+    full = torch.cat([early_metrics(bt, plant.T_s, ise_steps=st.validate_steps)["ise"][None], full])
+    return ise, share, full, base_cold
+
+
 def _validate(
     plain, plant, lo, hi, st, seed, cold_theta, fits, layout, writer, tick, pi_theta=None, base_plain=None
 ) -> tuple[torch.Tensor, dict]:
@@ -1041,29 +1126,36 @@ def _validate(
             names.append(f"{tag}, W x {a:g}")
             cands.append(scale_output_weights(th, layout, a))
             alphas.append(a)
+    ise, share, full, base_cold = _run_candidates(plain, plant, scen, ids, cands, st, tick, base_plain)
+    shift = st.validate_param_shift
+    if shift > 0:  # the same loops, the truth's uncertain parameters at the ends of their range
+        laws = plain["plant"]["uncertain"]
+        params = shifted_params(plant, laws, shift, ids)
+        est = list(plain["plant"]["uncertain_estimate"])
+        shifted = _run_candidates(
+            _estimating(plain, est),
+            plant,
+            scen,
+            ids,
+            cands,
+            st,
+            tick,
+            None if base_plain is None else _estimating(base_plain, est),
+            params,
+            base_cold,
+        )
     C = len(names)
-    rep = Scenario(reference=scen.reference.repeat(C, 1, 1), x0=scen.x0.repeat(C, 1), u0=scen.u0.repeat(C, 1))
-    theta0 = torch.cat([c.expand(n, -1) for c in cands]).to(torch.float64)
-    loop = make_loop(plain, plant, rep, ids.repeat(C), theta0)
-    traj = loop.run(st.validate_steps, progress=tick)
-    em = early_metrics(traj, plant.T_s)
-    ise = em["ise"].reshape(C, n, -1)
-    share = em["du_share"].reshape(C, n, -1)
-    full = early_metrics(traj, plant.T_s, ise_steps=st.validate_steps)["ise"].reshape(C, n, -1)  # whole run
-    if base_plain is not None:  # row 0: the configured network's cold start, in a loop of its own
-        base_cold = run_cold_start(make_loop(base_plain, plant, scen, ids, None).controller)
-        base = make_loop(base_plain, plant, scen, ids, base_cold.expand(n, -1).clone())
-        bt = base.run(st.validate_steps, progress=tick)
-        bem = early_metrics(bt, plant.T_s)
-        ise = torch.cat([bem["ise"][None], ise])
-        share = torch.cat([bem["du_share"][None], share])
-        full = torch.cat([early_metrics(bt, plant.T_s, ise_steps=st.validate_steps)["ise"][None], full])
+    if base_cold is not None:  # row 0: the configured network's cold start
         names.insert(0, "cold")
         cands.insert(0, base_cold)
         alphas.insert(0, None)
         C += 1
     fit, ratio, eligible = validation_fitness(ise, share, st.select_ise_tol, full, st.select_worst_tol)
     eligible &= fit <= 1.0 - st.select_min_gain
+    if shift > 0:  # a veto: no worse than the cold start with the parameters shifted either
+        s_ise, s_share, s_full, _ = shifted
+        _, s_ratio, s_ok = validation_fitness(s_ise, s_share, st.select_ise_tol, s_full, st.select_worst_tol)
+        eligible &= s_ok
     eligible[0] = True
     ranked = torch.where(eligible, fit, torch.full_like(fit, math.inf))
     best = int(ranked.argmin())  # the cold start (row 0) wins ties and is kept if nothing beats it
@@ -1076,6 +1168,8 @@ def _validate(
             why = "early ISE above the cold start's"
         elif not excess <= st.select_worst_tol:
             why = f"worse in one environment by more than {100 * st.select_worst_tol:g} %"
+        elif shift > 0 and not bool(s_ok[k]):
+            why = f"worse with the uncertain parameters at offset ± {shift:g} × amplitude"
         else:
             why = f"δu share not {100 * st.select_min_gain:g} % below the cold start's"
         rows.append(
@@ -1091,6 +1185,11 @@ def _validate(
                 "du_share": share[k].mean(0).tolist(),
             }
         )
+        if shift > 0:
+            rows[-1]["shifted_ise_ratio"] = s_ratio[k].tolist()
+            rows[-1]["shifted_worst_excess"] = float(
+                ((s_full[k] - s_full[0]) / (s_full[0] + s_full[0].mean(0)).clamp_min(1e-300)).max()
+            )
         if writer is not None:
             writer.add_scalar("validate/fitness", float(fit[k]), k)
     return cands[best], {"candidates": rows, "chosen": rows[best]["candidate"], "alpha": alphas[best]}
@@ -1124,9 +1223,16 @@ def format_summary(summary: dict, path: Path) -> str:
             rat = ", ".join(f"{x:.3f}" for x in row["ise_ratio"])
             worst = row.get("worst_excess", 0.0)
             ok = "" if row["eligible"] else f"  ({row.get('why', 'not better')}: not eligible)"
+            shifted = ""
+            if "shifted_ise_ratio" in row:
+                s_rat = ", ".join(f"{x:.3f}" for x in row["shifted_ise_ratio"])
+                shifted = (
+                    f"; parameters shifted: ISE ÷ cold [{s_rat}], worst environment "
+                    f"{100 * row['shifted_worst_excess']:+.0f} %"
+                )
             lines.append(
                 f"   {mark} {row['candidate']:<14} δu share ÷ cold {row['fitness']:.3f}, ISE ÷ cold [{rat}], "
-                f"worst environment {100 * worst:+.0f} %; ISE [{ise}], δu share [{du}]{ok}"
+                f"worst environment {100 * worst:+.0f} %; ISE [{ise}], δu share [{du}]{shifted}{ok}"
             )
     if summary.get("verdict"):
         lines.append(f"  {summary['verdict']}")

@@ -1,0 +1,145 @@
+"""The selection's parameter-shift veto (rknn_torch.app.pretrain: ``pretrain.validate_param_shift``).
+
+A fitted network learns where the nominal model's inputs rest; with the veto, a candidate must
+also be no worse than the cold start on the validation staircases with the truth's uncertain
+parameters at both ends of their documented range. Checked: the shifted truth holds the values
+written out here, the loops that use it run the plant's estimator and no other loop does, and
+the veto (not the nominal ranking) decides where the two disagree.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from test_pretrain import compose_cfg
+
+import rknn_torch.app.pretrain as pt
+from rknn_torch.app.runner import ConfigError
+from rknn_torch.plants import make_plant
+
+TINY = [
+    "logger=none",
+    "plant=cstr",
+    "pretrain.batch=4",
+    "pretrain.steps=20",
+    "pretrain.fit_samples=40",
+    "pretrain.fit_iterations=2",
+    "pretrain.validate_batch=4",
+    "pretrain.validate_steps=20",
+    "pretrain.select_scales=[0,1]",
+]
+
+
+def test_shifted_params_hold_each_uncertain_parameter_at_both_ends_of_its_range():
+    plant = make_plant("cstr")
+    laws = {"beta": {"offset": 1.0, "amplitude": 0.1, "period": 2.0}}
+    p = pt.shifted_params(plant, laws, 0.5, torch.tensor([0, 1, 2, 7]))
+    j = plant.param_names.index("beta")
+    assert p[:, j].tolist() == pytest.approx([1.05, 0.95, 1.05, 0.95], abs=1e-15)
+    others = [i for i in range(plant.n_p) if i != j]
+    assert torch.equal(p[:, others], plant.nominal_params(4, torch.float64)[:, others])
+
+
+def test_the_shifted_validation_runs_the_candidates_on_the_shifted_truth_with_the_estimator(
+    tmp_path, monkeypatch
+):
+    calls = []
+    make_loop = pt.make_loop
+
+    def spy(plain, plant, scen, ids, theta0, params=None):
+        loop = make_loop(plain, plant, scen, ids, theta0, params)
+        calls.append((ids.clone(), params, list(plain["case"]["estimate"]), loop))
+        return loop
+
+    monkeypatch.setattr(pt, "make_loop", spy)
+    pt.pretrain(compose_cfg("pretrain", [*TINY, "pretrain.validate_param_shift=0.5"]), tmp_path, quiet=True)
+    j = make_plant("cstr").param_names.index("beta")
+    shifted = [c for c in calls if c[1] is not None]
+    plain = [c for c in calls if c[1] is None]
+    # the candidates' loop and the configured network's cold start (a loop of its own), shifted
+    assert len(shifted) == 2, [c[0].shape for c in calls]
+    for ids, _, est, loop in shifted:
+        assert est == ["beta"] and loop.controller.estimated == ("beta",)
+        expect = torch.tensor([1.05 if i % 2 == 0 else 0.95 for i in ids.tolist()], dtype=torch.float64)
+        torch.testing.assert_close(loop.sim.params[:, j], expect, rtol=0, atol=1e-15)
+    for _, _, est, loop in plain:  # collection and the nominal validation: nominal truth, no estimator
+        assert est == [] and loop.controller.estimated == ()
+        assert bool((loop.sim.params[:, j] == 1.0).all())
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    rows = summary["validation"]["candidates"]
+    assert all(len(r["shifted_ise_ratio"]) == 2 for r in rows)
+    assert "parameters shifted: ISE ÷ cold" in pt.format_summary(summary, tmp_path / "controller.pt")
+
+
+def test_without_the_setting_no_loop_is_shifted(tmp_path, monkeypatch):
+    seen = []
+    make_loop = pt.make_loop
+
+    def spy(plain, plant, scen, ids, theta0, params=None):
+        seen.append(params)
+        return make_loop(plain, plant, scen, ids, theta0, params)
+
+    monkeypatch.setattr(pt, "make_loop", spy)
+    pt.pretrain(compose_cfg("pretrain", TINY), tmp_path, quiet=True)
+    assert seen and all(p is None for p in seen)
+    rows = json.loads((tmp_path / "summary.json").read_text())["validation"]["candidates"]
+    assert not any("shifted_ise_ratio" in r for r in rows)
+
+
+@pytest.mark.parametrize("worse", [False, True])
+def test_the_veto_refuses_a_candidate_that_is_worse_with_the_parameters_shifted(tmp_path, monkeypatch, worse):
+    """Every candidate ties with the cold start but the last halves the δu share: it wins, unless
+    its ISE doubles with the parameters shifted."""
+    run = pt._run_candidates
+
+    def fake(plain, plant, scen, ids, cands, st, tick, base_plain=None, params=None, base_cold=None):
+        ise, share, full, base = run(plain, plant, scen, ids, cands, st, tick, base_plain, params, base_cold)
+        ise, share, full = (
+            ise[:1].expand_as(ise).clone(),
+            share[:1].expand_as(share).clone(),
+            full[:1].expand_as(full).clone(),
+        )
+        share[-1] *= 0.5
+        if params is not None and worse:
+            ise[-1] *= 2.0
+            full[-1] *= 2.0
+        return ise, share, full, base
+
+    monkeypatch.setattr(pt, "_run_candidates", fake)
+    pt.pretrain(compose_cfg("pretrain", [*TINY, "pretrain.validate_param_shift=1"]), tmp_path, quiet=True)
+    v = json.loads((tmp_path / "summary.json").read_text())["validation"]
+    last = v["candidates"][-1]
+    assert last["candidate"] == "fit from pi, W x 1"
+    assert v["chosen"] == ("cold" if worse else last["candidate"]), v["chosen"]
+    assert last["eligible"] is not worse
+    assert ("worse with the uncertain parameters" in last["why"]) is worse, last["why"]
+    if worse:
+        assert last["shifted_ise_ratio"] == pytest.approx([2.0, 2.0])
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        (
+            "pretrain.validate_param_shift=-0.1",
+            r"pretrain\.validate_param_shift: must be in \[0, 1\], got -0\.1",
+        ),
+        (
+            "pretrain.validate_param_shift=1.5",
+            r"pretrain\.validate_param_shift: must be in \[0, 1\], got 1\.5",
+        ),
+    ],
+)
+def test_a_shift_outside_the_range_is_refused_before_work(tmp_path, override, message):
+    with pytest.raises(ConfigError, match=message):
+        pt.pretrain(compose_cfg("pretrain", [*TINY, override]), tmp_path)
+    assert not (tmp_path / "controller.pt").exists()
+
+
+def test_a_shift_on_a_plant_without_uncertain_parameters_is_refused(tmp_path):
+    over = [*TINY, "pretrain.validate_param_shift=0.5", "plant.uncertain={}", "plant.uncertain_estimate=[]"]
+    with pytest.raises(ConfigError, match=r"documents no uncertain parameters"):
+        pt.pretrain(compose_cfg("pretrain", over), tmp_path)
+    assert not (tmp_path / "controller.pt").exists()
