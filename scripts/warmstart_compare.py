@@ -441,7 +441,8 @@ def main(argv: list[str] | None = None) -> int:
         notes.append(
             f"{name}: rest gain of the warm network (its step per unit of u[n−1] − u_ss at the nominal "
             f"rest point, scaled; 0: offset-free, −1: resets u to the model's u_ss in one step): "
-            f"diagonal {', '.join(f'{v:.2f}' for v in gain.diagonal().tolist())}"
+            "[" + ", ".join("[" + ", ".join(f"{v:.2f}" for v in row) + "]" for row in gain.tolist()) + "] "
+            "(row: the input stepped, column: the input offset)"
         )
     cmd = "python scripts/warmstart_compare.py " + " ".join(sys.argv[1:] if argv is None else argv)
     md = "\n".join([*lines, "", *[f"- {n}" for n in notes], f"- command: `{cmd.strip()}`"])

@@ -81,3 +81,21 @@ def test_networks_that_hold_every_rest_point_have_no_rest_gain(plant_name):
     S = 2 * plant.n_y
     pi = _controller(plant, names, S, theta0=embed_pi(plant, names, S))
     assert float(rest_gain(pi).abs().max()) < 1e-10
+
+
+def test_each_environment_keeps_its_own_step_size():
+    """With T_c per environment (a sweep), environment i's gain is that of a controller with its
+    T_c and its weights alone."""
+    plant = make_plant("cstr")
+    T_c = torch.tensor([1.0, 3.0], dtype=DT)
+    swept = RKNNController(plant, batch=2, per_env={"T_c": T_c})
+    lay = swept.network.layout
+    theta = swept.theta.clone()
+    theta[:, : lay.R * lay.S] = 0.3  # the same non-zero W in both environments
+    theta[1] = theta[0]
+    swept.theta = theta
+    for i in range(2):
+        cc = dataclasses.replace(ControllerConfig(), T_c=float(T_c[i]))
+        alone = RKNNController(plant, RKNNConfig(controller=cc), batch=1, theta0=theta[i : i + 1])
+        torch.testing.assert_close(rest_gain(swept, env=i), rest_gain(alone), rtol=1e-12, atol=1e-14)
+    assert not torch.allclose(rest_gain(swept, env=0), rest_gain(swept, env=1)), "T_c must matter"

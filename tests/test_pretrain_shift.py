@@ -17,6 +17,7 @@ from test_pretrain import compose_cfg
 
 import rknn_torch.app.pretrain as pt
 from rknn_torch.app.runner import ConfigError
+from rknn_torch.checkpoint import read_controller
 from rknn_torch.plants import make_plant
 
 TINY = [
@@ -50,7 +51,7 @@ def test_the_shifted_validation_runs_the_candidates_on_the_shifted_truth_with_th
 
     def spy(plain, plant, scen, ids, theta0, params=None):
         loop = make_loop(plain, plant, scen, ids, theta0, params)
-        calls.append((ids.clone(), params, list(plain["case"]["estimate"]), loop))
+        calls.append((ids.clone(), params, list(plain["case"]["estimate"]), loop, theta0))
         return loop
 
     monkeypatch.setattr(pt, "make_loop", spy)
@@ -60,11 +61,16 @@ def test_the_shifted_validation_runs_the_candidates_on_the_shifted_truth_with_th
     plain = [c for c in calls if c[1] is None]
     # the candidates' loop and the configured network's cold start (a loop of its own), shifted
     assert len(shifted) == 2, [c[0].shape for c in calls]
-    for ids, _, est, loop in shifted:
+    # … with the same candidates (Θ0, row for row) as the nominal validation's two loops
+    nominal_val = [c for c in plain if c[4] is not None and bool((c[0] >= pt._VALIDATION_ENV_OFFSET).all())]
+    assert len(nominal_val) == 2
+    for (ids_s, _, _, _, th_s), (ids_n, _, _, _, th_n) in zip(shifted, nominal_val, strict=True):
+        assert torch.equal(ids_s, ids_n) and torch.equal(th_s, th_n)
+    for ids, _, est, loop, _ in shifted:
         assert est == ["beta"] and loop.controller.estimated == ("beta",)
         expect = torch.tensor([1.05 if i % 2 == 0 else 0.95 for i in ids.tolist()], dtype=torch.float64)
         torch.testing.assert_close(loop.sim.params[:, j], expect, rtol=0, atol=1e-15)
-    for _, _, est, loop in plain:  # collection and the nominal validation: nominal truth, no estimator
+    for _, _, est, loop, _ in plain:  # collection and the nominal validation: nominal truth, no estimator
         assert est == [] and loop.controller.estimated == ()
         assert bool((loop.sim.params[:, j] == 1.0).all())
     summary = json.loads((tmp_path / "summary.json").read_text())
@@ -114,32 +120,110 @@ def test_the_veto_refuses_a_candidate_that_is_worse_with_the_parameters_shifted(
     assert last["candidate"] == "fit from pi, W x 1"
     assert v["chosen"] == ("cold" if worse else last["candidate"]), v["chosen"]
     assert last["eligible"] is not worse
-    assert ("worse with the uncertain parameters" in last["why"]) is worse, last["why"]
+    shifted_why = (
+        "with the uncertain parameters shifted, early ISE above the cold start's; "
+        "with the uncertain parameters shifted, worse in one environment by more than 5 %"
+    )
+    assert last["why"] == (shifted_why if worse else ""), last["why"]
     if worse:
         assert last["shifted_ise_ratio"] == pytest.approx([2.0, 2.0])
 
 
 @pytest.mark.parametrize(
-    "override, message",
+    "overrides, message",
     [
         (
-            "pretrain.validate_param_shift=-0.1",
+            ["pretrain.validate_param_shift=-0.1"],
             r"pretrain\.validate_param_shift: must be in \[0, 1\], got -0\.1",
         ),
         (
-            "pretrain.validate_param_shift=1.5",
+            ["pretrain.validate_param_shift=1.5"],
             r"pretrain\.validate_param_shift: must be in \[0, 1\], got 1\.5",
         ),
+        (
+            ["pretrain.validate_param_shift=0.5", "plant.uncertain_estimate=[]"],
+            r"plant 'cstr' names no parameters to estimate \(plant\.uncertain_estimate\)",
+        ),
+        (
+            ["pretrain.validate_param_shift=0.5", "pretrain.validate_batch=1"],
+            r"pretrain\.validate_batch: must be ≥ 2 with validate_param_shift > 0",
+        ),
+        (
+            ["pretrain.validate_param_shift=0.5", "+plant.uncertain.nope={offset: 1.0, amplitude: 0.1}"],
+            r"'nope' \(plant\.uncertain\) is not a parameter of plant 'cstr'",
+        ),
+        (
+            ["pretrain.validate_param_shift=0.5", "plant.uncertain_estimate=[k0_ab]"],
+            r"plant\.uncertain_estimate: parameter 'k0_ab' of plant 'cstr' is not estimable",
+        ),
+        (
+            ["pretrain.validate_param_shift=0.5", "+plant.uncertain.beta.kind=wave"],
+            r"plant\.uncertain\.beta: parameter law: kind must be one of",
+        ),
+        (["estimator.params=[beta]"], r"estimator\.params: pretraining runs on the nominal model"),
     ],
 )
-def test_a_shift_outside_the_range_is_refused_before_work(tmp_path, override, message):
+def test_a_bad_shift_setting_is_refused_before_work(tmp_path, overrides, message):
     with pytest.raises(ConfigError, match=message):
-        pt.pretrain(compose_cfg("pretrain", [*TINY, override]), tmp_path)
+        pt.pretrain(compose_cfg("pretrain", [*TINY, *overrides]), tmp_path)
     assert not (tmp_path / "controller.pt").exists()
 
 
-def test_a_shift_on_a_plant_without_uncertain_parameters_is_refused(tmp_path):
-    over = [*TINY, "pretrain.validate_param_shift=0.5", "plant.uncertain={}", "plant.uncertain_estimate=[]"]
-    with pytest.raises(ConfigError, match=r"documents no uncertain parameters"):
-        pt.pretrain(compose_cfg("pretrain", over), tmp_path)
-    assert not (tmp_path / "controller.pt").exists()
+@pytest.mark.parametrize(
+    "law, centre, half",
+    [
+        ({"offset": 0.52, "amplitude": 0.28, "period": 150.0}, 0.52, 0.28),  # sinusoid: offset ± |a|
+        ({"offset": 1.0, "amplitude": -0.2, "kind": "sinusoid"}, 1.0, 0.2),
+        ({"offset": 5.0, "amplitude": 0.5, "kind": "step", "start": 3.0}, 5.25, 0.25),  # [5, 5.5]
+        ({"offset": 1.0, "amplitude": -0.1, "kind": "ramp", "duration": 2.0}, 0.95, 0.05),  # [0.9, 1]
+    ],
+)
+def test_a_laws_range_is_the_span_of_the_values_it_takes(law, centre, half):
+    from rknn_torch.scenarios.cases import ParameterLaw
+
+    c, h = pt.law_range(law)
+    assert (c, h) == pytest.approx((centre, half), abs=1e-15)
+    lw = ParameterLaw(**law)  # the law itself, sampled densely, spans [c − h, c + h]
+    values = [lw(0.002 * k) for k in range(200_001)]  # t in [0, 400]
+    assert min(values) == pytest.approx(c - h, abs=1e-5) and max(values) == pytest.approx(c + h, abs=1e-5)
+
+
+def test_a_shift_on_a_plant_without_uncertain_parameters_is_refused():
+    """A plant of one's own need not document any (a built-in plant's laws cannot be removed by
+    an override, so the check is called on the composed configuration directly)."""
+    from test_pretrain import plain
+
+    cfg = plain(compose_cfg("pretrain", [*TINY, "pretrain.validate_param_shift=0.5"]))
+    cfg["plant"]["uncertain"] = {}
+    with pytest.raises(
+        ConfigError, match=r"plant 'cstr' documents no uncertain parameters \(plant\.uncertain\)"
+    ):
+        pt.validate_pretrain(cfg)
+
+
+def test_the_veto_leaves_the_nominal_selection_as_it_was(tmp_path, monkeypatch):
+    """With a shifted pass that every candidate passes, the nominal rows and the checkpoint are
+    those of a pretraining without the setting, to the bit."""
+    run = pt._run_candidates
+
+    def passing(*args, params=None, **kwargs):
+        ise, share, full, base = run(*args, **kwargs)  # the nominal loops again: every ratio 1 or better …
+        if params is not None:  # … but as the shifted pass, with every candidate the cold start's equal
+            ise, share, full = (t[:1].expand_as(t).clone() for t in (ise, share, full))
+        return ise, share, full, base
+
+    monkeypatch.setattr(pt, "_run_candidates", passing)
+    out = {}
+    for shift in (0.0, 0.5):
+        d = tmp_path / f"s{shift}"
+        pt.pretrain(compose_cfg("pretrain", [*TINY, f"pretrain.validate_param_shift={shift}"]), d, quiet=True)
+        out[shift] = (
+            json.loads((d / "summary.json").read_text())["validation"],
+            read_controller(d / "controller.pt"),
+        )
+    keys = ("candidate", "fitness", "ise_ratio", "eligible", "ise", "worst_excess", "why", "du_share")
+    assert [{k: r[k] for k in keys} for r in out[0.0][0]["candidates"]] == [
+        {k: r[k] for k in keys} for r in out[0.5][0]["candidates"]
+    ]
+    assert out[0.0][0]["chosen"] == out[0.5][0]["chosen"]
+    assert torch.equal(out[0.0][1]["theta"], out[0.5][1]["theta"])

@@ -183,3 +183,30 @@ def test_the_compare_script_reports_tracking_apart_from_the_late_du_share():
     # a cold value at round-off forms no ratio
     tiny = flatten_metrics(metrics(ise=1e-12, rmse=1e-12, share=1e-5, p=0.1))
     assert wc.worst_ratio(tiny, warm, wc.is_tracking)[1] == "outputs/T_R/iae/worst"
+
+
+@pytest.mark.parametrize("scenario", ["tts_uncertain", "tts_nominal_staircase"])
+def test_the_two_columns_hold_every_final_metric_and_nothing_else(scenario):
+    """On a real run's metrics, tracking ∪ other is the set the single column used to cover:
+    the outputs' ISE, IAE, late RMSE and steady-state error, the inputs' late δu share, and
+    every worst parameter error (written out here); and no key is in both."""
+    import rknn_torch as rk
+    from rknn_torch.sim.metrics import flatten_metrics
+
+    wc = _compare_script()
+    sc = rk.paper(scenario)
+    traj = sc.simulate(sc.controller(batch=2)).run(30)
+    flat = flatten_metrics(sc.metrics(traj))
+    suffixes = (
+        "/ise/worst",
+        "/iae/worst",
+        "/rmse_late/worst",
+        "/steady_state_rel_error/worst",
+        "du_share_late/worst",
+    )
+    final = {k for k in flat if k.endswith(suffixes) or (k.startswith("params/") and k.endswith("/worst"))}
+    tracking = {k for k in flat if wc.is_tracking(k)}
+    other = {k for k in flat if wc.is_other(k)}
+    assert tracking | other == final and not tracking & other
+    assert tracking and other and all(k.startswith("outputs/") for k in tracking)
+    assert any(k.startswith("params/") for k in other) is (scenario == "tts_uncertain")

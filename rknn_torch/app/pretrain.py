@@ -85,8 +85,9 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
    rather than something worse, and the summary says so in one line ("warm start = cold start").
 
    With ``validate_param_shift`` = s > 0 the same candidates run once more on the same staircases
-   with the truth's uncertain parameters at offset ± s·amplitude of the plant's ``uncertain:``
-   section (half the environments at each end, constant; the plant's estimator on), and must pass
+   with the truth's uncertain parameters at centre ± s·half-width of their range in the plant's
+   ``uncertain:`` section (for a sinusoid law offset ± s·amplitude; half the environments at each
+   end, constant; the plant's estimator on), and must pass
    the early-ISE and worst-environment tests there as well. A fitted network learns where the
    nominal model's inputs rest (its rest gain, :func:`rknn_torch.control.diagnostics.rest_gain`);
    on a plant whose parameters are not the model's, δu then pushes against it on every step. The
@@ -185,10 +186,11 @@ class PretrainSettings:
     # difference of a few percent on 16 staircases is noise, not a reason to load other weights
     select_min_gain: float = 0.05
     # s > 0: every candidate also runs on the validation staircases with the truth's uncertain
-    # parameters (the plant's ``uncertain:`` section) held at offset ± s·amplitude (half the
-    # environments at each end) and the plant's estimator on, and must pass the early-ISE and
-    # worst-environment tests there too — a warm start must not buy its gain with the nominal
-    # model. Only the documented range is used, never the law's time course. In [0, 1]; 0: off.
+    # parameters (the plant's ``uncertain:`` section) held at centre ± s·half-width of their range
+    # (a sinusoid's: offset ± s·amplitude; half the environments at each end; shifted_params) and
+    # the plant's estimator on, and must pass the early-ISE and worst-environment tests there
+    # too — a warm start must not buy its gain with the nominal model. Only the documented range
+    # is used, never the law's time course. In [0, 1]; 0: off.
     validate_param_shift: float = 0.0
 
 
@@ -420,16 +422,29 @@ def nominal_model_truth(ctrl: RKNNController, params: torch.Tensor | None = None
     )
 
 
+def law_range(law: dict) -> tuple[float, float]:
+    """Centre and half-width of the values a parameter law (the fields of
+    :class:`~rknn_torch.scenarios.cases.ParameterLaw`) takes: offset ± |amplitude| for a sinusoid,
+    the span between offset and offset + amplitude for a step or a ramp."""
+    from ..scenarios.cases import ParameterLaw
+
+    lw = ParameterLaw(**law)
+    if lw.kind == "sinusoid":
+        return lw.offset, abs(lw.amplitude)
+    return lw.offset + 0.5 * lw.amplitude, 0.5 * abs(lw.amplitude)
+
+
 def shifted_params(plant: Plant, laws: dict, shift: float, env_ids: torch.Tensor) -> torch.Tensor:
     """The nominal parameters ``(B, n_p)`` with each parameter of ``laws`` (the plant's
-    ``uncertain:`` section, {name: {offset, amplitude, …}}) held at offset + shift·amplitude in the
-    environments of even id and at offset − shift·amplitude in the others: both ends of the
-    documented range, constant over the run. Only the range is used, not the law's time course."""
+    ``uncertain:`` section, {name: law}) held at centre + shift·half-width of its range
+    (:func:`law_range`) in the environments of even id and at centre − shift·half-width in the
+    others: with shift = 1 both ends of the documented range, constant over the run. Only the
+    range is used, not the law's time course."""
     p = plant.nominal_params(env_ids.shape[0], torch.float64).clone()
     sign = 1.0 - 2.0 * (env_ids % 2).to(torch.float64)
     for name, law in laws.items():
-        j = plant.param_names.index(name)
-        p[:, j] = float(law["offset"]) + shift * float(law["amplitude"]) * sign
+        centre, half = law_range(law)
+        p[:, plant.param_names.index(name)] = centre + shift * half * sign
     return p
 
 
@@ -718,6 +733,11 @@ def validate_pretrain(plain: dict) -> None:
     st = plain["pretrain"]
     if plain["case"]["param_laws"] or plain["case"]["estimate"]:
         raise ConfigError("case: pretraining runs on the nominal model; use case=nominal or case=noise")
+    if plain["estimator"].get("params") is not None:
+        raise ConfigError(
+            "estimator.params: pretraining runs on the nominal model and estimates nothing "
+            "(pretrain.validate_param_shift runs the plant's estimator where it shifts); leave it null"
+        )
 
     def need(ok: bool, key: str, constraint: str) -> None:
         if not ok:
@@ -752,14 +772,34 @@ def validate_pretrain(plain: dict) -> None:
     need(0.0 <= st["validate_param_shift"] <= 1.0, "validate_param_shift", "in [0, 1]")
     if st["validate_param_shift"] > 0:
         laws, est = plain["plant"].get("uncertain") or {}, plain["plant"].get("uncertain_estimate") or []
-        if not laws or not est:
+        pname = plain["plant"]["name"]
+        if not laws:
             raise ConfigError(
-                f"pretrain.validate_param_shift: plant {plain['plant']['name']!r} documents no uncertain "
-                "parameters (plant.uncertain and plant.uncertain_estimate) to shift"
+                f"pretrain.validate_param_shift: plant {pname!r} documents no uncertain parameters "
+                "(plant.uncertain) to shift"
             )
+        if not est:
+            raise ConfigError(
+                f"pretrain.validate_param_shift: plant {pname!r} names no parameters to estimate "
+                "(plant.uncertain_estimate) where they are shifted"
+            )
+        need(st["validate_batch"] >= 2, "validate_batch", "≥ 2 with validate_param_shift > 0 (one per end)")
+        check = make_plant(pname)
+        for name in laws:
+            if name not in check.param_names:
+                raise ConfigError(
+                    f"pretrain.validate_param_shift: {name!r} (plant.uncertain) is not a parameter of "
+                    f"plant {pname!r}: {list(check.param_names)}"
+                )
+        try:
+            check.check_estimable(est)
+        except ValueError as err:
+            raise ConfigError(f"plant.uncertain_estimate: {err}") from None
         for name, law in laws.items():
-            if not (isinstance(law, dict) and {"offset", "amplitude"} <= set(law)):
-                raise ConfigError(f"plant.uncertain.{name}: needs an offset and an amplitude, got {law!r}")
+            try:
+                law_range(law)
+            except (TypeError, ValueError) as err:
+                raise ConfigError(f"plant.uncertain.{name}: {err}") from None
     n_y = make_plant(plain["plant"]["name"]).n_y
     for key in ("r_min", "r_max"):
         need(st[key] is None or len(st[key]) == n_y, key, f"null or {n_y} values")
@@ -1059,6 +1099,12 @@ def validation_fitness(
     return fitness, ratio, eligible
 
 
+def _worst_excess(full: torch.Tensor, k: int) -> float:
+    """Candidate k's largest whole-run ISE excess over the cold start (row 0) of ``full (C, n, Q)``,
+    relative to each environment's cold ISE plus the cold mean (as :func:`validation_fitness`)."""
+    return float(((full[k] - full[0]) / (full[0] + full[0].mean(0)).clamp_min(1e-300)).max())
+
+
 def _estimating(plain: dict, estimate: list[str]) -> dict:
     """``plain`` with the parameter estimator on for ``estimate`` (the uncertain case's list)."""
     return {**plain, "case": {**plain["case"], "estimate": estimate}}
@@ -1100,7 +1146,8 @@ def _run_candidates(
 def _validate(
     plain, plant, lo, hi, st, seed, cold_theta, fits, layout, writer, tick, pi_theta=None, base_plain=None
 ) -> tuple[torch.Tensor, dict]:
-    """Pick the checkpoint by closed loop on fresh random staircases (nominal-model truth).
+    """Pick the checkpoint by closed loop on fresh random staircases (nominal-model truth; with
+    ``validate_param_shift`` > 0 also with the uncertain parameters shifted, as a veto).
 
     The cold start and the candidates Θ_α (the fit with W·α, α in ``select_scales``) run side by
     side on the same references and initial states (same environment ids, so the same noise); the
@@ -1126,11 +1173,12 @@ def _validate(
             names.append(f"{tag}, W x {a:g}")
             cands.append(scale_output_weights(th, layout, a))
             alphas.append(a)
-    ise, share, full, base_cold = _run_candidates(plain, plant, scen, ids, cands, st, tick, base_plain)
+    ise, share, full, base_cold = _run_candidates(
+        plain, plant, scen, ids, cands, st, tick, base_plain=base_plain
+    )
     shift = st.validate_param_shift
-    if shift > 0:  # the same loops, the truth's uncertain parameters at the ends of their range
-        laws = plain["plant"]["uncertain"]
-        params = shifted_params(plant, laws, shift, ids)
+    shifted = None
+    if shift > 0:  # the same loops, the truth's uncertain parameters toward the ends of their range
         est = list(plain["plant"]["uncertain_estimate"])
         shifted = _run_candidates(
             _estimating(plain, est),
@@ -1140,9 +1188,9 @@ def _validate(
             cands,
             st,
             tick,
-            None if base_plain is None else _estimating(base_plain, est),
-            params,
-            base_cold,
+            base_plain=None if base_plain is None else _estimating(base_plain, est),
+            params=shifted_params(plant, plain["plant"]["uncertain"], shift, ids),
+            base_cold=base_cold,
         )
     C = len(names)
     if base_cold is not None:  # row 0: the configured network's cold start
@@ -1152,7 +1200,7 @@ def _validate(
         C += 1
     fit, ratio, eligible = validation_fitness(ise, share, st.select_ise_tol, full, st.select_worst_tol)
     eligible &= fit <= 1.0 - st.select_min_gain
-    if shift > 0:  # a veto: no worse than the cold start with the parameters shifted either
+    if shifted is not None:  # a veto: no worse than the cold start with the parameters shifted either
         s_ise, s_share, s_full, _ = shifted
         _, s_ratio, s_ok = validation_fitness(s_ise, s_share, st.select_ise_tol, s_full, st.select_worst_tol)
         eligible &= s_ok
@@ -1161,17 +1209,25 @@ def _validate(
     best = int(ranked.argmin())  # the cold start (row 0) wins ties and is kept if nothing beats it
     rows = []
     for k in range(C):
-        excess = float(((full[k] - full[0]) / (full[0] + full[0].mean(0)).clamp_min(1e-300)).max())
-        if bool(eligible[k]):
-            why = ""
-        elif bool((ratio[k] > 1.0 + st.select_ise_tol).any()):
-            why = "early ISE above the cold start's"
-        elif not excess <= st.select_worst_tol:
-            why = f"worse in one environment by more than {100 * st.select_worst_tol:g} %"
-        elif shift > 0 and not bool(s_ok[k]):
-            why = f"worse with the uncertain parameters at offset ± {shift:g} × amplitude"
-        else:
-            why = f"δu share not {100 * st.select_min_gain:g} % below the cold start's"
+        excess = _worst_excess(full, k)
+        why = []  # every test the candidate fails
+        if bool((ratio[k] > 1.0 + st.select_ise_tol).any()):
+            why.append("early ISE above the cold start's")
+        if not excess <= st.select_worst_tol:
+            why.append(f"worse in one environment by more than {100 * st.select_worst_tol:g} %")
+        if shifted is not None:
+            s_excess = _worst_excess(s_full, k)
+            if bool((s_ratio[k] > 1.0 + st.select_ise_tol).any()):
+                why.append("with the uncertain parameters shifted, early ISE above the cold start's")
+            if not s_excess <= st.select_worst_tol:
+                why.append(
+                    "with the uncertain parameters shifted, worse in one environment by more than "
+                    f"{100 * st.select_worst_tol:g} %"
+                )
+        if not fit[k] <= 1.0 - st.select_min_gain:
+            why.append(f"δu share not {100 * st.select_min_gain:g} % below the cold start's")
+        if not why:
+            why.append("a non-finite metric")
         rows.append(
             {
                 "candidate": names[k],
@@ -1181,15 +1237,13 @@ def _validate(
                 "ise": ise[k].mean(0).tolist(),
                 # eligible needs this ≤ select_worst_tol (see validation_fitness)
                 "worst_excess": excess,
-                "why": why,
+                "why": "" if bool(eligible[k]) else "; ".join(why),
                 "du_share": share[k].mean(0).tolist(),
             }
         )
-        if shift > 0:
+        if shifted is not None:
             rows[-1]["shifted_ise_ratio"] = s_ratio[k].tolist()
-            rows[-1]["shifted_worst_excess"] = float(
-                ((s_full[k] - s_full[0]) / (s_full[0] + s_full[0].mean(0)).clamp_min(1e-300)).max()
-            )
+            rows[-1]["shifted_worst_excess"] = s_excess
         if writer is not None:
             writer.add_scalar("validate/fitness", float(fit[k]), k)
     return cands[best], {"candidates": rows, "chosen": rows[best]["candidate"], "alpha": alphas[best]}

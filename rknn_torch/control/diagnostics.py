@@ -31,12 +31,16 @@ def rest_gain(ctrl: RKNNController, env: int = 0) -> torch.Tensor:
     x, u = plant.steady_state(1, dt)
     u_s = plant.scale_u(u).to(ctrl.theta)
     y_s = plant.scale_y(plant.g(x, u)).to(ctrl.theta)
-    e_hist = torch.zeros(1, 3, plant.n_y, dtype=dt, device=ctrl.theta.device)
-    r_ahead = y_s[:, None].expand(1, max(ctrl.features.preview_steps, 1), plant.n_y)
-    theta = ctrl.theta[env : env + 1]
+    B = ctrl.theta.shape[0]
+    y_b = y_s.expand(B, -1)
+    e_hist = torch.zeros(B, 3, plant.n_y, dtype=dt, device=ctrl.theta.device)
+    r_ahead = y_b[:, None].expand(B, max(ctrl.features.preview_steps, 1), plant.n_y)
 
     def step(u_prev: torch.Tensor) -> torch.Tensor:
-        c = ctrl.features.build(u_prev[None], y_s, y_s, e_hist, r_ahead)
-        return (ctrl.network.control(theta, c) - u_prev[None])[0]
+        # every environment at the same point: the network's per-environment T_c (a sweep) stays
+        # paired with its own weights; row ``env`` is the answer
+        u_b = u_prev[None].expand(B, -1)
+        c = ctrl.features.build(u_b, y_b, y_b, e_hist, r_ahead)
+        return (ctrl.network.control(ctrl.theta, c) - u_b)[env]
 
     return torch.autograd.functional.jacobian(step, u_s[0])
