@@ -86,9 +86,9 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
 
    With ``validate_param_shift`` = s > 0 the same candidates run once more on the same staircases
    with the truth's uncertain parameters at centre ± s·half-width of their range in the plant's
-   ``uncertain:`` section (for a sinusoid law offset ± s·amplitude; half the environments at each
-   end, constant; the plant's estimator on), and must pass
-   the early-ISE and worst-environment tests there as well. A fitted network learns where the
+   ``uncertain:`` section (for a sinusoid law offset ± s·amplitude; the two ends in alternate
+   environments, constant; the plant's estimator on), and must pass the early-ISE and
+   worst-environment tests there as well. A fitted network learns where the
    nominal model's inputs rest (its rest gain, :func:`rknn_torch.control.diagnostics.rest_gain`);
    on a plant whose parameters are not the model's, δu then pushes against it on every step. The
    documented range is design knowledge (a robust design would use it too); the law's time course
@@ -187,7 +187,7 @@ class PretrainSettings:
     select_min_gain: float = 0.05
     # s > 0: every candidate also runs on the validation staircases with the truth's uncertain
     # parameters (the plant's ``uncertain:`` section) held at centre ± s·half-width of their range
-    # (a sinusoid's: offset ± s·amplitude; half the environments at each end; shifted_params) and
+    # (a sinusoid's: offset ± s·amplitude; the ends in alternate environments; shifted_params) and
     # the plant's estimator on, and must pass the early-ISE and worst-environment tests there
     # too — a warm start must not buy its gain with the nominal model. Only the documented range
     # is used, never the law's time course. In [0, 1]; 0: off.
