@@ -8,10 +8,13 @@ cold start (W = 0) and the embedded PI law (its antisymmetric pairs cancel where
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import pytest
 import torch
+from test_pretrain import compose_cfg
 
+import rknn_torch.app.pretrain as pt
 from rknn_torch.config import ControllerConfig, RKNNConfig
 from rknn_torch.control import RKNNController
 from rknn_torch.control.diagnostics import rest_gain
@@ -99,3 +102,28 @@ def test_each_environment_keeps_its_own_step_size():
         alone = RKNNController(plant, RKNNConfig(controller=cc), batch=1, theta0=theta[i : i + 1])
         torch.testing.assert_close(rest_gain(swept, env=i), rest_gain(alone), rtol=1e-12, atol=1e-14)
     assert not torch.allclose(rest_gain(swept, env=0), rest_gain(swept, env=1)), "T_c must matter"
+
+
+@pytest.mark.parametrize("validate_batch", [0, 2])
+def test_the_pretraining_summary_reports_the_saved_networks_rest_gain(tmp_path, validate_batch):
+    """summary.json and the printed summary carry the rest gain of the checkpoint's network and
+    weights: those of the fit itself (validate_batch = 0 keeps it) or of whatever the selection saved."""
+    over = [
+        "plant=cstr",
+        "logger=none",
+        "pretrain.batch=4",
+        "pretrain.steps=20",
+        "pretrain.fit_samples=40",
+        "pretrain.fit_iterations=3",
+        f"pretrain.validate_batch={validate_batch}",
+        "pretrain.validate_steps=20",
+    ]
+    path = pt.pretrain(compose_cfg("pretrain", over), tmp_path, quiet=True)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    expect = rest_gain(RKNNController.from_checkpoint(path, batch=1))
+    torch.testing.assert_close(torch.tensor(summary["rest_gain"], dtype=DT), expect, rtol=0, atol=0)
+    if validate_batch == 0:
+        assert float(expect.abs().max()) > 1e-6, "a fit's weights pull at rest"
+    elif summary["warm_equals_cold"]:
+        assert float(expect.abs().max()) == 0.0
+    assert "rest gain [[" in pt.format_summary(summary, path)

@@ -123,6 +123,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..checkpoint import load_controller, save_controller
 from ..config import SimConfig
 from ..control import RKNNController, RKNNNetwork
+from ..control.diagnostics import rest_gain
 from ..control.objective import PredictionProblem, objective, stationary_point
 from ..jacobians import batched_jacobian
 from ..noise import counter_normal
@@ -1020,6 +1021,13 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     if bar is not None:
         bar.close()
     summary["wall_s"] = wall
+    from .runner import rknn_config
+
+    # how hard the saved network pulls u toward the nominal model's steady input at rest
+    # (docs/pretraining.md, "The nominal model in the weights"): 0 for the cold start
+    summary["rest_gain"] = rest_gain(
+        RKNNController(plant, rknn_config(plain), batch=1, theta0=theta)
+    ).tolist()
     feats = tuple(plain["controller"]["features"] or plant.controller_features())
     path = save_controller(
         out_dir / "controller.pt",
@@ -1290,6 +1298,17 @@ def format_summary(summary: dict, path: Path) -> str:
             )
     if summary.get("verdict"):
         lines.append(f"  {summary['verdict']}")
+    if summary.get("rest_gain") is not None:
+        gain = (
+            "["
+            + ", ".join("[" + ", ".join(f"{v:.2f}" for v in row) + "]" for row in summary["rest_gain"])
+            + "]"
+        )
+        lines.append(
+            f"  rest gain {gain}: the network's step per unit of u[n−1] − u_ss at the nominal rest point "
+            "(0: offset-free; near −1: it resets u to the model's steady input, which δu fights on a plant "
+            "whose parameters differ; see pretrain.validate_param_shift)"
+        )
     lines.append(f"  checkpoint: {os.fspath(path)}")
     return "\n".join(lines)
 
