@@ -34,6 +34,7 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
 import rknn_torch as rk  # noqa: E402
+from rknn_torch.app.cli import emit_markdown  # noqa: E402
 from rknn_torch.app.compose import compose_config  # noqa: E402
 from rknn_torch.app.runner import build_case, build_simulation, rknn_config  # noqa: E402
 from rknn_torch.plants import PLANTS, make_plant  # noqa: E402
@@ -136,10 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     md = "\n".join(
         [*lines, "", f"- torch {torch.__version__}, {args.threads} thread(s); command: `{cmd.strip()}`"]
     )
-    print(md)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(md + "\n")
+    emit_markdown(md, args.out)
     return 0
 
 

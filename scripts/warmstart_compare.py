@@ -56,6 +56,7 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
 import rknn_torch.app.pretrain as pt  # noqa: E402
+from rknn_torch.app.cli import emit_markdown  # noqa: E402
 from rknn_torch.app.compose import compose_config, run_steps  # noqa: E402
 from rknn_torch.app.runner import adopt_init_network, build_case, build_simulation, rknn_config  # noqa: E402
 from rknn_torch.baselines import baseline_metrics  # noqa: E402
@@ -77,6 +78,7 @@ ZERO = 1e-9
 #: cycles there and does not reach the limit)
 LIMIT_ITERATIONS = 5
 PLANTS = ("three_tank", "van_de_vusse", "cstr")
+HELDOUT_BATCH = 8  # environments of the held-out staircase (the stress study's draws)
 EXPERIMENTS = {
     "three_tank": [
         "tts_nominal_staircase",
@@ -286,7 +288,7 @@ def heldout(
     plain: dict,
     warm: torch.Tensor,
     seed: int = 99,
-    batch: int = 8,
+    batch: int = HELDOUT_BATCH,
     steps: int | None = None,
 ) -> dict:
     stress = _stress()
@@ -446,10 +448,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     cmd = "python scripts/warmstart_compare.py " + " ".join(sys.argv[1:] if argv is None else argv)
     md = "\n".join([*lines, "", *[f"- {n}" for n in notes], f"- command: `{cmd.strip()}`"])
-    print(md)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(md + "\n")
+    emit_markdown(md, args.out)
     return 0
 
 

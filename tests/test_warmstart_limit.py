@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from helpers import one_sample
+from helpers import load_script, one_sample
 from scipy.optimize import least_squares
 
 import rknn_torch.app.pretrain as pt
@@ -114,14 +114,7 @@ def test_the_applied_input_departs_from_the_nmpc_by_at_most_du(cold_samples, sca
 
 
 def _compare_script():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / "warmstart_compare.py"
-    spec = importlib.util.spec_from_file_location("warmstart_compare", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("warmstart_compare")
 
 
 def test_the_compare_script_runs_the_limit_only_where_it_is_the_nmpc():

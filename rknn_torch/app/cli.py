@@ -264,3 +264,11 @@ def run_script(fn: Callable[[], object]) -> None:
             raise
         print(f"error: {describe(err)}", file=sys.stderr)
         sys.exit(2)
+
+
+def emit_markdown(md: str, out: Path | None) -> None:
+    """A script's Markdown result: printed, and written to ``out`` (parents made) when given."""
+    print(md)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(md + "\n")
