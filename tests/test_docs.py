@@ -126,6 +126,9 @@ def short(cmd: str, tmp: Path) -> list[str]:
     elif script == "scripts/warmstart_compare.py":
         rest = [*rest, "--steps", "20", "--pretrain", *TINY_PRETRAIN]
         rest = rest if "--out" not in rest else rest[: rest.index("--out")] + rest[rest.index("--out") + 2 :]
+    elif script == "scripts/cold_spread.py":  # the documented sizes, 20 steps a run
+        rest = [*rest, "--steps", "20"]
+        rest = rest if "--out" not in rest else rest[: rest.index("--out")] + rest[rest.index("--out") + 2 :]
     elif script == "scripts/report.py":  # reports need finished runs: a small one of this session
         flags = [a for a in rest if a in ("--aims", "--no-figures")]
         rest = [str(finished_runs()), "--out", str(tmp / "out"), *flags]

@@ -1,0 +1,129 @@
+"""How far two cold starts differ: the noise floor of every warm ÷ cold ratio, as Markdown.
+
+python scripts/cold_spread.py --threads 1 --batch 64 --plants three_tank      # seed 0 against seed 1
+python scripts/cold_spread.py --threads 1 --batch 64 --seeds 2 3 --experiments tts_nominal_staircase
+
+A cold start draws its RBF centres at random (W = 0, centres around the operating point; each
+environment its own draw from the run's seed). For each plant's experiments (the ones
+``scripts/warmstart_compare.py`` runs, and its held-out staircase; ``--no-heldout`` skips it) and
+each seed S of ``--seeds``, the configured network runs twice side by side on the same measurement
+noise: with the centres a run of seed 0 draws and with the centres seed S draws. Reported, with ``warmstart_compare``'s definitions and columns: the
+early δu share, the worst set-point change ISE and the worst final metrics, "S ÷ 0", the worst
+over the environments. A warm start whose ratio lies inside this spread cannot be told from
+another draw of the cold start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(ROOT))
+
+from rknn_torch.app.cli import emit_markdown  # noqa: E402
+from rknn_torch.app.compose import compose_config  # noqa: E402
+from rknn_torch.app.runner import build_case, build_simulation  # noqa: E402
+from rknn_torch.plants import make_plant  # noqa: E402
+
+
+def _warmstart_compare():
+    spec = importlib.util.spec_from_file_location(
+        "warmstart_compare", ROOT / "scripts" / "warmstart_compare.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def cold_theta(plain: dict, batch: int, seed: int) -> torch.Tensor:
+    """The ``(batch, Z)`` cold start a plain run of ``plain`` with ``seed`` draws."""
+    cfg = {**plain, "batch": batch, "seed": seed, "controller": {**plain["controller"], "init": None}}
+    return build_simulation(cfg)[0].controller.theta.clone()
+
+
+def spread(wc, plant, exp: str, seed: int, batch: int, overrides: list[str]) -> dict:
+    """``compare`` of the cold start of seed ``seed`` against seed 0's on one experiment."""
+    plain = compose_config([f"experiment={exp}", "logger=none", "seed=0", *overrides])
+    reference = build_simulation({**plain, "batch": 1})[2]
+    other = cold_theta(plain, batch, seed)
+    cold, again = wc.side_by_side(plant, plain, plain, build_case(plain["case"]), reference, other, batch)
+    t_grid = torch.arange(cold.t.shape[0], dtype=torch.float64) * plant.T_s
+    amps = {n: law["amplitude"] for n, law in plain["case"]["param_laws"].items()}
+    return wc.compare(
+        plant, cold, again, reference.stretches(t_grid), amps, int(plain["controller"]["horizon"])
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides for every experiment")
+    ap.add_argument("--plants", nargs="+", default=["three_tank", "van_de_vusse", "cstr"])
+    ap.add_argument("--experiments", nargs="+", default=None, help="default: warmstart_compare's")
+    ap.add_argument("--seeds", nargs="+", type=int, default=[1], help="the other draws, against seed 0's")
+    ap.add_argument("--batch", type=int, default=1, help="environments per draw in each experiment")
+    ap.add_argument("--steps", type=int, default=None, help="shorten every run")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=None, help="also write the Markdown here")
+    ap.add_argument(
+        "--no-heldout",
+        dest="heldout",
+        action="store_false",
+        help="skip warmstart_compare's held-out staircase",
+    )
+    args = ap.parse_args(argv)
+    if any(s == 0 for s in args.seeds):
+        ap.error("--seeds: 0 is the reference draw; give other seeds")
+    if args.steps is not None:
+        args.overrides = [*args.overrides, f"steps={args.steps}"]
+    torch.set_num_threads(args.threads)
+    wc = _warmstart_compare()
+    lines = [
+        "| plant | run | early δu share, S ÷ 0 (unsaturated steps, per input) | worst set-point change ISE, S ÷ 0 | worst final tracking metric, S ÷ 0 | worst late δu share or parameter error, S ÷ 0 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in args.plants:
+        plant = make_plant(name)
+        for exp in args.experiments or wc.EXPERIMENTS.get(name, []):
+            if compose_config([f"experiment={exp}", "logger=none"])["plant"]["name"] != name:
+                continue
+            for seed in args.seeds:
+                t0 = time.perf_counter()
+                res = spread(wc, plant, exp, seed, args.batch, args.overrides)
+                early = ", ".join(
+                    f"{u} {wc.fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items()
+                )
+                sw, trk, oth = wc.worst_cells(res)
+                lines.append(
+                    f"| {name} | `{exp}`, seed {seed} (B = {args.batch}) | {early} | {sw} | {trk} | {oth} |"
+                )
+                print(f"{exp}, seed {seed}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        if args.heldout:
+            plain = compose_config([f"plant={name}", "logger=none", "seed=0", *args.overrides])
+            for seed in args.seeds:
+                other = cold_theta(plain, wc.HELDOUT_BATCH, seed)
+                res = wc.heldout(plant, plain, plain, other, steps=args.steps)
+                early = ", ".join(
+                    f"{u} {wc.fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items()
+                )
+                sw, trk, oth = wc.worst_cells(res)
+                lines.append(
+                    f"| {name} | held-out staircase, seed {seed} (B = {wc.HELDOUT_BATCH}) | {early} | {sw} | "
+                    f"{trk} | {oth} |"
+                )
+    cmd = "python scripts/cold_spread.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    md = "\n".join([*lines, "", f"- command: `{cmd.strip()}`"])
+    emit_markdown(md, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    from rknn_torch.app.cli import run_script
+
+    run_script(main)
