@@ -7,10 +7,13 @@ A cold start draws its RBF centres at random (W = 0, centres around the operatin
 environment its own draw from the run's seed). For each plant's experiments (the ones
 ``scripts/warmstart_compare.py`` runs, and its held-out staircase; ``--no-heldout`` skips it) and
 each seed S of ``--seeds``, the configured network runs twice side by side on the same measurement
-noise: with the centres a run of seed 0 draws and with the centres seed S draws. Reported, with ``warmstart_compare``'s definitions and columns: the
-early δu share, the worst set-point change ISE and the worst final metrics, "S ÷ 0", the worst
-over the environments. A warm start whose ratio lies inside this spread cannot be told from
-another draw of the cold start.
+noise: with the centres a run of seed 0 draws and with the centres seed S draws; nothing else
+differs. Reported, with ``warmstart_compare``'s definitions and columns: the early δu share
+"S ÷ 0" per input; the worst set-point change ISE, the worst final tracking metric and the worst
+late δu share or parameter error, both ways, "S ÷ 0 · 0 ÷ S" (the largest ratio each way, from
+the same two runs: neither draw is the reference). Each ratio is of the worst environment of one
+half to the worst of the other, as in ``warmstart_compare``. A warm start whose ratio lies inside
+this spread cannot be told from another draw of the cold start.
 """
 
 from __future__ import annotations
@@ -48,17 +51,32 @@ def cold_theta(plain: dict, batch: int, seed: int) -> torch.Tensor:
     return build_simulation(cfg)[0].controller.theta.clone()
 
 
-def spread(wc, plant, exp: str, seed: int, batch: int, overrides: list[str]) -> dict:
-    """``compare`` of the cold start of seed ``seed`` against seed 0's on one experiment."""
+def spread(wc, plant, exp: str, seed: int, batch: int, overrides: list[str]) -> tuple[dict, dict]:
+    """``compare`` of the cold start of seed ``seed`` against seed 0's on one experiment, and of
+    seed 0's against seed ``seed``'s (the same two runs): the worst ratio each way."""
     plain = compose_config([f"experiment={exp}", "logger=none", "seed=0", *overrides])
     reference = build_simulation({**plain, "batch": 1})[2]
     other = cold_theta(plain, batch, seed)
     cold, again = wc.side_by_side(plant, plain, plain, build_case(plain["case"]), reference, other, batch)
     t_grid = torch.arange(cold.t.shape[0], dtype=torch.float64) * plant.T_s
     amps = {n: law["amplitude"] for n, law in plain["case"]["param_laws"].items()}
-    return wc.compare(
-        plant, cold, again, reference.stretches(t_grid), amps, int(plain["controller"]["horizon"])
-    )
+    args = (reference.stretches(t_grid), amps, int(plain["controller"]["horizon"]))
+    return wc.compare(plant, cold, again, *args), wc.compare(plant, again, cold, *args)
+
+
+def heldout_spread(wc, plant, seed: int, overrides: list[str], steps: int | None) -> tuple[dict, dict]:
+    """:func:`spread` on ``warmstart_compare``'s held-out staircase."""
+    plain = compose_config([f"plant={plant.name}", "logger=none", "seed=0", *overrides])
+    other = cold_theta(plain, wc.HELDOUT_BATCH, seed)
+    cold, again, holds, lead = wc.heldout(plant, plain, plain, other, steps=steps, runs=True)
+    return wc.compare(plant, cold, again, holds, {}, lead), wc.compare(plant, again, cold, holds, {}, lead)
+
+
+def row(wc, label: str, fwd: dict, bwd: dict) -> str:
+    """A table row: the early δu share S ÷ 0 per input, and each worst cell as S ÷ 0 · 0 ÷ S."""
+    early = wc.early_cell(fwd)
+    cells = [f"{a} · {b}" for a, b in zip(wc.worst_cells(fwd), wc.worst_cells(bwd), strict=True)]
+    return f"| {label} | {early} | " + " | ".join(cells) + " |"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,14 +96,23 @@ def main(argv: list[str] | None = None) -> int:
         help="skip warmstart_compare's held-out staircase",
     )
     args = ap.parse_args(argv)
-    if any(s == 0 for s in args.seeds):
-        ap.error("--seeds: 0 is the reference draw; give other seeds")
+    if any(s < 1 for s in args.seeds) or len(set(args.seeds)) < len(args.seeds):
+        ap.error(f"--seeds: distinct seeds ≥ 1 (0 is the reference draw), got {args.seeds}")
+    if any(o.split("=", 1)[0].lstrip("+~") == "seed" for o in args.overrides):
+        ap.error("seed=…: the reference draw is seed 0's and the other draws are --seeds; no seed override")
     if args.steps is not None:
         args.overrides = [*args.overrides, f"steps={args.steps}"]
     torch.set_num_threads(args.threads)
     wc = _warmstart_compare()
+    if args.experiments:
+        plants = {
+            e: compose_config([f"experiment={e}", "logger=none"])["plant"]["name"] for e in args.experiments
+        }
+        stray = [e for e, p in plants.items() if p not in args.plants]
+        if stray:
+            ap.error(f"--experiments {stray}: not of --plants {args.plants}")
     lines = [
-        "| plant | run | early δu share, S ÷ 0 (unsaturated steps, per input) | worst set-point change ISE, S ÷ 0 | worst final tracking metric, S ÷ 0 | worst late δu share or parameter error, S ÷ 0 |",
+        "| plant | run | early δu share, S ÷ 0 (unsaturated steps, per input) | worst set-point change ISE, S ÷ 0 · 0 ÷ S | worst final tracking metric, S ÷ 0 · 0 ÷ S | worst late δu share or parameter error, S ÷ 0 · 0 ÷ S |",
         "|---|---|---|---|---|---|",
     ]
     for name in args.plants:
@@ -95,28 +122,14 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             for seed in args.seeds:
                 t0 = time.perf_counter()
-                res = spread(wc, plant, exp, seed, args.batch, args.overrides)
-                early = ", ".join(
-                    f"{u} {wc.fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items()
-                )
-                sw, trk, oth = wc.worst_cells(res)
-                lines.append(
-                    f"| {name} | `{exp}`, seed {seed} (B = {args.batch}) | {early} | {sw} | {trk} | {oth} |"
-                )
+                fwd, bwd = spread(wc, plant, exp, seed, args.batch, args.overrides)
+                lines.append(row(wc, f"{name} | `{exp}`, seed {seed} (B = {args.batch})", fwd, bwd))
                 print(f"{exp}, seed {seed}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         if args.heldout:
-            plain = compose_config([f"plant={name}", "logger=none", "seed=0", *args.overrides])
             for seed in args.seeds:
-                other = cold_theta(plain, wc.HELDOUT_BATCH, seed)
-                res = wc.heldout(plant, plain, plain, other, steps=args.steps)
-                early = ", ".join(
-                    f"{u} {wc.fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items()
-                )
-                sw, trk, oth = wc.worst_cells(res)
-                lines.append(
-                    f"| {name} | held-out staircase, seed {seed} (B = {wc.HELDOUT_BATCH}) | {early} | {sw} | "
-                    f"{trk} | {oth} |"
-                )
+                fwd, bwd = heldout_spread(wc, plant, seed, args.overrides, args.steps)
+                label = f"{name} | held-out staircase, seed {seed} (B = {wc.HELDOUT_BATCH})"
+                lines.append(row(wc, label, fwd, bwd))
     cmd = "python scripts/cold_spread.py " + " ".join(sys.argv[1:] if argv is None else argv)
     md = "\n".join([*lines, "", f"- command: `{cmd.strip()}`"])
     emit_markdown(md, args.out)

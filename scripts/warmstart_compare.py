@@ -64,7 +64,7 @@ from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
 from rknn_torch.checkpoint import read_controller  # noqa: E402
 from rknn_torch.config import prediction_margin  # noqa: E402
 from rknn_torch.control import RKNNController  # noqa: E402
-from rknn_torch.control.diagnostics import rest_gain  # noqa: E402
+from rknn_torch.control.diagnostics import format_gain, rest_gain  # noqa: E402
 from rknn_torch.control.objective import bounded_correction, stationary_point  # noqa: E402
 from rknn_torch.control.retarget import Retarget  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
@@ -290,7 +290,10 @@ def heldout(
     seed: int = 99,
     batch: int = HELDOUT_BATCH,
     steps: int | None = None,
-) -> dict:
+    runs: bool = False,
+):
+    """The held-out staircase, cold against warm: :func:`compare`'s result, or with ``runs`` the
+    two trajectories, the constant stretches and the horizon (to compare them otherwise)."""
     stress = _stress()
     x0, u0, ref, holds, hold, _, _ = stress.scenario(plant, batch, 3, 0.05, 4.0, seed, 100)
     ref = ref[:, hold:]  # the study's first hold is at rest: start with the first (simultaneous) step
@@ -306,6 +309,8 @@ def heldout(
     cold_cfg = {**cold_plain, "steps": cfg["steps"], "case": cfg["case"]}
     case = build_case(cfg["case"])
     cold, warm_t = side_by_side(plant, cold_cfg, cfg, case, ref, warm, batch, x0, u0)
+    if runs:
+        return cold, warm_t, holds, int(cfg["controller"]["horizon"])
     return compare(plant, cold, warm_t, holds, {}, int(cfg["controller"]["horizon"]))
 
 
@@ -334,6 +339,11 @@ def worst_cells(res: dict) -> tuple[str, str, str]:
 
 def fmt_ratio(r) -> str:
     return "–" if r is None else f"{r:.2f}"
+
+
+def early_cell(res: dict) -> str:
+    """The table's early δu share cell: each input's ratio with its two values."""
+    return ", ".join(f"{u} {fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -406,9 +416,7 @@ def main(argv: list[str] | None = None) -> int:
             res = compare(
                 plant, cold, warm_t, reference.stretches(t_grid), amps, int(plain["controller"]["horizon"])
             )
-            early = ", ".join(
-                f"{u} {fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items()
-            )
+            early = early_cell(res)
             sw, trk, oth = worst_cells(res)
             lines.append(f"| {name} | `{exp}` (B = {args.batch}) | {early} | {sw} | {trk} | {oth} |")
             if not args.no_limit:
@@ -420,10 +428,10 @@ def main(argv: list[str] | None = None) -> int:
         adopt_init_network(plain)
         cold_plain = compose_config([f"plant={name}", "logger=none", *args.overrides])
         res = heldout(plant, cold_plain, plain, warm, steps=args.steps)
-        early = ", ".join(f"{u} {fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items())
+        early = early_cell(res)
         sw, trk, oth = worst_cells(res)
         lines.append(
-            f"| {name} | held-out staircase (stress draws, seed 99, B = 8) | {early} | {sw} | {trk} | {oth} |"
+            f"| {name} | held-out staircase (stress draws, seed 99, B = {HELDOUT_BATCH}) | {early} | {sw} | {trk} | {oth} |"
         )
         if not args.no_limit and limit_is_exact(plant, cold_plain):
             nominal = compose_config(
@@ -443,8 +451,7 @@ def main(argv: list[str] | None = None) -> int:
         notes.append(
             f"{name}: rest gain of the warm network (its step per unit of u[n−1] − u_ss at the nominal "
             f"rest point, scaled; 0: offset-free, −1: resets u to the model's u_ss in one step): "
-            "[" + ", ".join("[" + ", ".join(f"{v:.2f}" for v in row) + "]" for row in gain.tolist()) + "] "
-            "(row: the input stepped, column: the input offset)"
+            f"{format_gain(gain)} (row: the input stepped, column: the input offset)"
         )
     cmd = "python scripts/warmstart_compare.py " + " ".join(sys.argv[1:] if argv is None else argv)
     md = "\n".join([*lines, "", *[f"- {n}" for n in notes], f"- command: `{cmd.strip()}`"])

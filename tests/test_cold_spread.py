@@ -6,6 +6,8 @@ same draw against itself on the same noise must give ratios of exactly 1.
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from helpers import load_script
@@ -33,18 +35,44 @@ def test_the_other_draw_is_the_cold_start_a_controller_of_that_seed_draws():
 
 
 def test_the_same_draw_against_itself_is_exactly_even_and_another_is_not():
-    """On the noise staircase: a ratio of exactly 1 everywhere needs the two halves on the same
-    noise and reference; another seed's centres must change something."""
+    """On the noise staircase, past its first set-point change (160 s): ratios of exactly 1 both
+    ways need the two halves on the same noise and reference; another seed's centres must change
+    something, and the second comparison is the first one reversed."""
     cs = _script()
     wc = cs._warmstart_compare()
     plant = make_plant("three_tank")
-    same = cs.spread(wc, plant, "tts_noise_staircase", 0, 2, ["steps=40"])
-    assert all(c == w for c, w, _ in same["early"].values()), same["early"]
-    assert same["tracking"][0] == 1.0 and same["other"][0] == 1.0, (same["tracking"], same["other"])
-    other = cs.spread(wc, plant, "tts_noise_staircase", 1, 2, ["steps=40"])
-    assert other["tracking"][0] != 1.0 or other["other"][0] != 1.0, (other["tracking"], other["other"])
+    for res in cs.spread(wc, plant, "tts_noise_staircase", 0, 2, ["steps=200"]):
+        assert all(c == w for c, w, _ in res["early"].values()), res["early"]
+        assert res["switch"][0] == 1.0, res["switch"]
+        assert res["tracking"][0] == 1.0 and res["other"][0] == 1.0, (res["tracking"], res["other"])
+    fwd, bwd = cs.spread(wc, plant, "tts_noise_staircase", 1, 2, ["steps=200"])
+    assert fwd["switch"][0] != 1.0 or fwd["tracking"][0] != 1.0, (fwd["switch"], fwd["tracking"])
+    for u in fwd["early"]:
+        assert fwd["early"][u][:2] == bwd["early"][u][::-1][1:], (fwd["early"][u], bwd["early"][u])
+    assert max(fwd["switch"][0], bwd["switch"][0]) >= 1.0  # the worst ratio each way: one is ≥ 1
 
 
-def test_seed_zero_is_refused_as_the_other_draw():
-    with pytest.raises(SystemExit):
-        _script().main(["--seeds", "0", "--plants", "three_tank"])
+def test_the_held_out_draw_against_itself_is_exactly_even():
+    cs = _script()
+    wc = cs._warmstart_compare()
+    for res in cs.heldout_spread(wc, make_plant("cstr"), 0, [], steps=15):
+        assert all(c == w for c, w, _ in res["early"].values()), res["early"]
+        assert res["tracking"][0] == 1.0, res["tracking"]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--seeds", "0"], r"--seeds: distinct seeds ≥ 1 \(0 is the reference draw\), got \[0\]"),
+        (["--seeds", "2", "2"], r"--seeds: distinct seeds ≥ 1 .* got \[2, 2\]"),
+        (["seed=3"], r"no seed override"),
+        (["--plants", "cstr", "--experiments", "tts_nominal_staircase"], r"not of --plants \['cstr'\]"),
+    ],
+)
+def test_a_bad_argument_is_refused_before_any_run(argv, message, capsys):
+    fast = ["--steps", "1", "--no-heldout", "--batch", "1"]
+    with pytest.raises(SystemExit) as exc:
+        _script().main([*argv, *fast])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err), err

@@ -73,6 +73,14 @@ def skip_reason(cmd: str) -> str | None:
     return None
 
 
+def _without_out(rest: list[str]) -> list[str]:
+    """``rest`` without an ``--out PATH`` pair (the docs' outputs are not written by the tests)."""
+    if "--out" not in rest:
+        return rest
+    i = rest.index("--out")
+    return rest[:i] + rest[i + 2 :]
+
+
 def short(cmd: str, tmp: Path) -> list[str]:
     """The command with its short-mode suffix and temporary outputs, as argv (env prefix split off)."""
     env_prefix = []
@@ -125,10 +133,10 @@ def short(cmd: str, tmp: Path) -> list[str]:
         rest += ["--plants", "cstr", "--neurons", "2", "--batch", "4", "--steps", "30", "--fit-samples", "64"]
     elif script == "scripts/warmstart_compare.py":
         rest = [*rest, "--steps", "20", "--pretrain", *TINY_PRETRAIN]
-        rest = rest if "--out" not in rest else rest[: rest.index("--out")] + rest[rest.index("--out") + 2 :]
+        rest = _without_out(rest)
     elif script == "scripts/cold_spread.py":  # the documented sizes, 20 steps a run
         rest = [*rest, "--steps", "20"]
-        rest = rest if "--out" not in rest else rest[: rest.index("--out")] + rest[rest.index("--out") + 2 :]
+        rest = _without_out(rest)
     elif script == "scripts/report.py":  # reports need finished runs: a small one of this session
         flags = [a for a in rest if a in ("--aims", "--no-figures")]
         rest = [str(finished_runs()), "--out", str(tmp / "out"), *flags]

@@ -2,7 +2,7 @@
 
 A fitted network learns where the nominal model's inputs rest; with the veto, a candidate must
 also be no worse than the cold start on the validation staircases with the truth's uncertain
-parameters at both ends of their documented range. Checked: the shifted truth holds the values
+parameters shifted toward both ends of their documented range (to the ends at shift 1). Checked: the shifted truth holds the values
 written out here, the loops that use it run the plant's estimator and no other loop does, and
 the veto (not the nominal ranking) decides where the two disagree.
 """
@@ -33,7 +33,7 @@ TINY = [
 ]
 
 
-def test_shifted_params_hold_each_uncertain_parameter_at_both_ends_of_its_range():
+def test_shifted_params_hold_each_uncertain_parameter_on_both_sides_of_its_range_centre():
     plant = make_plant("cstr")
     laws = {"beta": {"offset": 1.0, "amplitude": 0.1, "period": 2.0}}
     p = pt.shifted_params(plant, laws, 0.5, torch.tensor([0, 1, 2, 7]))

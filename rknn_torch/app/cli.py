@@ -271,4 +271,4 @@ def emit_markdown(md: str, out: Path | None) -> None:
     print(md)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(md + "\n")
+        out.write_text(md + "\n", encoding="utf-8")

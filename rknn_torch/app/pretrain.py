@@ -123,7 +123,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..checkpoint import load_controller, save_controller
 from ..config import SimConfig
 from ..control import RKNNController, RKNNNetwork
-from ..control.diagnostics import rest_gain
+from ..control.diagnostics import format_gain, rest_gain
 from ..control.objective import PredictionProblem, objective, stationary_point
 from ..jacobians import batched_jacobian
 from ..noise import counter_normal
@@ -191,7 +191,8 @@ class PretrainSettings:
     # (a sinusoid's: offset ± s·amplitude; the ends in alternate environments; shifted_params) and
     # the plant's estimator on, and must pass the early-ISE and worst-environment tests there
     # too — a warm start must not buy its gain with the nominal model. Only the documented range
-    # is used, never the law's time course. In [0, 1]; 0: off.
+    # is used, never the law's time course. In [0, 1]; 0: off. > 0 needs validate_batch ≥ 2 (one
+    # environment per end) and a plant with uncertain laws and an estimate list.
     validate_param_shift: float = 0.0
 
 
@@ -424,9 +425,9 @@ def nominal_model_truth(ctrl: RKNNController, params: torch.Tensor | None = None
 
 
 def law_range(law: dict) -> tuple[float, float]:
-    """Centre and half-width of the values a parameter law (the fields of
-    :class:`~rknn_torch.scenarios.cases.ParameterLaw`) takes: offset ± |amplitude| for a sinusoid,
-    the span between offset and offset + amplitude for a step or a ramp."""
+    """Centre and half-width of a parameter law's documented range (the fields of
+    :class:`~rknn_torch.scenarios.cases.ParameterLaw`): offset ± |amplitude| for a sinusoid, the
+    span between offset and offset + amplitude for a step or a ramp, whatever its start."""
     from ..scenarios.cases import ParameterLaw
 
     lw = ParameterLaw(**law)
@@ -785,7 +786,7 @@ def validate_pretrain(plain: dict) -> None:
                 "(plant.uncertain_estimate) where they are shifted"
             )
         need(st["validate_batch"] >= 2, "validate_batch", "≥ 2 with validate_param_shift > 0 (one per end)")
-        check = make_plant(pname)
+        check = make_plant(pname)  # the plant's own parameter names and estimable list
         for name in laws:
             if name not in check.param_names:
                 raise ConfigError(
@@ -1299,11 +1300,7 @@ def format_summary(summary: dict, path: Path) -> str:
     if summary.get("verdict"):
         lines.append(f"  {summary['verdict']}")
     if summary.get("rest_gain") is not None:
-        gain = (
-            "["
-            + ", ".join("[" + ", ".join(f"{v:.2f}" for v in row) + "]" for row in summary["rest_gain"])
-            + "]"
-        )
+        gain = format_gain(summary["rest_gain"])
         lines.append(
             f"  rest gain {gain}: the network's step per unit of u[n−1] − u_ss at the nominal rest point "
             "(0: offset-free; near −1: it resets u to the model's steady input, which δu fights on a plant "

@@ -44,3 +44,9 @@ def rest_gain(ctrl: RKNNController, env: int = 0) -> torch.Tensor:
         return (ctrl.network.control(ctrl.theta, c) - u_b)[env]
 
     return torch.autograd.functional.jacobian(step, u_s[0])
+
+
+def format_gain(gain: torch.Tensor | list, digits: int = 2) -> str:
+    """A rest gain ``(R, R)`` (tensor or nested list) as ``[[a, b], [c, d]]``."""
+    rows = gain.tolist() if isinstance(gain, torch.Tensor) else gain
+    return "[" + ", ".join("[" + ", ".join(f"{v:.{digits}f}" for v in row) + "]" for row in rows) + "]"
