@@ -786,15 +786,14 @@ def validate_pretrain(plain: dict) -> None:
                 "(plant.uncertain_estimate) where they are shifted"
             )
         need(st["validate_batch"] >= 2, "validate_batch", "≥ 2 with validate_param_shift > 0 (one per end)")
-        check = make_plant(pname)  # the plant's own parameter names and estimable list
         for name in laws:
-            if name not in check.param_names:
+            if name not in plant.param_names:
                 raise ConfigError(
                     f"pretrain.validate_param_shift: {name!r} (plant.uncertain) is not a parameter of "
-                    f"plant {pname!r}: {list(check.param_names)}"
+                    f"plant {pname!r}: {list(plant.param_names)}"
                 )
         try:
-            check.check_estimable(est)
+            plant.check_estimable(est)
         except ValueError as err:
             raise ConfigError(f"plant.uncertain_estimate: {err}") from None
         for name, law in laws.items():
@@ -802,7 +801,7 @@ def validate_pretrain(plain: dict) -> None:
                 law_range(law)
             except (TypeError, ValueError) as err:
                 raise ConfigError(f"plant.uncertain.{name}: {err}") from None
-    n_y = make_plant(plain["plant"]["name"]).n_y
+    n_y = plant.n_y  # validate() has refused an unknown plant
     for key in ("r_min", "r_max"):
         need(st[key] is None or len(st[key]) == n_y, key, f"null or {n_y} values")
     if plain["controller"]["horizon"] > 63:
@@ -1114,6 +1113,17 @@ def _worst_excess(full: torch.Tensor, k: int) -> float:
     return float(((full[k] - full[0]) / (full[0] + full[0].mean(0)).clamp_min(1e-300)).max())
 
 
+def _ise_failures(ratio: torch.Tensor, excess: float, st: PretrainSettings, prefix: str = "") -> list[str]:
+    """The ISE tests of :func:`validation_fitness` a candidate fails (early ISE ratio per output
+    ``ratio (Q,)``, worst-environment ``excess``), as the summary's words, each after ``prefix``."""
+    out = []
+    if bool((ratio > 1.0 + st.select_ise_tol).any()):
+        out.append(f"{prefix}early ISE above the cold start's")
+    if not excess <= st.select_worst_tol:
+        out.append(f"{prefix}worse in one environment by more than {100 * st.select_worst_tol:g} %")
+    return out
+
+
 def _estimating(plain: dict, estimate: list[str]) -> dict:
     """``plain`` with the parameter estimator on for ``estimate`` (the uncertain case's list)."""
     return {**plain, "case": {**plain["case"], "estimate": estimate}}
@@ -1219,20 +1229,10 @@ def _validate(
     rows = []
     for k in range(C):
         excess = _worst_excess(full, k)
-        why = []  # every test the candidate fails
-        if bool((ratio[k] > 1.0 + st.select_ise_tol).any()):
-            why.append("early ISE above the cold start's")
-        if not excess <= st.select_worst_tol:
-            why.append(f"worse in one environment by more than {100 * st.select_worst_tol:g} %")
+        why = _ise_failures(ratio[k], excess, st)  # every test the candidate fails
         if shifted is not None:
             s_excess = _worst_excess(s_full, k)
-            if bool((s_ratio[k] > 1.0 + st.select_ise_tol).any()):
-                why.append("with the uncertain parameters shifted, early ISE above the cold start's")
-            if not s_excess <= st.select_worst_tol:
-                why.append(
-                    "with the uncertain parameters shifted, worse in one environment by more than "
-                    f"{100 * st.select_worst_tol:g} %"
-                )
+            why += _ise_failures(s_ratio[k], s_excess, st, "with the uncertain parameters shifted, ")
         if not fit[k] <= 1.0 - st.select_min_gain:
             why.append(f"δu share not {100 * st.select_min_gain:g} % below the cold start's")
         if not why:
