@@ -19,7 +19,6 @@ this spread cannot be told from another draw of the cold start.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 import time
 from pathlib import Path
@@ -30,19 +29,12 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
+import warmstart_compare as wc  # noqa: E402  (a sibling script: scripts/ is on the path)
+
 from rknn_torch.app.cli import emit_markdown  # noqa: E402
 from rknn_torch.app.compose import compose_config  # noqa: E402
 from rknn_torch.app.runner import build_case, build_simulation  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
-
-
-def _warmstart_compare():
-    spec = importlib.util.spec_from_file_location(
-        "warmstart_compare", ROOT / "scripts" / "warmstart_compare.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def cold_theta(plain: dict, batch: int, seed: int) -> torch.Tensor:
@@ -51,7 +43,7 @@ def cold_theta(plain: dict, batch: int, seed: int) -> torch.Tensor:
     return build_simulation(cfg)[0].controller.theta.clone()
 
 
-def spread(wc, plant, exp: str, seed: int, batch: int, overrides: list[str]) -> tuple[dict, dict]:
+def spread(plant, exp: str, seed: int, batch: int, overrides: list[str]) -> tuple[dict, dict]:
     """``compare`` of the cold start of seed ``seed`` against seed 0's on one experiment, and of
     seed 0's against seed ``seed``'s (the same two runs): the worst ratio each way."""
     plain = compose_config([f"experiment={exp}", "logger=none", "seed=0", *overrides])
@@ -64,7 +56,7 @@ def spread(wc, plant, exp: str, seed: int, batch: int, overrides: list[str]) -> 
     return wc.compare(plant, cold, again, *args), wc.compare(plant, again, cold, *args)
 
 
-def heldout_spread(wc, plant, seed: int, overrides: list[str], steps: int | None) -> tuple[dict, dict]:
+def heldout_spread(plant, seed: int, overrides: list[str], steps: int | None) -> tuple[dict, dict]:
     """:func:`spread` on ``warmstart_compare``'s held-out staircase."""
     plain = compose_config([f"plant={plant.name}", "logger=none", "seed=0", *overrides])
     other = cold_theta(plain, wc.HELDOUT_BATCH, seed)
@@ -72,7 +64,7 @@ def heldout_spread(wc, plant, seed: int, overrides: list[str], steps: int | None
     return wc.compare(plant, cold, again, holds, {}, lead), wc.compare(plant, again, cold, holds, {}, lead)
 
 
-def row(wc, label: str, fwd: dict, bwd: dict) -> str:
+def row(label: str, fwd: dict, bwd: dict) -> str:
     """A table row: the early δu share S ÷ 0 per input, and each worst cell as S ÷ 0 · 0 ÷ S."""
     early = wc.early_cell(fwd)
     cells = [f"{a} · {b}" for a, b in zip(wc.worst_cells(fwd), wc.worst_cells(bwd), strict=True)]
@@ -103,7 +95,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps is not None:
         args.overrides = [*args.overrides, f"steps={args.steps}"]
     torch.set_num_threads(args.threads)
-    wc = _warmstart_compare()
     if args.experiments:
         plants = {
             e: compose_config([f"experiment={e}", "logger=none"])["plant"]["name"] for e in args.experiments
@@ -122,14 +113,14 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             for seed in args.seeds:
                 t0 = time.perf_counter()
-                fwd, bwd = spread(wc, plant, exp, seed, args.batch, args.overrides)
-                lines.append(row(wc, f"{name} | `{exp}`, seed {seed} (B = {args.batch})", fwd, bwd))
+                fwd, bwd = spread(plant, exp, seed, args.batch, args.overrides)
+                lines.append(row(f"{name} | `{exp}`, seed {seed} (B = {args.batch})", fwd, bwd))
                 print(f"{exp}, seed {seed}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         if args.heldout:
             for seed in args.seeds:
-                fwd, bwd = heldout_spread(wc, plant, seed, args.overrides, args.steps)
+                fwd, bwd = heldout_spread(plant, seed, args.overrides, args.steps)
                 label = f"{name} | held-out staircase, seed {seed} (B = {wc.HELDOUT_BATCH})"
-                lines.append(row(wc, label, fwd, bwd))
+                lines.append(row(label, fwd, bwd))
     cmd = "python scripts/cold_spread.py " + " ".join(sys.argv[1:] if argv is None else argv)
     md = "\n".join([*lines, "", f"- command: `{cmd.strip()}`"])
     emit_markdown(md, args.out)

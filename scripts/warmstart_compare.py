@@ -42,7 +42,6 @@ metric; and the frozen test. Ratios of quantities that are zero to round-off for
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import sys
 import time
@@ -109,13 +108,6 @@ def is_tracking(key: str) -> bool:
 def is_other(key: str) -> bool:
     """A flattened metrics.json key of the other group: late δu share, parameter error (worst)."""
     return key.endswith(OTHER) or (key.startswith("params/") and key.endswith("/worst"))
-
-
-def _stress():
-    spec = importlib.util.spec_from_file_location("stress", ROOT / "scripts" / "stress.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def ratio(c: float, w: float) -> float | None:
@@ -294,7 +286,8 @@ def heldout(
 ):
     """The held-out staircase, cold against warm: :func:`compare`'s result, or with ``runs`` the
     two trajectories, the constant stretches and the horizon (to compare them otherwise)."""
-    stress = _stress()
+    import stress  # a sibling script: scripts/ is on the path
+
     x0, u0, ref, holds, hold, _, _ = stress.scenario(plant, batch, 3, 0.05, 4.0, seed, 100)
     ref = ref[:, hold:]  # the study's first hold is at rest: start with the first (simultaneous) step
     holds = [(a - hold, b - hold) for a, b in holds[1:]]

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 from rknn_torch.config import RKNNConfig
 from rknn_torch.control import RKNNController
 from rknn_torch.scenarios import Case
@@ -55,12 +52,3 @@ def one_sample(problem, m: int):
         r=problem.r[m : m + 1],
         u_prev=problem.u_prev[m : m + 1],
     )
-
-
-def load_script(name: str):
-    """``scripts/<name>.py`` as a module (the scripts are not a package)."""
-    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod

@@ -8,21 +8,16 @@ from __future__ import annotations
 
 import re
 
+import cold_spread as cs
 import pytest
 import torch
-from helpers import load_script
 
 from rknn_torch.app.compose import compose_config
 from rknn_torch.control import RKNNController
 from rknn_torch.plants import make_plant
 
 
-def _script():
-    return load_script("cold_spread")
-
-
 def test_the_other_draw_is_the_cold_start_a_controller_of_that_seed_draws():
-    cs = _script()
     plain = compose_config(["plant=three_tank", "logger=none"])
     for seed in (0, 3):
         torch.testing.assert_close(
@@ -38,14 +33,12 @@ def test_the_same_draw_against_itself_is_exactly_even_and_another_is_not():
     """On the noise staircase, past its first set-point change (160 s): ratios of exactly 1 both
     ways need the two halves on the same noise and reference; another seed's centres must change
     something, and the second comparison is the first one reversed."""
-    cs = _script()
-    wc = cs._warmstart_compare()
     plant = make_plant("three_tank")
-    for res in cs.spread(wc, plant, "tts_noise_staircase", 0, 2, ["steps=200"]):
+    for res in cs.spread(plant, "tts_noise_staircase", 0, 2, ["steps=200"]):
         assert all(c == w for c, w, _ in res["early"].values()), res["early"]
         assert res["switch"][0] == 1.0, res["switch"]
         assert res["tracking"][0] == 1.0 and res["other"][0] == 1.0, (res["tracking"], res["other"])
-    fwd, bwd = cs.spread(wc, plant, "tts_noise_staircase", 1, 2, ["steps=200"])
+    fwd, bwd = cs.spread(plant, "tts_noise_staircase", 1, 2, ["steps=200"])
     assert fwd["switch"][0] != 1.0 or fwd["tracking"][0] != 1.0, (fwd["switch"], fwd["tracking"])
     for u in fwd["early"]:
         assert fwd["early"][u][:2] == bwd["early"][u][::-1][1:], (fwd["early"][u], bwd["early"][u])
@@ -53,9 +46,7 @@ def test_the_same_draw_against_itself_is_exactly_even_and_another_is_not():
 
 
 def test_the_held_out_draw_against_itself_is_exactly_even():
-    cs = _script()
-    wc = cs._warmstart_compare()
-    for res in cs.heldout_spread(wc, make_plant("cstr"), 0, [], steps=15):
+    for res in cs.heldout_spread(make_plant("cstr"), 0, [], steps=15):
         assert all(c == w for c, w, _ in res["early"].values()), res["early"]
         assert res["tracking"][0] == 1.0, res["tracking"]
 
@@ -72,7 +63,7 @@ def test_the_held_out_draw_against_itself_is_exactly_even():
 def test_a_bad_argument_is_refused_before_any_run(argv, message, capsys):
     fast = ["--steps", "1", "--no-heldout", "--batch", "1"]
     with pytest.raises(SystemExit) as exc:
-        _script().main([*argv, *fast])
+        cs.main([*argv, *fast])
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert re.search(message, err), err

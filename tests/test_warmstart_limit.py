@@ -18,7 +18,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from helpers import load_script, one_sample
+import warmstart_compare as wc
+from helpers import one_sample
 from scipy.optimize import least_squares
 
 import rknn_torch.app.pretrain as pt
@@ -113,15 +114,9 @@ def test_the_applied_input_departs_from_the_nmpc_by_at_most_du(cold_samples, sca
     assert float(ratio.median()) > 0.1, "the LM step should move u⁺ (else the bound says nothing)"
 
 
-def _compare_script():
-    return load_script("warmstart_compare")
-
-
 def test_the_compare_script_runs_the_limit_only_where_it_is_the_nmpc():
     from rknn_torch.app.compose import compose_config
     from rknn_torch.plants import make_plant
-
-    wc = _compare_script()
 
     def exact(plant: str, *over: str) -> bool:
         return wc.limit_is_exact(make_plant(plant), compose_config([f"plant={plant}", "logger=none", *over]))
@@ -140,7 +135,6 @@ def test_the_cold_start_applies_the_optimum_plus_its_whole_du():
     from rknn_torch.app.compose import compose_config
     from rknn_torch.plants import make_plant
 
-    wc = _compare_script()
     cfg = compose_config(
         ["plant=three_tank", "case=nominal", "reference=staircase", "logger=none", "steps=120"]
     )
@@ -151,8 +145,6 @@ def test_the_cold_start_applies_the_optimum_plus_its_whole_du():
 def test_the_compare_script_reports_tracking_apart_from_the_late_du_share():
     """A 100× ratio of tiny late δu shares must not hide a 15× worse ISE: two columns."""
     from rknn_torch.sim.metrics import flatten_metrics
-
-    wc = _compare_script()
 
     def metrics(ise: float, rmse: float, share: float, p: float) -> dict:
         agg = lambda v: {"mean": v, "worst": v}  # noqa: E731
@@ -186,7 +178,6 @@ def test_the_two_columns_hold_every_final_metric_and_nothing_else(scenario):
     import rknn_torch as rk
     from rknn_torch.sim.metrics import flatten_metrics
 
-    wc = _compare_script()
     sc = rk.paper(scenario)
     traj = sc.simulate(sc.controller(batch=2)).run(30)
     flat = flatten_metrics(sc.metrics(traj))
