@@ -9,8 +9,8 @@ environment its own draw from the run's seed). For each plant's experiments (the
 each seed S of ``--seeds``, the configured network runs twice side by side on the same measurement
 noise: with the centres a run of seed 0 draws and with the centres seed S draws; nothing else
 differs. Reported, with ``warmstart_compare``'s definitions and columns: the early δu share
-"S ÷ 0" per input; the worst set-point change ISE, the worst final tracking metric and the worst
-late δu share or parameter error, both ways, "S ÷ 0 · 0 ÷ S" (the largest ratio each way, from
+"S ÷ 0" per input; the worst set-point change ISE (per output, and of all outputs together), the
+worst final tracking metric and the worst late δu share or parameter error, both ways, "S ÷ 0 · 0 ÷ S" (the largest ratio each way, from
 the same two runs: neither draw is the reference). Each ratio is of the worst environment of one
 half to the worst of the other, as in ``warmstart_compare``. A warm start whose ratio lies inside
 this spread cannot be told from another draw of the cold start.
@@ -103,8 +103,8 @@ def main(argv: list[str] | None = None) -> int:
         if stray:
             ap.error(f"--experiments {stray}: not of --plants {args.plants}")
     lines = [
-        "| plant | run | early δu share, S ÷ 0 (unsaturated steps, per input) | worst set-point change ISE, S ÷ 0 · 0 ÷ S | worst final tracking metric, S ÷ 0 · 0 ÷ S | worst late δu share or parameter error, S ÷ 0 · 0 ÷ S |",
-        "|---|---|---|---|---|---|",
+        "| plant | run | early δu share, S ÷ 0 (unsaturated steps, per input) | worst set-point change ISE per output, S ÷ 0 · 0 ÷ S | worst set-point change ISE of all outputs (scaled), S ÷ 0 · 0 ÷ S | worst final tracking metric, S ÷ 0 · 0 ÷ S | worst late δu share or parameter error, S ÷ 0 · 0 ÷ S |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name in args.plants:
         plant = make_plant(name)

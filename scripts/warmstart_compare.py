@@ -31,8 +31,10 @@ pretraining with the defaults, ≤ 30 s a plant):
 
 Reported (worst over the environments): the δu share over the first 20 % of the run counted
 only over steps where no input is at a bound (``du_share_early_unsaturated`` of metrics.json),
-warm ÷ cold per input; the ISE of every set-point change separately (``ise_per_stretch``), the
-largest warm ÷ cold; the final metrics of metrics.json in two groups, the largest warm ÷ cold of
+warm ÷ cold per input; the ISE of every set-point change separately, the largest warm ÷ cold,
+twice: per output (``ise_per_stretch``) and of all outputs together in scaled coordinates
+(``ise_per_stretch_scaled``: an output held while another steps has a coupling error far below
+the stepping output's, whose ratio the first column shows and the second weighs by its size); the final metrics of metrics.json in two groups, the largest warm ÷ cold of
 each: tracking (ISE, IAE, late RMSE, steady-state error) and the rest (late δu share, parameter
 error), apart because a ratio of the cold start's tiny late δu share can hide a worse tracking
 metric; and the frozen test. Ratios of quantities that are zero to round-off for the cold start
@@ -171,7 +173,7 @@ def compare(
     mw = compute_metrics(warm, plant, stretches, amps, lead=lead)
     if baseline:
         baseline_metrics(mw)
-    out = {"early": {}, "switch": None, "tracking": None, "other": None}
+    out = {"early": {}, "switch": None, "switch_all": None, "tracking": None, "other": None}
     for sig in plant.inputs:
         c = mc["inputs"][sig.name]["du_share_early_unsaturated"]["worst"]
         w = mw["inputs"][sig.name].get("du_share_early_unsaturated", {}).get("worst", 0.0)
@@ -185,6 +187,14 @@ def compare(
             if r is not None and (worst_sw is None or r > worst_sw[0]):
                 worst_sw = (r, f"{sig.name}, change {k}")
     out["switch"] = worst_sw
+    pc = mc.get("ise_per_stretch_scaled", {}).get("worst", [])
+    pw = mw.get("ise_per_stretch_scaled", {}).get("worst", [])
+    worst_all = None
+    for k in range(1, len(pc)):
+        r = ratio(pc[k], pw[k])
+        if r is not None and (worst_all is None or r > worst_all[0]):
+            worst_all = (r, f"change {k}")
+    out["switch_all"] = worst_all
     fc, fw = flatten_metrics(mc), flatten_metrics(mw)
     out["tracking"] = worst_ratio(fc, fw, is_tracking)
     out["other"] = worst_ratio(fc, fw, is_other)
@@ -311,23 +321,23 @@ def limit_row(plant, cold_plain, cold, B, reference, t_grid, amps, exp) -> str:
     """The table row of the zero-δu limit against the cold start, for one experiment."""
     label = f"| {plant.name} | `{exp}`: zero-δu limit (K-step NMPC) |"
     if not limit_is_exact(plant, cold_plain):
-        return f"{label} – | not the NMPC here (retarget or margin rows) | – | – |"
+        return f"{label} – | not the NMPC here (retarget or margin rows) | – | – | – |"
     lim = zero_du_limit(cold_plain, B)
     res = compare(
         plant, cold, lim, reference.stretches(t_grid), amps, int(cold_plain["controller"]["horizon"]), True
     )
-    sw, trk, oth = worst_cells(res)
-    return f"{label} 0 (δu ≡ 0) | {sw} | {trk} | {oth} |"
+    sw, sa, trk, oth = worst_cells(res)
+    return f"{label} 0 (δu ≡ 0) | {sw} | {sa} | {trk} | {oth} |"
 
 
-def worst_cells(res: dict) -> tuple[str, str, str]:
-    """The table's "worst set-point change", "worst tracking metric" and "worst other final
-    metric" cells of a comparison."""
+def worst_cells(res: dict) -> tuple[str, str, str, str]:
+    """The table's "worst set-point change" (per output, then all outputs), "worst tracking
+    metric" and "worst other final metric" cells of a comparison."""
 
     def cell(w):
         return "–" if w is None else f"{w[0]:.2f} ({w[1]})"
 
-    return cell(res["switch"]), cell(res["tracking"]), cell(res["other"])
+    return cell(res["switch"]), cell(res["switch_all"]), cell(res["tracking"]), cell(res["other"])
 
 
 def fmt_ratio(r) -> str:
@@ -366,8 +376,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     ckpts = dict(kv.split("=", 1) for kv in args.checkpoint)
     lines = [
-        "| plant | run | early δu share, warm ÷ cold (unsaturated steps, per input) | worst set-point change ISE, warm ÷ cold | worst final tracking metric, warm ÷ cold | worst late δu share or parameter error, warm ÷ cold |",
-        "|---|---|---|---|---|---|",
+        "| plant | run | early δu share, warm ÷ cold (unsaturated steps, per input) | worst set-point change ISE per output, warm ÷ cold | worst set-point change ISE of all outputs (scaled), warm ÷ cold | worst final tracking metric, warm ÷ cold | worst late δu share or parameter error, warm ÷ cold |",
+        "|---|---|---|---|---|---|---|",
     ]
     notes = []
     for name in args.plants:
@@ -410,8 +420,8 @@ def main(argv: list[str] | None = None) -> int:
                 plant, cold, warm_t, reference.stretches(t_grid), amps, int(plain["controller"]["horizon"])
             )
             early = early_cell(res)
-            sw, trk, oth = worst_cells(res)
-            lines.append(f"| {name} | `{exp}` (B = {args.batch}) | {early} | {sw} | {trk} | {oth} |")
+            cells = " | ".join(worst_cells(res))
+            lines.append(f"| {name} | `{exp}` (B = {args.batch}) | {early} | {cells} |")
             if not args.no_limit:
                 lines.append(limit_row(plant, cold_plain, cold, args.batch, reference, t_grid, amps, exp))
             print(f"{exp}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
@@ -422,9 +432,9 @@ def main(argv: list[str] | None = None) -> int:
         cold_plain = compose_config([f"plant={name}", "logger=none", *args.overrides])
         res = heldout(plant, cold_plain, plain, warm, steps=args.steps)
         early = early_cell(res)
-        sw, trk, oth = worst_cells(res)
+        cells = " | ".join(worst_cells(res))
         lines.append(
-            f"| {name} | held-out staircase (stress draws, seed 99, B = {HELDOUT_BATCH}) | {early} | {sw} | {trk} | {oth} |"
+            f"| {name} | held-out staircase (stress draws, seed 99, B = {HELDOUT_BATCH}) | {early} | {cells} |"
         )
         if not args.no_limit and limit_is_exact(plant, cold_plain):
             nominal = compose_config(

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import torch
+
 from rknn_torch.config import RKNNConfig
 from rknn_torch.control import RKNNController
+from rknn_torch.control.protocol import OPERATIONS
 from rknn_torch.scenarios import Case
-from rknn_torch.sim import Simulation
+from rknn_torch.sim import Simulation, Trajectory
 
 
 def closed_loop(
@@ -51,4 +54,30 @@ def one_sample(problem, m: int):
         p=problem.p[m : m + 1],
         r=problem.r[m : m + 1],
         u_prev=problem.u_prev[m : m + 1],
+    )
+
+
+def synthetic_trajectory(y, r, u, u_nn, du) -> Trajectory:
+    """A :class:`Trajectory` of given ``(B, T, ·)`` outputs, references and inputs (float64, no
+    estimated parameters, zero timings), to check metrics against values written by hand."""
+    B, T, _ = y.shape
+    dt = torch.float64
+    z = torch.zeros(B, T, 0, dtype=dt)
+    return Trajectory(
+        t=torch.arange(T, dtype=dt),
+        y=y,
+        y_meas=y,
+        r=r,
+        u=u,
+        u_nn=u_nn,
+        du=du,
+        theta_hat=z,
+        theta_true=z,
+        F=torch.zeros(B, T, dtype=dt),
+        mu=torch.zeros(B, T, dtype=dt),
+        theta=torch.zeros(B, T, 1, dtype=dt),
+        x=torch.zeros(B, T, 3, dtype=dt),
+        x_hat=torch.zeros(B, T, 3, dtype=dt),
+        times_ms={k: torch.zeros(T, dtype=dt) for k in (*OPERATIONS, "plant")},
+        counters={"nonfinite_steps": torch.zeros(B, dtype=torch.long)},
     )

@@ -36,7 +36,7 @@ def test_the_same_draw_against_itself_is_exactly_even_and_another_is_not():
     plant = make_plant("three_tank")
     for res in cs.spread(plant, "tts_noise_staircase", 0, 2, ["steps=200"]):
         assert all(c == w for c, w, _ in res["early"].values()), res["early"]
-        assert res["switch"][0] == 1.0, res["switch"]
+        assert res["switch"][0] == 1.0 and res["switch_all"][0] == 1.0, (res["switch"], res["switch_all"])
         assert res["tracking"][0] == 1.0 and res["other"][0] == 1.0, (res["tracking"], res["other"])
     fwd, bwd = cs.spread(plant, "tts_noise_staircase", 1, 2, ["steps=200"])
     assert fwd["switch"][0] != 1.0 or fwd["tracking"][0] != 1.0, (fwd["switch"], fwd["tracking"])

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 import warmstart_compare as wc
-from helpers import one_sample
+from helpers import one_sample, synthetic_trajectory
 from scipy.optimize import least_squares
 
 import rknn_torch.app.pretrain as pt
@@ -168,6 +168,33 @@ def test_the_compare_script_reports_tracking_apart_from_the_late_du_share():
     # a cold value at round-off forms no ratio
     tiny = flatten_metrics(metrics(ise=1e-12, rmse=1e-12, share=1e-5, p=0.1))
     assert wc.worst_ratio(tiny, warm, wc.is_tracking)[1] == "outputs/T_R/iae/worst"
+
+
+def test_a_held_outputs_coupling_error_is_weighed_by_its_size_in_the_all_outputs_column():
+    """Three tanks (y_scale 0.1 both): y1 steps at step 10, y2 is held. The warm start tracks y1
+    10 % better and quadruples y2's small error: the per-output column shows the 4× on y2, the
+    all-outputs column the change's whole ISE, written out here."""
+    from rknn_torch.plants import make_plant
+
+    plant = make_plant("three_tank")
+    T, stretches = 30, [(0, 10), (10, 30)]
+    r = torch.full((1, T, 2), 0.2, dtype=torch.float64)
+    r[:, 10:, 0] = 0.25
+    n = torch.arange(T, dtype=torch.float64)
+    e1 = torch.where(n >= 10, 0.05 * torch.exp(-(n - 10) / 4), torch.zeros_like(n))  # y1's error
+    e2 = 1e-3 * e1  # y2's coupling error, 1000× smaller
+    u = torch.full((1, T, 2), 5e-5, dtype=torch.float64)
+
+    def run(f1: float, f2: float):
+        y = r - torch.stack([f1 * e1, f2 * e2], -1).unsqueeze(0)
+        return synthetic_trajectory(y, r, u, u, 0.1 * u)
+
+    res = wc.compare(plant, run(1.0, 1.0), run(0.9, 4.0), stretches, {}, 0)
+    assert res["switch"][1] == "y2, change 1" and res["switch"][0] == pytest.approx(16.0, rel=1e-12)
+    a, b = float((e1[10:] ** 2).sum()), float((e2[10:] ** 2).sum())
+    assert res["switch_all"][1] == "change 1"
+    assert res["switch_all"][0] == pytest.approx((0.81 * a + 16.0 * b) / (a + b), rel=1e-12)
+    assert res["switch_all"][0] < 0.82  # y2's 16× ISE is 1e-6 of the change's
 
 
 @pytest.mark.parametrize("scenario", ["tts_uncertain", "tts_nominal_staircase"])

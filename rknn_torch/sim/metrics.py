@@ -12,6 +12,13 @@ Per output q (physical units), each as ``{"mean": …, "worst": …}`` over the 
     ise_per_stretch         [ise of stretch 0, 1, …]: the ISE over each constant stretch of the
                             reference separately (stretch k ≥ 1 starts at the k-th set-point change);
                             absent for references without constant stretches
+For all outputs together:
+    ise_per_stretch_scaled  [ise of stretch 0, 1, …] of the whole error vector in the controller's
+                            scaled coordinates, Σ_q Σ_n ((r_q − y_q) / y_scale_q)² · T_s over each
+                            constant stretch: one number per set-point change for the whole
+                            plant, in which an output held while another steps counts with its
+                            (small) coupling error instead of forming a ratio of its own; absent
+                            for references without constant stretches
 Per input r:
     du_share_late           mean of |δu| / (|u_NN| + |δu|) over the second half (0 where both are
                             0; steps with a non-finite value left out); absent for a controller
@@ -129,6 +136,14 @@ def compute_metrics(
                 "worst": [float(v.max()) for v in per],
             }
         out["outputs"][sig.name] = m
+    if stretches:
+        es = err / plant.as_tensor(plant.y_scale, err)
+        sq = (es * es).sum(-1)  # (B, T)
+        per = [sq[:, a:b].sum(1) * dt for a, b in stretches]
+        out["ise_per_stretch_scaled"] = {
+            "mean": [float(v.mean()) for v in per],
+            "worst": [float(v.max()) for v in per],
+        }
     lo = torch.tensor(plant.u_min, dtype=traj.u.dtype)
     hi = torch.tensor(plant.u_max, dtype=traj.u.dtype)
     sat = at_bound(traj.u, lo, hi)  # (B, T, R)
