@@ -50,7 +50,7 @@ def samples_of(name: str, batch: int, steps: int):
     rows of F keep it near the box), u_box its optimum over the input box, env each sample's
     environment."""
     plain = compose_config([f"plant={name}", "logger=none"], config_name="pretrain")
-    st = pt.PretrainSettings(**plain["pretrain"])
+    st = pt.settings_of(plain)
     plant = make_plant(name)
     lo, hi = pt.operating_range(plant, plain["plant"], st.range_margin)
     ids = torch.arange(batch)

@@ -50,7 +50,7 @@ from rknn_torch.control import RKNNController  # noqa: E402
 from rknn_torch.control.base import ControllerBase, LawOutput  # noqa: E402
 from rknn_torch.noise import counter_normal  # noqa: E402
 from rknn_torch.plants import PLANTS, make_plant  # noqa: E402
-from rknn_torch.plants.steady import linearise, solve_steady_state  # noqa: E402
+from rknn_torch.plants.steady import slowest_time_constant, solve_steady_state  # noqa: E402
 from rknn_torch.sim import Simulation  # noqa: E402
 from rknn_torch.sim.metrics import at_bound, unrecovered  # noqa: E402
 
@@ -91,13 +91,6 @@ def feasible_levels(plant, env_ids: torch.Tensor, k: int, margin: float, seed: i
             f"draws in its operating range {plant.output_range()} with a {100 * margin:.0f} % input margin"
         )
     return y, x, u
-
-
-def slowest_time_constant(plant, x: torch.Tensor, u: torch.Tensor) -> float:
-    """The slowest open-loop time constant 1/min |Re λ| of ∂f/∂x over the operating points (time unit)."""
-    A, *_ = linearise(plant, x, u)
-    re = torch.linalg.eigvals(A).real.abs().clamp_min(1e-12)
-    return float(1.0 / re.min())
 
 
 class Feedforward(ControllerBase):

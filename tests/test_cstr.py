@@ -330,7 +330,13 @@ def test_open_loop_simulation_matches_solve_ivp(plant):
 def test_conf_plant_cstr_yaml_fits_the_schema_the_operating_range_and_the_dynamics(plant, range_grid):
     raw = OmegaConf.load(CONF)
     # schema defaults a plant file may override
-    optional = {"pretrain_neurons", "pretrain_preview", "pretrain_imitation"}
+    optional = {
+        "pretrain_neurons",
+        "pretrain_preview",
+        "pretrain_imitation",
+        "pretrain_hold",
+        "pretrain_steps",
+    }
     assert set(raw) - optional == set(OmegaConf.load(CONF.with_name("van_de_vusse.yaml"))) - optional, (
         "expected van_de_vusse's keys"
     )

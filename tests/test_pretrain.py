@@ -217,7 +217,7 @@ def test_a_short_pretraining_lowers_the_early_error_and_the_early_du_share(small
 # ---- the truth of pretraining is the nominal RK model ----------------------------------------------
 def _tiny_loop(plant_name: str, batch: int = 3, steps: int = 20):
     cfg = plain(compose_cfg("pretrain", [f"plant={plant_name}", "logger=none"]))
-    st = pt.PretrainSettings(**{**cfg["pretrain"], "batch": batch, "steps": steps})
+    st = pt.settings_of({**cfg, "pretrain": {**cfg["pretrain"], "batch": batch, "steps": steps}})
     plant = make_plant(plant_name)
     lo, hi = pt.operating_range(plant, cfg["plant"], st.range_margin)
     ids = torch.arange(batch)

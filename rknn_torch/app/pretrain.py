@@ -128,6 +128,7 @@ from ..control.objective import PredictionProblem, objective, stationary_point
 from ..jacobians import batched_jacobian
 from ..noise import counter_normal
 from ..plants import Plant, make_plant
+from ..plants.steady import slowest_time_constant
 from ..sim import PlantSimulator, Simulation, Trajectory
 from .schema import CommonConfig
 
@@ -144,9 +145,11 @@ class PretrainSettings:
     """The ``pretrain:`` section (see the module docstring for what each phase does)."""
 
     batch: int = 128  # environments of the collecting closed loop
-    steps: int = 300  # sampling steps of the collecting closed loop
-    hold_min: int = 40  # reference hold time, steps
-    hold_max: int = 100
+    # the run lengths, in steps; None → the plant's (plant.pretrain_steps for both runs,
+    # plant.pretrain_hold = [hold_min, hold_max]), else RUN_LENGTHS: 300, 240 and 40–100
+    steps: int | None = None  # sampling steps of the collecting closed loop
+    hold_min: int | None = None  # reference hold time, steps
+    hold_max: int | None = None
     range_margin: float = 0.25  # operating range = scenario hull ± range_margin · y_scale
     r_min: list[float] | None = None  # explicit range per output (physical); None → derived
     r_max: list[float] | None = None
@@ -177,7 +180,7 @@ class PretrainSettings:
     fit_imitation: float | None = None
     newton_iterations: int = 30  # steady-state solves
     validate_batch: int = 16  # scenarios of the validation / selection loop (0 = keep the fit)
-    validate_steps: int = 240  # long enough for two or three set-point changes
+    validate_steps: int | None = None  # the validation runs' length (None: see steps above)
     select_scales: list[float] = field(default_factory=lambda: [0.0, 0.25, 0.5, 0.75, 1.0])
     select_ise_tol: float = 0.0  # a candidate's early ISE may exceed the cold start's by this fraction
     # … and no environment's ISE over the whole validation run, per output, may exceed the cold
@@ -194,6 +197,49 @@ class PretrainSettings:
     # is used, never the law's time course. In [0, 1]; 0: off. > 0 needs validate_batch ≥ 2 (one
     # environment per end) and a plant with uncertain laws and an estimate list.
     validate_param_shift: float = 0.0
+
+
+# The run lengths where neither ``pretrain.*`` nor the plant sets them: a collecting run of 300
+# steps, validation runs of 240 (two or three set-point changes), levels held 40–100 steps. A
+# plant whose levels settle slowly sets its own (``plant.pretrain_hold``, ``plant.pretrain_steps``):
+# the three tanks, whose slowest time constant is about 170 steps (docs/pretraining.md).
+RUN_LENGTHS = {"steps": 300, "validate_steps": 240, "hold_min": 40, "hold_max": 100}
+
+
+def resolve_run_lengths(section: dict, plant_cfg: dict) -> dict:
+    """The ``pretrain:`` section with its null run lengths filled in: ``steps`` and
+    ``validate_steps`` from ``plant.pretrain_steps``, ``hold_min`` and ``hold_max`` from
+    ``plant.pretrain_hold`` ([min, max]), else :data:`RUN_LENGTHS`. A value set in the section
+    wins. Raises :class:`ConfigError` for a malformed plant value."""
+    from ..config import ConfigError
+
+    hold = plant_cfg.get("pretrain_hold")
+    if hold is not None and not (
+        len(hold) == 2 and all(isinstance(h, int) for h in hold) and 1 <= hold[0] <= hold[1]
+    ):
+        raise ConfigError(
+            f"plant.pretrain_hold: must be null or [min, max] steps, 1 ≤ min ≤ max; got {hold!r}"
+        )
+    steps = plant_cfg.get("pretrain_steps")
+    if steps is not None and not (isinstance(steps, int) and steps >= 1):
+        raise ConfigError(f"plant.pretrain_steps: must be null or ≥ 1 steps, got {steps!r}")
+    plant_vals = {
+        "steps": steps,
+        "validate_steps": steps,
+        "hold_min": None if hold is None else hold[0],
+        "hold_max": None if hold is None else hold[1],
+    }
+    out = dict(section)
+    for key, default in RUN_LENGTHS.items():
+        if out.get(key) is None:
+            out[key] = default if plant_vals[key] is None else plant_vals[key]
+    return out
+
+
+def settings_of(plain: dict) -> PretrainSettings:
+    """The :class:`PretrainSettings` of a composed pretraining configuration, its run lengths
+    resolved (:func:`resolve_run_lengths`)."""
+    return PretrainSettings(**resolve_run_lengths(plain["pretrain"], plain["plant"]))
 
 
 @dataclass
@@ -732,7 +778,7 @@ def validate_pretrain(plain: dict) -> None:
         y0 = []
     run_like["reference"] = {**base["reference"], "kind": "constant", "value": y0}
     validate(run_like)
-    st = plain["pretrain"]
+    st = resolve_run_lengths(plain["pretrain"], plain["plant"])  # the lengths the run will use
     if plain["case"]["param_laws"] or plain["case"]["estimate"]:
         raise ConfigError("case: pretraining runs on the nominal model; use case=nominal or case=noise")
     if plain["estimator"].get("params") is not None:
@@ -811,6 +857,8 @@ def validate_pretrain(plain: dict) -> None:
 def pretrain(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> Path:
     """Pretrain Θ on the nominal model (module docstring); returns the checkpoint's path."""
     plain = _plain(cfg)
+    # the checkpoint's config records the lengths the pretraining ran with
+    plain["pretrain"] = resolve_run_lengths(plain["pretrain"], plain["plant"])
     validate_pretrain(plain)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -823,10 +871,30 @@ def pretrain(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -
         torch.set_num_threads(threads)
 
 
+def _hold_note(plant: Plant, st: PretrainSettings) -> str | None:
+    """A line for the summary when the reference holds are all shorter than the plant's slowest
+    open-loop time constant at its documented steady state: the fit then never sees a settled
+    level (on the three tanks such a fit drove a pump into a limit cycle on long holds,
+    docs/pretraining.md). None otherwise, or where the time constant cannot be computed."""
+    try:
+        tau = slowest_time_constant(plant, *plant.steady_state(1, torch.float64)) / plant.T_s
+    except (RuntimeError, ValueError, NotImplementedError):
+        return None
+    if not (math.isfinite(tau) and st.hold_max < tau):
+        return None
+    return (
+        f"note: every reference hold (at most pretrain.hold_max = {st.hold_max} steps) is shorter than the "
+        f"plant's slowest open-loop time constant ({tau:.0f} steps at its documented steady state), so the "
+        "fit sees no settled level; set plant.pretrain_hold (or pretrain.hold_max) and plant.pretrain_steps "
+        "above it (docs/pretraining.md)"
+    )
+
+
 def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     st = PretrainSettings(**plain["pretrain"])
     plant = make_plant(plain["plant"]["name"])
     seed = int(plain["seed"])
+    hold_note = _hold_note(plant, st)
     lo, hi = operating_range(plant, plain["plant"], st.range_margin)
     lo = list(st.r_min) if st.r_min is not None else lo
     hi = list(st.r_max) if st.r_max is not None else hi
@@ -891,6 +959,8 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     }
     if network_note:
         summary["network_note"] = network_note
+    if hold_note:
+        summary["hold_note"] = hold_note
     theta = None
     cold_theta = None
     step_base, fit_base = 0, 0
@@ -1262,6 +1332,8 @@ def format_summary(summary: dict, path: Path) -> str:
     lines = [f"pretrain {summary['plant']}: {summary['wall_s']:.1f} s"]
     if summary.get("network_note"):
         lines.append(f"  {summary['network_note']}")
+    if summary.get("hold_note"):
+        lines.append(f"  {summary['hold_note']}")
     for i, r in enumerate(summary["rounds"]):
         fits = "; ".join(
             f"from {f['start']} {f['loss_start']:.4g} → {f['loss_final']:.4g} ({f['fit_iterations']} LM iterations)"
@@ -1321,5 +1393,7 @@ __all__ = [
     "pooled_lm",
     "pretrain",
     "random_scenario",
+    "resolve_run_lengths",
+    "settings_of",
     "steady_states",
 ]

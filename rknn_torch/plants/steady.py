@@ -442,6 +442,18 @@ def linearise(
     return A.clone(), B.expand(x.shape[0], -1, -1).clone(), C.clone(), D.clone()
 
 
+def slowest_time_constant(
+    plant: Plant, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor | None = None
+) -> float:
+    """The slowest open-loop time constant 1/min |Re λ| of ∂f/∂x over the points ``(x, u)`` (the
+    plant's time unit): how long a level takes to settle without control. The pretraining warns
+    when its reference holds are shorter (:mod:`rknn_torch.app.pretrain`); the stress study
+    holds each level for several of them."""
+    A, *_ = linearise(plant, x, u, p)
+    re = torch.linalg.eigvals(A).real.abs().clamp_min(1e-12)
+    return float(1.0 / re.min())
+
+
 def steady_state_gain(
     plant: Plant, x: torch.Tensor, u: torch.Tensor, p: torch.Tensor | None = None, scaled: bool = True
 ) -> torch.Tensor:
