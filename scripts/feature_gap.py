@@ -4,7 +4,9 @@ python scripts/feature_gap.py --threads 1                       # CSTR and three
 python scripts/feature_gap.py --plants cstr --neurons 6
 
 For each plant: the pretraining's collecting loop (``rknn_torch.app.pretrain``: the cold start on
-random feasible staircases, nominal-model truth; ``--batch`` environments, ``--steps`` steps)
+random feasible staircases, nominal-model truth; ``--batch`` environments, ``--steps`` steps,
+by default the pretraining's own: 300, the three tanks 900; positional arguments override the
+pretraining's configuration, e.g. ``plant.pretrain_hold=null plant.pretrain_steps=null``)
 gives one sample of the K-step objective per environment and step. A network is fitted to them
 by the pretraining's pooled LM (``pooled_lm``, from a cold start, ``--fit-samples`` samples of
 three quarters of the environments) twice: with the plant's features, and with the preview
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,13 +47,15 @@ from rknn_torch.noise import counter_normal  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
 
 
-def samples_of(name: str, batch: int, steps: int):
+def samples_of(name: str, batch: int, steps: int | None, overrides: Sequence[str] = ()):
     """``(config, controller, samples, u_opt (M, R), u_box (M, R), env (M,))`` of the cold
-    collecting loop: u_opt each sample's optimum of its K-step objective (unbounded; the bound
-    rows of F keep it near the box), u_box its optimum over the input box, env each sample's
-    environment."""
-    plain = compose_config([f"plant={name}", "logger=none"], config_name="pretrain")
+    collecting loop (``steps`` None: the pretraining's own length; ``overrides`` of the
+    pretraining configuration): u_opt each sample's optimum of its K-step objective (unbounded;
+    the bound rows of F keep it near the box), u_box its optimum over the input box, env each
+    sample's environment."""
+    plain = compose_config([f"plant={name}", "logger=none", *overrides], config_name="pretrain")
     st = pt.settings_of(plain)
+    steps = st.steps if steps is None else steps
     plant = make_plant(name)
     lo, hi = pt.operating_range(plant, plain["plant"], st.range_margin)
     ids = torch.arange(batch)
@@ -127,10 +132,13 @@ def reach(
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides of the pretraining configuration")
     ap.add_argument("--plants", nargs="+", default=["cstr", "three_tank"])
     ap.add_argument("--neurons", nargs="+", type=int, default=[4, 8])
     ap.add_argument("--batch", type=int, default=64, help="environments of the collecting loop")
-    ap.add_argument("--steps", type=int, default=300, help="its steps")
+    ap.add_argument(
+        "--steps", type=int, default=None, help="its steps (default: the pretraining's, pretrain.steps)"
+    )
     ap.add_argument("--fit-samples", type=int, default=4096)
     ap.add_argument("--beta", type=float, default=100.0, help="β of the imitation term")
     ap.add_argument("--threads", type=int, default=1)
@@ -143,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|---|---|---|",
     ]
     for name in args.plants:
-        plain, ctrl, samples, u_opt, u_box, env = samples_of(name, args.batch, args.steps)
+        plain, ctrl, samples, u_opt, u_box, env = samples_of(name, args.batch, args.steps, args.overrides)
         with_preview = torch.cat([samples.c, preview_errors(ctrl, samples)], 1)
         for S in args.neurons:
             for label, c in (("the plant's", samples.c), ("+ `pe<q>_<k>`", with_preview)):

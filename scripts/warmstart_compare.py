@@ -5,7 +5,7 @@ python scripts/warmstart_compare.py --checkpoint cstr=outputs/pretrain/<dir>/con
 python scripts/warmstart_compare.py --batch 64 --out outputs/warmstart/b64.md     # the aims' batch
 
 For each plant (``--plants``; a checkpoint per plant from ``--checkpoint PLANT=PATH``, or a
-pretraining with the defaults, ≤ 30 s a plant):
+pretraining with the defaults, ≤ 70 s a plant):
 
 - **its experiments** (``--experiments``; default: the plant's nominal and noise staircase, and
   for the three tanks and the reactor the rest of the paper's eight scenarios, for the CSTR its
@@ -15,7 +15,8 @@ pretraining with the defaults, ≤ 30 s a plant):
   The warm half takes the checkpoint's network (neurons, features), as ``controller.init`` does;
 - **a held-out staircase**: 8 environments of the stress study's draws (``scripts/stress.py``:
   random feasible operating points, three simultaneous multi-output steps, the first at the
-  start, seed 99) — other references than the pretraining's and the paper's;
+  start, seed 99; ``--heldout-seeds`` for other draws, a row each) — other references than the
+  pretraining's and the paper's;
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
 - **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
@@ -363,6 +364,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--no-limit", action="store_true", help="skip the zero-δu limit rows")
     ap.add_argument(
+        "--heldout-seeds",
+        nargs="+",
+        type=int,
+        default=[99],
+        metavar="SEED",
+        help="the held-out staircase's draws: one row per seed (default: 99)",
+    )
+    ap.add_argument(
         "--pretrain",
         nargs="*",
         action="extend",
@@ -430,12 +439,13 @@ def main(argv: list[str] | None = None) -> int:
         )
         adopt_init_network(plain)
         cold_plain = compose_config([f"plant={name}", "logger=none", *args.overrides])
-        res = heldout(plant, cold_plain, plain, warm, steps=args.steps)
-        early = early_cell(res)
-        cells = " | ".join(worst_cells(res))
-        lines.append(
-            f"| {name} | held-out staircase (stress draws, seed 99, B = {HELDOUT_BATCH}) | {early} | {cells} |"
-        )
+        for hseed in args.heldout_seeds:
+            res = heldout(plant, cold_plain, plain, warm, seed=hseed, steps=args.steps)
+            early = early_cell(res)
+            cells = " | ".join(worst_cells(res))
+            lines.append(
+                f"| {name} | held-out staircase (stress draws, seed {hseed}, B = {HELDOUT_BATCH}) | {early} | {cells} |"
+            )
         if not args.no_limit and limit_is_exact(plant, cold_plain):
             nominal = compose_config(
                 [f"plant={name}", "case=nominal", "reference=staircase", "logger=none", *args.overrides]

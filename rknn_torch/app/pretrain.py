@@ -24,7 +24,11 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
      0.5–1 y_scale), and kept only where a steady state with inputs inside their bounds exists
      (damped Newton on f(x, u) = 0, g(x) = r, nominal θ). Hold times are uniform in
      [hold_min, hold_max] steps; at a switch only one output changes with probability
-     ``single_change``.
+     ``single_change``. The run lengths (``steps``, ``validate_steps``, ``hold_min``,
+     ``hold_max``) are the plant's where the section leaves them null (:func:`resolve_run_lengths`):
+     a fit that never sees a settled level (holds shorter than the plant's slowest open-loop time
+     constant, which the summary then notes) can fail where a level is held long — measured on
+     the three tanks, whose plant file sets holds of 40–800 steps in runs of 900.
    - randomised initial states: the steady state of another feasible random level (so an
      environment starts with a set-point step, like the three-tank staircase), the plant's
      documented steady state for a fraction ``nominal_start`` of the environments (where the
