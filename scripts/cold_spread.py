@@ -61,7 +61,10 @@ def heldout_spread(plant, seed: int, overrides: list[str], steps: int | None) ->
     plain = compose_config([f"plant={plant.name}", "logger=none", "seed=0", *overrides])
     other = cold_theta(plain, wc.HELDOUT_BATCH, seed)
     cold, again, holds, lead = wc.heldout(plant, plain, plain, other, steps=steps, runs=True)
-    return wc.compare(plant, cold, again, holds, {}, lead), wc.compare(plant, again, cold, holds, {}, lead)
+    kw = {"first_change": wc.HELDOUT_FIRST_CHANGE}
+    return wc.compare(plant, cold, again, holds, {}, lead, **kw), wc.compare(
+        plant, again, cold, holds, {}, lead, **kw
+    )
 
 
 def row(label: str, fwd: dict, bwd: dict) -> str:

@@ -15,8 +15,8 @@ pretraining with the defaults, ≤ 70 s a plant):
   The warm half takes the checkpoint's network (neurons, features), as ``controller.init`` does;
 - **a held-out staircase**: 8 environments of the stress study's draws (``scripts/stress.py``:
   random feasible operating points, three simultaneous multi-output steps, the first at the
-  start, seed 99; ``--heldout-seeds`` for other draws, a row each) — other references than the
-  pretraining's and the paper's;
+  start and rated as change 1, seed 99; ``--heldout-seeds`` for other draws, a row each) — other
+  references than the pretraining's and the paper's;
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
 - **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
@@ -81,6 +81,9 @@ ZERO = 1e-9
 LIMIT_ITERATIONS = 5
 PLANTS = ("three_tank", "van_de_vusse", "cstr")
 HELDOUT_BATCH = 8  # environments of the held-out staircase (the stress study's draws)
+# the held-out staircase starts with its first (simultaneous) step: its stretch 0 is a change,
+# where the paper's staircases start at the run's start (their stretch k ≥ 1 is change k)
+HELDOUT_FIRST_CHANGE = 0
 EXPERIMENTS = {
     "three_tank": [
         "tts_nominal_staircase",
@@ -167,9 +170,18 @@ def side_by_side(
 
 
 def compare(
-    plant, cold: Trajectory, warm: Trajectory, stretches, amps, lead: int, baseline: bool = False
+    plant,
+    cold: Trajectory,
+    warm: Trajectory,
+    stretches,
+    amps,
+    lead: int,
+    baseline: bool = False,
+    first_change: int = 1,
 ) -> dict:
-    """Warm (or, ``baseline``, a controller without a network: no δu share) against cold."""
+    """Warm (or, ``baseline``, a controller without a network: no δu share) against cold.
+    ``first_change``: the first stretch that starts at a set-point change (1: the run starts with
+    a hold; 0: with a step, :data:`HELDOUT_FIRST_CHANGE`); changes are numbered from 1."""
     mc = compute_metrics(cold, plant, stretches, amps, lead=lead)
     mw = compute_metrics(warm, plant, stretches, amps, lead=lead)
     if baseline:
@@ -183,18 +195,18 @@ def compare(
     for sig in plant.outputs:
         pc = mc["outputs"][sig.name].get("ise_per_stretch", {}).get("worst", [])
         pw = mw["outputs"][sig.name].get("ise_per_stretch", {}).get("worst", [])
-        for k in range(1, len(pc)):  # stretch k ≥ 1 starts at the k-th change
+        for k in range(first_change, len(pc)):  # stretch k starts at change k − first_change + 1
             r = ratio(pc[k], pw[k])
             if r is not None and (worst_sw is None or r > worst_sw[0]):
-                worst_sw = (r, f"{sig.name}, change {k}")
+                worst_sw = (r, f"{sig.name}, change {k - first_change + 1}")
     out["switch"] = worst_sw
     pc = mc.get("ise_per_stretch_scaled", {}).get("worst", [])
     pw = mw.get("ise_per_stretch_scaled", {}).get("worst", [])
     worst_all = None
-    for k in range(1, len(pc)):
+    for k in range(first_change, len(pc)):
         r = ratio(pc[k], pw[k])
         if r is not None and (worst_all is None or r > worst_all[0]):
-            worst_all = (r, f"change {k}")
+            worst_all = (r, f"change {k - first_change + 1}")
     out["switch_all"] = worst_all
     fc, fw = flatten_metrics(mc), flatten_metrics(mw)
     out["tracking"] = worst_ratio(fc, fw, is_tracking)
@@ -315,7 +327,8 @@ def heldout(
     cold, warm_t = side_by_side(plant, cold_cfg, cfg, case, ref, warm, batch, x0, u0)
     if runs:
         return cold, warm_t, holds, int(cfg["controller"]["horizon"])
-    return compare(plant, cold, warm_t, holds, {}, int(cfg["controller"]["horizon"]))
+    lead = int(cfg["controller"]["horizon"])
+    return compare(plant, cold, warm_t, holds, {}, lead, first_change=HELDOUT_FIRST_CHANGE)
 
 
 def limit_row(plant, cold_plain, cold, B, reference, t_grid, amps, exp) -> str:

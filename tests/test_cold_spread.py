@@ -40,6 +40,7 @@ def test_the_same_draw_against_itself_is_exactly_even_and_another_is_not():
         assert res["tracking"][0] == 1.0 and res["other"][0] == 1.0, (res["tracking"], res["other"])
     fwd, bwd = cs.spread(plant, "tts_noise_staircase", 1, 2, ["steps=200"])
     assert fwd["switch"][0] != 1.0 or fwd["tracking"][0] != 1.0, (fwd["switch"], fwd["tracking"])
+    assert fwd["switch_all"][0] != 1.0 or bwd["switch_all"][0] != 1.0, (fwd["switch_all"], bwd["switch_all"])
     for u in fwd["early"]:
         assert fwd["early"][u][:2] == bwd["early"][u][::-1][1:], (fwd["early"][u], bwd["early"][u])
     assert max(fwd["switch"][0], bwd["switch"][0]) >= 1.0  # the worst ratio each way: one is ≥ 1

@@ -63,7 +63,7 @@ def test_the_per_change_ise_of_all_outputs_is_the_scaled_error_vectors():
         ref = [sum(float(np.dot(e[i, n], e[i, n])) for n in range(a, b)) * plant.T_s for i in range(B)]
         assert abs(got["mean"][k] - np.mean(ref)) < 1e-12 * max(ref)
         assert abs(got["worst"][k] - max(ref)) < 1e-12 * max(ref)
-    # with equal scales it is the per-output ISEs summed, environment by environment
+    # with equal scales its mean over the environments is the per-output means summed (÷ 0.1²)
     tts = make_plant("three_tank")
     mt = compute_metrics(synthetic_trajectory(y * 0.2, r * 0.2, u * 1e-4, u, u), tts, stretches)
     per = mt["outputs"]

@@ -65,10 +65,18 @@ def test_the_plant_sets_what_the_section_leaves_null_and_the_section_wins():
         (["plant.pretrain_hold=[0,10]"], r"plant\.pretrain_hold: .* got \[0, 10\]"),
         (["plant.pretrain_hold=[10]"], r"plant\.pretrain_hold: .* got \[10\]"),
         (["plant.pretrain_steps=0"], r"plant\.pretrain_steps: must be null or ≥ 1 steps, got 0"),
-        # a plant's holds the section's hold_min contradicts: named as the section's
+        # a plant's holds the section's hold_min contradicts: the message says whose value is whose
         (
             ["plant.pretrain_hold=[5,9]", "pretrain.hold_min=20"],
-            r"pretrain\.hold_min: must be in \[1, hold_max = 9\]",
+            r"pretrain\.hold_min: must be in \[1, hold_max = 9 \(from plant\.pretrain_hold\)\], got 20$",
+        ),
+        (
+            ["plant=three_tank", "pretrain.hold_max=30"],
+            r"pretrain\.hold_min: must be in \[1, hold_max = 30\], got 40 \(from plant\.pretrain_hold\)$",
+        ),
+        (
+            ["pretrain.hold_max=0"],
+            r"pretrain\.hold_min: must be in \[1, hold_max = 0\], got 40 \(from the default\)$",
         ),
     ],
 )
@@ -76,6 +84,27 @@ def test_malformed_lengths_are_refused_before_any_work(overrides, message, tmp_p
     with pytest.raises(ConfigError, match=message):
         pt.pretrain(compose_cfg("pretrain", ["plant=cstr", *TINY, *overrides]), tmp_path)
     assert not (tmp_path / "controller.pt").exists()
+
+
+def test_plant_values_from_python_are_checked_as_counts():
+    """Through Hydra the schema types them; a plant configuration built in Python is checked too."""
+    ok = pt.resolve_run_lengths({}, {"pretrain_hold": (np.int64(5), 9), "pretrain_steps": np.int64(70)})
+    assert ok == {"steps": 70, "validate_steps": 70, "hold_min": 5, "hold_max": 9}
+    assert all(type(v) is int for v in ok.values())
+    for bad in (
+        {"pretrain_steps": True},
+        {"pretrain_hold": (True, True)},
+        {"pretrain_hold": 40},
+        {"pretrain_hold": [4.0, 9]},
+    ):
+        with pytest.raises(ConfigError, match=r"plant\.pretrain_(steps|hold): must be null"):
+            pt.resolve_run_lengths({}, bad)
+
+
+def test_unresolved_settings_are_refused_by_the_scenario_sampler():
+    plant = make_plant("cstr")
+    with pytest.raises(ValueError, match=r"hold_min / hold_max are null; resolve them with settings_of"):
+        pt.random_scenario(plant, [0.6, 137.0], [0.9, 140.0], 10, 1, torch.arange(2), pt.PretrainSettings())
 
 
 def test_the_checkpoint_records_the_lengths_it_ran_with(tmp_path):
@@ -112,11 +141,14 @@ def test_the_summary_says_when_every_hold_is_shorter_than_the_slowest_time_const
     note = summary["hold_note"]
     assert "at most pretrain.hold_max = 100 steps" in note and f"({tau:.0f} steps" in note
     assert f"\n  {note}\n" in pt.format_summary(summary, path)  # the printed summary
-    # the CSTR's slowest time constant (about 13 steps) is shorter than its 100-step holds
-    assert (
-        pt._hold_note(make_plant("cstr"), pt.settings_of(plain(compose_cfg("pretrain", ["plant=cstr"]))))
-        is None
+    # the CSTR's slowest time constant, 0.063 h = 12.6 steps of 0.005 h, is shorter than its
+    # 100-step holds, longer than 10-step ones: the note counts in steps, not in hours
+    cstr = make_plant("cstr")
+    assert pt._hold_note(cstr, pt.settings_of(plain(compose_cfg("pretrain", ["plant=cstr"])))) is None
+    short = pt._hold_note(
+        cstr, pt.settings_of(plain(compose_cfg("pretrain", ["plant=cstr", "pretrain.hold_max=10"])))
     )
+    assert short is not None and "(13 steps at its documented steady state)" in short
 
 
 @pytest.mark.parametrize("name", ["three_tank", "cstr", "van_de_vusse"])

@@ -197,6 +197,33 @@ def test_a_held_outputs_coupling_error_is_weighed_by_its_size_in_the_all_outputs
     assert res["switch_all"][0] < 0.82  # y2's 16× ISE is 1e-6 of the change's
 
 
+def test_the_change_columns_take_the_worst_change_and_skip_a_stretch_that_is_no_change():
+    """Three stretches, warm ÷ cold of y1's error 3 (stretch 0), 1.2 (stretch 1), 1.5 (stretch 2):
+    a run that starts with a hold rates stretches 1 and 2 (the worst: change 2, 1.5² in ISE); one
+    that starts with a step (the held-out staircase) rates stretch 0 as change 1 (3²)."""
+    from rknn_torch.plants import make_plant
+
+    plant = make_plant("three_tank")
+    T, stretches = 30, [(0, 10), (10, 20), (20, 30)]
+    r = torch.full((1, T, 2), 0.2, dtype=torch.float64)
+    e = torch.full((T,), 0.01, dtype=torch.float64)
+    u = torch.full((1, T, 2), 5e-5, dtype=torch.float64)
+    gain = torch.cat([torch.full((10,), f) for f in (3.0, 1.2, 1.5)])
+
+    def run(f: torch.Tensor):
+        y = r.clone()
+        y[0, :, 0] -= f * e
+        return synthetic_trajectory(y, r, u, u, 0.1 * u)
+
+    cold, warm = run(torch.ones(T)), run(gain)
+    held = wc.compare(plant, cold, warm, stretches, {}, 0)
+    assert held["switch"][1] == "y1, change 2" and held["switch"][0] == pytest.approx(2.25, rel=1e-12)
+    assert held["switch_all"][1] == "change 2" and held["switch_all"][0] == pytest.approx(2.25, rel=1e-12)
+    step = wc.compare(plant, cold, warm, stretches, {}, 0, first_change=wc.HELDOUT_FIRST_CHANGE)
+    assert step["switch"][1] == "y1, change 1" and step["switch"][0] == pytest.approx(9.0, rel=1e-12)
+    assert step["switch_all"][1] == "change 1" and step["switch_all"][0] == pytest.approx(9.0, rel=1e-12)
+
+
 @pytest.mark.parametrize("scenario", ["tts_uncertain", "tts_nominal_staircase"])
 def test_the_two_columns_hold_every_final_metric_and_nothing_else(scenario):
     """On a real run's metrics, tracking ∪ other is the set the single column used to cover:

@@ -114,15 +114,17 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from hydra.core.config_store import ConfigStore
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from ..checkpoint import load_controller, save_controller
 from ..config import SimConfig
@@ -219,13 +221,16 @@ def resolve_run_lengths(section: dict, plant_cfg: dict) -> dict:
 
     hold = plant_cfg.get("pretrain_hold")
     if hold is not None and not (
-        len(hold) == 2 and all(isinstance(h, int) for h in hold) and 1 <= hold[0] <= hold[1]
+        isinstance(hold, Sequence | ListConfig)
+        and len(hold) == 2
+        and all(_is_count(h) for h in hold)
+        and 1 <= hold[0] <= hold[1]
     ):
         raise ConfigError(
             f"plant.pretrain_hold: must be null or [min, max] steps, 1 ≤ min ≤ max; got {hold!r}"
         )
     steps = plant_cfg.get("pretrain_steps")
-    if steps is not None and not (isinstance(steps, int) and steps >= 1):
+    if steps is not None and not (_is_count(steps) and steps >= 1):
         raise ConfigError(f"plant.pretrain_steps: must be null or ≥ 1 steps, got {steps!r}")
     plant_vals = {
         "steps": steps,
@@ -236,8 +241,21 @@ def resolve_run_lengths(section: dict, plant_cfg: dict) -> dict:
     out = dict(section)
     for key, default in RUN_LENGTHS.items():
         if out.get(key) is None:
-            out[key] = default if plant_vals[key] is None else plant_vals[key]
+            out[key] = default if plant_vals[key] is None else int(plant_vals[key])
     return out
+
+
+def _is_count(v: Any) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def length_source(key: str, section: dict, plant_cfg: dict) -> str:
+    """Where run length ``key`` of :func:`resolve_run_lengths` comes from, for error messages:
+    ``pretrain.<key>``, the plant's key, or the generic default."""
+    if section.get(key) is not None:
+        return f"pretrain.{key}"
+    plant_key = "pretrain_steps" if key in ("steps", "validate_steps") else "pretrain_hold"
+    return f"plant.{plant_key}" if plant_cfg.get(plant_key) is not None else "the default"
 
 
 def settings_of(plain: dict) -> PretrainSettings:
@@ -390,7 +408,12 @@ class Scenario:
 def random_scenario(
     plant: Plant, lo, hi, steps: int, seed: int, env_ids: torch.Tensor, st: PretrainSettings
 ) -> Scenario:
-    """Random feasible staircases over ``steps`` (+ margin) and random steady initial states."""
+    """Random feasible staircases over ``steps`` (+ margin) and random steady initial states.
+    ``st`` with its run lengths resolved (:func:`settings_of`)."""
+    if st.hold_min is None or st.hold_max is None:
+        raise ValueError(
+            "random_scenario: hold_min / hold_max are null; resolve them with settings_of(config)"
+        )
     B, Q = env_ids.shape[0], plant.n_y
     T = steps + 64  # covers the horizon (K ≤ 63)
     sampler = _LevelSampler(plant, lo, hi, seed, env_ids, st)
@@ -782,7 +805,13 @@ def validate_pretrain(plain: dict) -> None:
         y0 = []
     run_like["reference"] = {**base["reference"], "kind": "constant", "value": y0}
     validate(run_like)
-    st = resolve_run_lengths(plain["pretrain"], plain["plant"])  # the lengths the run will use
+    raw = plain["pretrain"]
+    st = resolve_run_lengths(raw, plain["plant"])  # the lengths the run will use
+
+    def src(key: str) -> str:  # a run length the section leaves null: say whose value it is
+        where = length_source(key, raw, plain["plant"])
+        return "" if where == f"pretrain.{key}" else f" (from {where})"
+
     if plain["case"]["param_laws"] or plain["case"]["estimate"]:
         raise ConfigError("case: pretraining runs on the nominal model; use case=nominal or case=noise")
     if plain["estimator"].get("params") is not None:
@@ -793,11 +822,16 @@ def validate_pretrain(plain: dict) -> None:
 
     def need(ok: bool, key: str, constraint: str) -> None:
         if not ok:
-            raise ConfigError(f"pretrain.{key}: must be {constraint}, got {st[key]!r}")
+            got = f"{st[key]!r}{src(key) if key in RUN_LENGTHS else ''}"
+            raise ConfigError(f"pretrain.{key}: must be {constraint}, got {got}")
 
     need(st["batch"] >= 1, "batch", "≥ 1")
     need(st["steps"] >= 1, "steps", "≥ 1")
-    need(1 <= st["hold_min"] <= st["hold_max"], "hold_min", f"in [1, hold_max = {st['hold_max']}]")
+    need(
+        1 <= st["hold_min"] <= st["hold_max"],
+        "hold_min",
+        f"in [1, hold_max = {st['hold_max']}{src('hold_max')}]",
+    )
     need(st["range_margin"] >= 0, "range_margin", "≥ 0")
     need(st["max_jump"] >= 0, "max_jump", "≥ 0 (0 = anywhere in the range)")
     for key in ("single_change", "nominal_start", "start_at_rest"):
@@ -861,9 +895,9 @@ def validate_pretrain(plain: dict) -> None:
 def pretrain(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> Path:
     """Pretrain Θ on the nominal model (module docstring); returns the checkpoint's path."""
     plain = _plain(cfg)
+    validate_pretrain(plain)
     # the checkpoint's config records the lengths the pretraining ran with
     plain["pretrain"] = resolve_run_lengths(plain["pretrain"], plain["plant"])
-    validate_pretrain(plain)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     threads = torch.get_num_threads()
@@ -882,9 +916,10 @@ def _hold_note(plant: Plant, st: PretrainSettings) -> str | None:
     docs/pretraining.md). None otherwise, or where the time constant cannot be computed."""
     try:
         tau = slowest_time_constant(plant, *plant.steady_state(1, torch.float64)) / plant.T_s
-    except (RuntimeError, ValueError, NotImplementedError):
+    except Exception:  # noqa: BLE001 - a note only: a plant whose linearisation fails gets none
         return None
-    if not (math.isfinite(tau) and st.hold_max < tau):
+    # an integrating mode (|Re λ| ~ 0) never settles: no hold length would help, so no note
+    if not (math.isfinite(tau) and st.hold_max < tau < 1e9):
         return None
     return (
         f"note: every reference hold (at most pretrain.hold_max = {st.hold_max} steps) is shorter than the "
@@ -895,7 +930,7 @@ def _hold_note(plant: Plant, st: PretrainSettings) -> str | None:
 
 
 def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
-    st = PretrainSettings(**plain["pretrain"])
+    st = settings_of(plain)
     plant = make_plant(plain["plant"]["name"])
     seed = int(plain["seed"])
     hold_note = _hold_note(plant, st)
