@@ -10,8 +10,9 @@ each seed S of ``--seeds``, the configured network runs twice side by side on th
 noise: with the centres a run of seed 0 draws and with the centres seed S draws; nothing else
 differs. Reported, with ``warmstart_compare``'s definitions and columns: the early δu share
 "S ÷ 0" per input; the worst set-point change ISE (per output, and of all outputs together), the
-worst final tracking metric and the worst late δu share or parameter error, both ways, "S ÷ 0 · 0 ÷ S" (the largest ratio each way, from
-the same two runs: neither draw is the reference). Each ratio is of the worst environment of one
+worst final tracking metric and the worst late δu share or parameter error, both ways,
+"S ÷ 0 · 0 ÷ S" (the largest ratio each way, from the same two runs: neither draw is the
+reference). Each ratio is of the worst environment of one
 half to the worst of the other, as in ``warmstart_compare``. A warm start whose ratio lies inside
 this spread cannot be told from another draw of the cold start.
 """

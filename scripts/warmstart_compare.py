@@ -35,8 +35,8 @@ only over steps where no input is at a bound (``du_share_early_unsaturated`` of 
 warm ÷ cold per input; the ISE of every set-point change separately, the largest warm ÷ cold,
 twice: per output (``ise_per_stretch``) and of all outputs together in scaled coordinates
 (``ise_per_stretch_scaled``: an output held while another steps has a coupling error far below
-the stepping output's, whose ratio the first column shows and the second weighs by its size); the final metrics of metrics.json in two groups, the largest warm ÷ cold of
-each: tracking (ISE, IAE, late RMSE, steady-state error) and the rest (late δu share, parameter
+the stepping output's, whose ratio the first column shows and the second weighs by its size);
+the final metrics of metrics.json in two groups, the largest warm ÷ cold of each: tracking (ISE, IAE, late RMSE, steady-state error) and the rest (late δu share, parameter
 error), apart because a ratio of the cold start's tiny late δu share can hide a worse tracking
 metric; and the frozen test. Ratios of quantities that are zero to round-off for the cold start
 (below 1e-9) are not formed.
@@ -191,23 +191,29 @@ def compare(
         c = mc["inputs"][sig.name]["du_share_early_unsaturated"]["worst"]
         w = mw["inputs"][sig.name].get("du_share_early_unsaturated", {}).get("worst", 0.0)
         out["early"][sig.name] = (c, w, ratio(c, w))
-    worst_sw = None
-    for sig in plant.outputs:
-        pc = mc["outputs"][sig.name].get("ise_per_stretch", {}).get("worst", [])
-        pw = mw["outputs"][sig.name].get("ise_per_stretch", {}).get("worst", [])
+
+    def worst_change(c: dict, w: dict, prefix: str = "") -> tuple[float, str] | None:
+        """The largest warm ÷ cold of the worst-environment per-change ISEs ``c``, ``w``."""
+        pc, pw = c.get("worst", []), w.get("worst", [])
+        worst = None
         for k in range(first_change, len(pc)):  # stretch k starts at change k − first_change + 1
             r = ratio(pc[k], pw[k])
-            if r is not None and (worst_sw is None or r > worst_sw[0]):
-                worst_sw = (r, f"{sig.name}, change {k - first_change + 1}")
-    out["switch"] = worst_sw
-    pc = mc.get("ise_per_stretch_scaled", {}).get("worst", [])
-    pw = mw.get("ise_per_stretch_scaled", {}).get("worst", [])
-    worst_all = None
-    for k in range(first_change, len(pc)):
-        r = ratio(pc[k], pw[k])
-        if r is not None and (worst_all is None or r > worst_all[0]):
-            worst_all = (r, f"change {k - first_change + 1}")
-    out["switch_all"] = worst_all
+            if r is not None and (worst is None or r > worst[0]):
+                worst = (r, f"{prefix}change {k - first_change + 1}")
+        return worst
+
+    per_output = [
+        worst_change(
+            mc["outputs"][sig.name].get("ise_per_stretch", {}),
+            mw["outputs"][sig.name].get("ise_per_stretch", {}),
+            f"{sig.name}, ",
+        )
+        for sig in plant.outputs
+    ]
+    out["switch"] = max((w for w in per_output if w is not None), key=lambda w: w[0], default=None)
+    out["switch_all"] = worst_change(
+        mc.get("ise_per_stretch_scaled", {}), mw.get("ise_per_stretch_scaled", {})
+    )
     fc, fw = flatten_metrics(mc), flatten_metrics(mw)
     out["tracking"] = worst_ratio(fc, fw, is_tracking)
     out["other"] = worst_ratio(fc, fw, is_other)

@@ -57,6 +57,12 @@ def _agg(v: torch.Tensor) -> dict[str, float]:
     return {"mean": float(v.mean()), "worst": float(v.max())}
 
 
+def _per_stretch(sq: torch.Tensor, stretches: Sequence[tuple[int, int]], dt: float) -> dict[str, list[float]]:
+    """``sq (B, T)`` squared errors → the ISE over each stretch, mean and worst over environments."""
+    per = [sq[:, a:b].sum(1) * dt for a, b in stretches]
+    return {"mean": [float(v.mean()) for v in per], "worst": [float(v.max()) for v in per]}
+
+
 def steady_state_rel_error(
     err: torch.Tensor,
     r: torch.Tensor,
@@ -130,20 +136,11 @@ def compute_metrics(
             m["steady_state_rel_error"] = _agg(
                 steady_state_rel_error(e, traj.r[..., q], stretches, lead=lead)
             )
-            per = [(e[:, a:b] ** 2).sum(1) * dt for a, b in stretches]
-            m["ise_per_stretch"] = {
-                "mean": [float(v.mean()) for v in per],
-                "worst": [float(v.max()) for v in per],
-            }
+            m["ise_per_stretch"] = _per_stretch(e**2, stretches, dt)
         out["outputs"][sig.name] = m
     if stretches:
         es = err / plant.as_tensor(plant.y_scale, err)
-        sq = (es * es).sum(-1)  # (B, T)
-        per = [sq[:, a:b].sum(1) * dt for a, b in stretches]
-        out["ise_per_stretch_scaled"] = {
-            "mean": [float(v.mean()) for v in per],
-            "worst": [float(v.max()) for v in per],
-        }
+        out["ise_per_stretch_scaled"] = _per_stretch((es * es).sum(-1), stretches, dt)
     lo = torch.tensor(plant.u_min, dtype=traj.u.dtype)
     hi = torch.tensor(plant.u_max, dtype=traj.u.dtype)
     sat = at_bound(traj.u, lo, hi)  # (B, T, R)
