@@ -205,7 +205,7 @@ class ControllerConfig:
 
         names = self.features if self.features is not None else plant.controller_features()
         try:
-            spec = FeatureSpec(tuple(names), plant.n_y, plant.n_u)
+            spec = FeatureSpec(tuple(names), plant.n_y, plant.n_u, tuple(plant.param_names))
         except ValueError as err:
             raise ConfigError(f"{prefix}.features: {err}") from None
         if spec.preview_steps > self.horizon:  # pe<q>_<k> reads r[n+k] of the horizon

@@ -35,6 +35,13 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
      scenarios start) and a reference starting at rest for a fraction ``start_at_rest``.
    - the case's measurement noise if ``case=noise`` (counter-based, per environment, seed 1 by
      default so that pretraining never sees a run's own noise stream).
+   - with ``collect_param_shift`` = s > 0 (null: the plant's ``pretrain_param_shift``), the
+     uncertain parameters of the plant's ``uncertain:`` section held per environment at a uniform
+     draw in centre ± s·half-width of their range (:func:`collected_params`), in the truth and in
+     the model alike (the observer's θ̂[0], no estimator), and with the PI start the network's
+     ``th_<name>`` features, which read θ̂: a fit of the nominal model alone learns where the
+     nominal model's inputs rest, which a drifting plant's do not (measured on the CSTR's
+     uncertain case, docs/pretraining.md). The validation stays on the nominal model.
 
    Every step records the features C[n] (through a recording wrapper around the loop's
    feature builder — one call per step, checked), x̃[n] and r: one sample of the K-step
@@ -143,6 +150,7 @@ _STREAM_LEVEL = 11
 _STREAM_HOLD = 12
 _STREAM_MIX = 13
 _STREAM_START = 14
+_STREAM_PARAMS = 15
 _VALIDATION_ENV_OFFSET = 1_000_000
 
 
@@ -203,6 +211,13 @@ class PretrainSettings:
     # is used, never the law's time course. In [0, 1]; 0: off. > 0 needs validate_batch ≥ 2 (one
     # environment per end) and a plant with uncertain laws and an estimate list.
     validate_param_shift: float = 0.0
+    # s > 0: the collecting loop's environments each run a plant whose uncertain parameters (the
+    # plant's ``uncertain:`` section) are held at a uniform draw in centre ± s·half-width of their
+    # range, known to the controller's model (θ̂ = the truth's, no estimator), so the pooled fit
+    # sees one reference with several steady inputs and cannot learn the nominal model's alone
+    # (collected_params). In [0, 1]; 0: the nominal model everywhere. None → the plant's
+    # ``pretrain_param_shift`` (0 unless conf/plant/<plant>.yaml sets it)
+    collect_param_shift: float | None = None
 
 
 # The run lengths where neither ``pretrain.*`` nor the plant sets them: a collecting run of 300
@@ -523,6 +538,35 @@ def shifted_params(plant: Plant, laws: dict, shift: float, env_ids: torch.Tensor
     return p
 
 
+def collected_params(
+    plant: Plant, laws: dict, shift: float, seed: int, env_ids: torch.Tensor
+) -> torch.Tensor:
+    """The nominal parameters ``(B, n_p)`` with each parameter of ``laws`` (the plant's
+    ``uncertain:`` section) held at centre + shift·half-width·(2U − 1) of its range
+    (:func:`law_range`), U uniform in (0, 1), one draw per environment and parameter
+    (counter-based: environment i's draw does not depend on B). The collecting loop's truth and
+    model with ``collect_param_shift`` = shift."""
+    p = plant.nominal_params(env_ids.shape[0], torch.float64).clone()
+    v = _uniform(seed, env_ids, 0, len(laws), _STREAM_PARAMS)
+    for j, (name, law) in enumerate(laws.items()):
+        centre, half = law_range(law)
+        p[:, plant.param_names.index(name)] = centre + shift * half * (2.0 * v[:, j] - 1.0)
+    return p
+
+
+def param_features(laws: dict) -> list[str]:
+    """``th_<name>`` for every parameter of ``laws`` (the plant's ``uncertain:`` section): the
+    features a network trained with ``collect_param_shift`` > 0 reads θ̂ through."""
+    return [f"th_{name}" for name in laws]
+
+
+def collect_shift(st: PretrainSettings, plant_cfg: dict) -> float:
+    """s of the collecting loop's parameter draws: ``pretrain.collect_param_shift``, or the
+    plant's ``pretrain_param_shift`` when that is null."""
+    s = st.collect_param_shift
+    return float(plant_cfg.get("pretrain_param_shift", 0.0) if s is None else s)
+
+
 def make_loop(
     plain: dict,
     plant: Plant,
@@ -530,9 +574,10 @@ def make_loop(
     env_ids: torch.Tensor,
     theta0: torch.Tensor | None,
     params: torch.Tensor | None = None,
+    known: bool = False,
 ) -> Simulation:
     """A closed loop over the scenario's environments with the nominal model as the truth (with
-    ``params``, the model with those parameters)."""
+    ``params``, the model with those parameters; ``known``: the controller's θ̂[0] is them too)."""
     from .runner import build_case, rknn_config
 
     case = build_case(plain["case"])
@@ -548,6 +593,8 @@ def make_loop(
         dtype=plain["dtype"],
         device=plain["device"],
     )
+    if known and params is not None:
+        ctrl.observer.p_prior = params.to(ctrl.theta)
     x0 = scenario.x0.to(dtype=ctrl.dtype, device=ctrl.device)
     u0 = plant.unscale_u(scenario.u0.to(dtype=ctrl.dtype, device=ctrl.device))
     sim = Simulation(
@@ -856,40 +903,67 @@ def validate_pretrain(plain: dict) -> None:
     need(st["select_worst_tol"] >= 0, "select_worst_tol", "≥ 0")
     need(0 <= st["select_min_gain"] < 1, "select_min_gain", "in [0, 1)")
     need(0.0 <= st["validate_param_shift"] <= 1.0, "validate_param_shift", "in [0, 1]")
+    need(
+        st["collect_param_shift"] is None or 0.0 <= st["collect_param_shift"] <= 1.0,
+        "collect_param_shift",
+        "null or in [0, 1]",
+    )
+    plant_shift = plain["plant"].get("pretrain_param_shift", 0.0)
+    if not (
+        isinstance(plant_shift, (int, float)) and not isinstance(plant_shift, bool) and 0 <= plant_shift <= 1
+    ):
+        raise ConfigError(f"plant.pretrain_param_shift: must be in [0, 1], got {plant_shift!r}")
+    laws = plain["plant"].get("uncertain") or {}
+    pname = plain["plant"]["name"]
+    collect = plant_shift if st["collect_param_shift"] is None else st["collect_param_shift"]
+    if collect > 0:
+        key = "pretrain" if st["collect_param_shift"] is not None else "plant"
+        _check_laws(
+            plant,
+            laws,
+            pname,
+            f"{key}.{'collect_param_shift' if key == 'pretrain' else 'pretrain_param_shift'}",
+        )
     if st["validate_param_shift"] > 0:
-        laws, est = plain["plant"].get("uncertain") or {}, plain["plant"].get("uncertain_estimate") or []
-        pname = plain["plant"]["name"]
-        if not laws:
-            raise ConfigError(
-                f"pretrain.validate_param_shift: plant {pname!r} documents no uncertain parameters "
-                "(plant.uncertain) to shift"
-            )
+        _check_laws(plant, laws, pname, "pretrain.validate_param_shift")
+    if st["validate_param_shift"] > 0:
+        est = plain["plant"].get("uncertain_estimate") or []
         if not est:
             raise ConfigError(
                 f"pretrain.validate_param_shift: plant {pname!r} names no parameters to estimate "
                 "(plant.uncertain_estimate) where they are shifted"
             )
         need(st["validate_batch"] >= 2, "validate_batch", "≥ 2 with validate_param_shift > 0 (one per end)")
-        for name in laws:
-            if name not in plant.param_names:
-                raise ConfigError(
-                    f"pretrain.validate_param_shift: {name!r} (plant.uncertain) is not a parameter of "
-                    f"plant {pname!r}: {list(plant.param_names)}"
-                )
         try:
             plant.check_estimable(est)
         except ValueError as err:
             raise ConfigError(f"plant.uncertain_estimate: {err}") from None
-        for name, law in laws.items():
-            try:
-                law_range(law)
-            except (TypeError, ValueError) as err:
-                raise ConfigError(f"plant.uncertain.{name}: {err}") from None
     n_y = plant.n_y  # validate() has refused an unknown plant
     for key in ("r_min", "r_max"):
         need(st[key] is None or len(st[key]) == n_y, key, f"null or {n_y} values")
     if plain["controller"]["horizon"] > 63:
         raise ConfigError("controller.horizon: pretraining supports K ≤ 63")
+
+
+def _check_laws(plant: Plant, laws: dict, pname: str, key: str) -> None:
+    """The plant's ``uncertain:`` section, which ``key`` (a parameter shift) draws from: present,
+    naming the plant's parameters, each law with a range."""
+    from ..config import ConfigError
+
+    if not laws:
+        raise ConfigError(
+            f"{key}: plant {pname!r} documents no uncertain parameters (plant.uncertain) to shift"
+        )
+    for name in laws:
+        if name not in plant.param_names:
+            raise ConfigError(
+                f"{key}: {name!r} (plant.uncertain) is not a parameter of plant {pname!r}: {list(plant.param_names)}"
+            )
+    for name, law in laws.items():
+        try:
+            law_range(law)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"plant.uncertain.{name}: {err}") from None
 
 
 def pretrain(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> Path:
@@ -964,6 +1038,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     theta_start = None
     pi_theta = None
     beta = imitation_beta(st, plain["plant"])
+    shift = collect_shift(st, plain["plant"])
     network_note = None
     base_plain = None  # the configured network, when the PI start enlarges it
     if st.fit_start == "pi":  # the network the PI law needs (the checkpoint carries it)
@@ -977,6 +1052,8 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         preview = bool(plain["plant"].get("pretrain_preview", False)) if preview is None else preview
         if preview and cc["preview"]:
             feats += [f for f in preview_features(plant.n_y, int(cc["horizon"])) if f not in feats]
+        if shift > 0:  # the drawn parameters, which the network must tell apart (collect_param_shift)
+            feats += [f for f in param_features(plain["plant"]["uncertain"]) if f not in feats]
         if S != cc["neurons"] or feats != list(cc["features"] or plant.controller_features()):
             network_note = f"network for the PI start: S = {S} neurons, features {feats}"
             base_plain = plain
@@ -1000,6 +1077,20 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         summary["network_note"] = network_note
     if hold_note:
         summary["hold_note"] = hold_note
+    if shift > 0:
+        laws = plain["plant"]["uncertain"]
+        have = plain["controller"]["features"] or plant.controller_features()
+        reads = [f for f in param_features(laws) if f in have]
+        summary["param_note"] = (
+            f"collected with the uncertain parameters drawn in centre ± {shift:g}·half-width of their "
+            f"range ({', '.join(laws)}), known to the model; "
+            + (
+                f"the network reads them as {', '.join(reads)}"
+                if reads
+                else "the network reads none of them (list th_<name> in controller.features, or use "
+                "pretrain.fit_start=pi)"
+            )
+        )
     theta = None
     cold_theta = None
     step_base, fit_base = 0, 0
@@ -1008,7 +1099,12 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
             bar.set_description(f"pretrain {plant.name}: collect {rnd + 1}/{st.rounds}")
         scen = random_scenario(plant, lo, hi, st.steps, seed + 7919 * rnd, env_ids, st)
         theta0 = theta_start if theta is None else theta.expand(st.batch, -1).clone()
-        loop = make_loop(plain, plant, scen, env_ids, theta0)
+        params = (
+            collected_params(plant, plain["plant"]["uncertain"], shift, seed + rnd, env_ids)
+            if shift > 0
+            else None
+        )
+        loop = make_loop(plain, plant, scen, env_ids, theta0, params, known=True)
         ctrl = loop.controller
         if cold_theta is None:  # what a run with this network draws without a warm start
             own = theta_start is None or pi_theta is not None
@@ -1373,6 +1469,8 @@ def format_summary(summary: dict, path: Path) -> str:
         lines.append(f"  {summary['network_note']}")
     if summary.get("hold_note"):
         lines.append(f"  {summary['hold_note']}")
+    if summary.get("param_note"):
+        lines.append(f"  {summary['param_note']}")
     for i, r in enumerate(summary["rounds"]):
         fits = "; ".join(
             f"from {f['start']} {f['loss_start']:.4g} → {f['loss_final']:.4g} ({f['fit_iterations']} LM iterations)"

@@ -45,6 +45,9 @@ class PlantConfig:
     pretrain_preview: bool = False
     # … and β of the fit's imitation term (pretrain.fit_imitation=null; 0: the K-step loss alone)
     pretrain_imitation: float = 0.0
+    # … and s of the collecting loop's parameter draws (pretrain.collect_param_shift=null; 0: the
+    # nominal model everywhere)
+    pretrain_param_shift: float = 0.0
     # the pretraining's reference hold times [min, max] in steps (pretrain.hold_min / hold_max
     # null), and the length of its collecting and validation runs (pretrain.steps /
     # validate_steps null); None: 40–100 steps, runs of 300 and 240 (pretrain.RUN_LENGTHS)

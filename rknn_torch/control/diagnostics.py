@@ -40,7 +40,8 @@ def rest_gain(ctrl: RKNNController, env: int = 0) -> torch.Tensor:
         # every environment at the same point: the network's per-environment T_c (a sweep) stays
         # paired with its own weights; row ``env`` is the answer
         u_b = u_prev[None].expand(B, -1)
-        c = ctrl.features.build(u_b, y_b, y_b, e_hist, r_ahead)
+        p_rel = torch.zeros(B, len(plant.param_names), dtype=dt, device=ctrl.theta.device)  # θ̂ nominal
+        c = ctrl.features.build(u_b, y_b, y_b, e_hist, r_ahead, p_rel)
         return (ctrl.network.control(ctrl.theta, c) - u_b)[env]
 
     return torch.autograd.functional.jacobian(step, u_s[0])

@@ -9,6 +9,7 @@ output q (1-based, as in the paper):
     ``de{q}``  e_q[n] − e_q[n−1]                       its first difference
     ``d2e{q}`` e_q[n] − 2 e_q[n−1] + e_q[n−2]          its second difference
     ``pe{q}_{k}`` r_q[n+k] − y_q[n], 1 ≤ k ≤ K          the error previewed k steps ahead
+    ``th_{name}`` θ̂_name[n] / θ_name,nominal − 1         the model's parameter estimate, relative
 
 The paper's lists (section 5), held by each plant class (``Plant.features``):
 
@@ -30,6 +31,13 @@ S = 8, held-out environments): the pooled fit with the K preview errors of each 
 (``scripts/feature_gap.py``, docs/pretraining.md). Without ``controller.preview`` the horizon's
 references are r[n], and ``pe{q}_{k}`` = e_q[n].
 
+``th_{name}`` is not in the paper either: the network's view of the model's parameter estimate
+θ̂ (the observer's; with the estimator off, the nominal or prior value), relative so that it is
+dimensionless and 0 at the nominal model — (θ̂ − θ_nom)/|θ_nom|, θ̂ itself where θ_nom = 0
+(:func:`relative_params`). A network pretrained across a parameter range
+(``pretrain.collect_param_shift``) needs it to tell the draws apart, since the steady input for a
+reference depends on θ (docs/pretraining.md).
+
 Decision: y[n] in Ω is the EKF's filtered output g(x̃[n]) by default (``source="filtered"``);
 the paper writes y[n] but its noise cases (σ = 0.05 m on 0.15 m levels) would feed the network
 raw noise. ``source="measured"`` gives the paper's literal choice.
@@ -44,17 +52,28 @@ import torch
 
 _PATTERN = re.compile(r"^(y|r|e|de|d2e)([1-9][0-9]*)$")
 _PREVIEW = re.compile(r"^pe([1-9][0-9]*)_([1-9][0-9]*)$")
+_PARAM = re.compile(r"^th_([A-Za-z_][A-Za-z0-9_]*)$")
 
 
-def _parse(name: str) -> tuple[str, int, int]:
-    """``(kind, q, k)`` of a feature name (q 1-based; k the preview step, 0 for the others)."""
+def _parse(name: str, params: tuple[str, ...] = ()) -> tuple[str, int, int]:
+    """``(kind, q, k)`` of a feature name (q 1-based; k the preview step, 0 for the others; for
+    ``th_<name>`` q is the parameter's 0-based index in ``params``)."""
+    m = _PARAM.match(name)
+    if m is not None:
+        if m.group(1) not in params:
+            raise ValueError(
+                f"feature {name!r}: {m.group(1)!r} is not a parameter of the plant: {list(params)}"
+            )
+        return "th", params.index(m.group(1)), 0
     m = _PATTERN.match(name)
     if m is not None:
         return m.group(1), int(m.group(2)), 0
     m = _PREVIEW.match(name)
     if m is not None:
         return "pe", int(m.group(1)), int(m.group(2))
-    raise ValueError(f"feature {name!r} is not one of y<q>, r<q>, e<q>, de<q>, d2e<q>, pe<q>_<k>")
+    raise ValueError(
+        f"feature {name!r} is not one of y<q>, r<q>, e<q>, de<q>, d2e<q>, pe<q>_<k>, th_<parameter>"
+    )
 
 
 def preview_features(n_y: int, horizon: int) -> tuple[str, ...]:
@@ -69,22 +88,24 @@ class FeatureSpec:
     names: tuple[str, ...]
     n_y: int
     n_u: int
+    params: tuple[str, ...] = ()  # the plant's parameter names (``th_<name>`` features)
 
     def __post_init__(self) -> None:
         parsed = []
         for name in self.names:
             try:
-                kind, q, k = _parse(name)
+                kind, q, k = _parse(name, tuple(self.params))
             except ValueError as err:
                 raise ValueError(f"{err} (q = 1..{self.n_y})") from None
             parsed.append((kind, q, k))
-            if q > self.n_y:
+            if kind != "th" and q > self.n_y:
                 raise ValueError(f"feature {name!r} refers to output {q}, but the plant has {self.n_y}")
         if len(set(self.names)) != len(self.names):
             raise ValueError(f"feature list has duplicates: {list(self.names)}")
         # parsed once: build() runs every step, and inside a compiled step (no regex, no generator)
         object.__setattr__(self, "_parsed", tuple(parsed))
         object.__setattr__(self, "_preview_steps", max([k for _, _, k in parsed], default=0))
+        object.__setattr__(self, "_reads_params", any(kind == "th" for kind, _, _ in parsed))
 
     @property
     def n_features(self) -> int:
@@ -97,6 +118,11 @@ class FeatureSpec:
         :meth:`build` needs."""
         return self._preview_steps
 
+    @property
+    def reads_params(self) -> bool:
+        """Whether a ``th_<name>`` feature needs the parameter estimate in :meth:`build`."""
+        return self._reads_params
+
     def build(
         self,
         u_prev: torch.Tensor,
@@ -104,6 +130,7 @@ class FeatureSpec:
         r: torch.Tensor,
         e_hist: torch.Tensor,
         r_ahead: torch.Tensor | None = None,
+        p_rel: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Assemble ``C[n] (B, N)``.
 
@@ -114,6 +141,8 @@ class FeatureSpec:
             e_hist: ``(B, 3, n_y)``: e[n], e[n−1], e[n−2] (scaled).
             r_ahead: r[n+1..n+K] scaled, ``(B, K, n_y)`` with K ≥ :attr:`preview_steps` (needed
                 only by ``pe{q}_{k}`` features).
+            p_rel: θ̂[n] / θ_nominal − 1, ``(B, n_p)`` in the order of :attr:`params` (needed only
+                by ``th_<name>`` features).
         """
         k_max = self.preview_steps
         if k_max and (r_ahead is None or r_ahead.shape[1] < k_max):
@@ -121,6 +150,8 @@ class FeatureSpec:
             raise ValueError(
                 f"features {list(self.names)} preview {k_max} steps; given the references of {have}"
             )
+        if self._reads_params and p_rel is None:
+            raise ValueError(f"features {list(self.names)} read the parameter estimate; given none")
         e0, e1, e2 = e_hist[:, 0], e_hist[:, 1], e_hist[:, 2]
         table = {
             "y": y,
@@ -133,6 +164,15 @@ class FeatureSpec:
         for kind, q, k in self._parsed:
             if kind == "pe":
                 cols.append(r_ahead[:, k - 1, q - 1 : q] - y[:, q - 1 : q])
+            elif kind == "th":
+                cols.append(p_rel[:, q : q + 1])
             else:
                 cols.append(table[kind][:, q - 1 : q])
         return torch.cat(cols, dim=1)
+
+
+def relative_params(plant, p_hat: torch.Tensor) -> torch.Tensor:
+    """``th_<name>`` features of θ̂ ``(B, n_p)``: (θ̂ − θ_nominal) / |θ_nominal| per parameter,
+    (θ̂ − 0) where the nominal value is 0. ``(B, n_p)``."""
+    nom = plant.nominal_params(1, p_hat.dtype, p_hat.device)
+    return (p_hat - nom) / torch.where(nom != 0, nom.abs(), torch.ones_like(nom))

@@ -70,7 +70,7 @@ def embed_pi(
     """
     from ..baselines.pid_rule import tune_pid
 
-    spec = FeatureSpec(tuple(features), plant.n_y, plant.n_u)
+    spec = FeatureSpec(tuple(features), plant.n_y, plant.n_u, tuple(plant.param_names))
     R, N, S = plant.n_u, spec.n_features, int(neurons)
     if S < 2 * plant.n_y:
         raise ValueError(f"embed_pi: needs ≥ {2 * plant.n_y} neurons (a pair per output), got {S}")

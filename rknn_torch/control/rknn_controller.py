@@ -39,7 +39,7 @@ from ..estimation.observer import load_attrs
 from ..noise import counter_normal
 from ..plants import Plant
 from .base import ControllerBase, LawOutput, StepContext
-from .features import FeatureSpec
+from .features import FeatureSpec, relative_params
 from .lm import LMState, lm_update
 from .network import RKNNNetwork
 from .objective import PredictionProblem, bounded_correction, correction, objective
@@ -121,7 +121,7 @@ class RKNNController(ControllerBase):
 
         # the network and the objective's weights
         names = cc.features if cc.features is not None else pl.controller_features()
-        self.features = FeatureSpec(tuple(names), pl.n_y, pl.n_u)
+        self.features = FeatureSpec(tuple(names), pl.n_y, pl.n_u, tuple(pl.param_names))
         t_c = hp["T_c"].reshape(B, 1) if "T_c" in hp else cc.T_c
         self.network = RKNNNetwork(pl.n_u, self.features.n_features, cc.neurons, t_c)
         if "lam" in hp:
@@ -250,7 +250,10 @@ class RKNNController(ControllerBase):
         if ctx.first:  # no history yet: differences start at 0
             self.e_hist = e_now.unsqueeze(1).expand(-1, 3, -1).clone()
         u_base = self.u_net if cc.u_prev_source == "network" else self.u_prev
-        c = self.features.build(u_base, y_feat_s, r_s[:, 0], self.e_hist, r_s[:, 1:])
+        p_rel = None
+        if self.features.reads_params:  # th_<name>: θ̂ relative to the nominal value
+            p_rel = relative_params(pl, self.observer.p_hat)
+        c = self.features.build(u_base, y_feat_s, r_s[:, 0], self.e_hist, r_s[:, 1:], p_rel)
         g = None
         if cc.lm.jacobian == "structured":  # u⁻ and G = ∂u⁻/∂Θ in one pass (the LM's first step needs G)
             u_minus, g = self.network.control_jacobian(self.theta, c, self.config.model.derivatives)

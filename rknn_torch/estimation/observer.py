@@ -101,9 +101,12 @@ class Observer:
         self.estimated: tuple[str, ...] = tuple(names)
         self.ekf: RKEKF
         self.estimator: RKParameterEstimator | None = None
+        # θ̂[0] at every reset, ``(B, n_p)``; None: the plant's nominal parameters
+        self.p_prior: torch.Tensor | None = None
 
     def reset(self, x0: torch.Tensor) -> None:
-        """A fresh filter with the belief x̂[0] = ``x0 (B, n_x)`` (+ ``ekf.x0_error``) and θ̂ = nominal."""
+        """A fresh filter with the belief x̂[0] = ``x0 (B, n_x)`` (+ ``ekf.x0_error``) and θ̂ =
+        :attr:`p_prior` (None: the nominal parameters)."""
         ec, dev = self.ekf_cfg, self.device
         self.ekf = RKEKF(
             self.model,
@@ -116,7 +119,15 @@ class Observer:
             gate_patience=ec.gate_patience,
             derivatives=self.derivatives,
         )
-        self.p_hat = self.plant.nominal_params(self.batch, self.dtype, dev)
+        if self.p_prior is None:
+            self.p_hat = self.plant.nominal_params(self.batch, self.dtype, dev)
+        else:
+            n_p = len(self.plant.param_names)
+            if tuple(self.p_prior.shape) != (self.batch, n_p):
+                raise ValueError(
+                    f"Observer.p_prior: expected shape ({self.batch}, {n_p}), got {tuple(self.p_prior.shape)}"
+                )
+            self.p_hat = self.p_prior.to(dtype=self.dtype, device=dev).clone()
         self.estimator = None
         if self.estimated:
             self.estimator = RKParameterEstimator(
