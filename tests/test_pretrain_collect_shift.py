@@ -16,6 +16,7 @@ import pytest
 import torch
 from scipy import stats
 from test_pretrain import compose_cfg, plain
+from test_pretrain_shift import TINY  # the CSTR at toy sizes
 
 import rknn_torch.app.pretrain as pt
 from rknn_torch.app.runner import ConfigError
@@ -26,17 +27,6 @@ from rknn_torch.estimation.observer import Observer
 from rknn_torch.plants import make_plant
 
 BETA = {"beta": {"offset": 1.0, "amplitude": 0.1, "period": 2.0}}
-TINY = [
-    "logger=none",
-    "plant=cstr",
-    "pretrain.batch=4",
-    "pretrain.steps=20",
-    "pretrain.fit_samples=40",
-    "pretrain.fit_iterations=2",
-    "pretrain.validate_batch=4",
-    "pretrain.validate_steps=20",
-    "pretrain.select_scales=[0,1]",
-]
 
 
 def test_the_draws_are_uniform_on_the_scaled_range_and_independent_of_the_batch():
