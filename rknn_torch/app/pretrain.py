@@ -915,18 +915,14 @@ def validate_pretrain(plain: dict) -> None:
         raise ConfigError(f"plant.pretrain_param_shift: must be in [0, 1], got {plant_shift!r}")
     laws = plain["plant"].get("uncertain") or {}
     pname = plain["plant"]["name"]
-    collect = plant_shift if st["collect_param_shift"] is None else st["collect_param_shift"]
+    if st["collect_param_shift"] is None:
+        collect, collect_key = plant_shift, "plant.pretrain_param_shift"
+    else:
+        collect, collect_key = st["collect_param_shift"], "pretrain.collect_param_shift"
     if collect > 0:
-        key = "pretrain" if st["collect_param_shift"] is not None else "plant"
-        _check_laws(
-            plant,
-            laws,
-            pname,
-            f"{key}.{'collect_param_shift' if key == 'pretrain' else 'pretrain_param_shift'}",
-        )
+        _check_laws(plant, laws, pname, collect_key)
     if st["validate_param_shift"] > 0:
         _check_laws(plant, laws, pname, "pretrain.validate_param_shift")
-    if st["validate_param_shift"] > 0:
         est = plain["plant"].get("uncertain_estimate") or []
         if not est:
             raise ConfigError(

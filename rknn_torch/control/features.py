@@ -96,6 +96,8 @@ class FeatureSpec:
             try:
                 kind, q, k = _parse(name, tuple(self.params))
             except ValueError as err:
+                if name.startswith("th_"):
+                    raise
                 raise ValueError(f"{err} (q = 1..{self.n_y})") from None
             parsed.append((kind, q, k))
             if kind != "th" and q > self.n_y:
