@@ -80,21 +80,36 @@ def test_the_collecting_loop_runs_the_drawn_parameters_and_its_model_knows_them(
     summary = json.loads((tmp_path / "summary.json").read_text())
     # the PI start's network reads the drawn parameter (its fits are the candidates)
     assert "th_beta" in loop.controller.features.names and "th_beta" in summary["network_note"]
-    assert summary["param_note"].startswith("collected with the uncertain parameters drawn in centre ± 1")
-    assert "th_beta" in summary["param_note"]
-    assert summary["param_note"] in pt.format_summary(summary, tmp_path / "controller.pt")
+    note = summary["param_note"]
+    assert note.startswith("collected with the uncertain parameters drawn in centre ± 1·half-width")
+    # … and says whether the saved network (here: whichever the selection kept) reads the draws
+    saved = read_controller(tmp_path / "controller.pt")["features"]
+    assert ("th_beta" in saved) == note.endswith("the saved network reads them as th_beta"), (saved, note)
+    assert note in pt.format_summary(summary, tmp_path / "controller.pt")
 
 
-def test_a_network_that_cannot_read_the_draws_is_named_in_the_summary(tmp_path):
+@pytest.mark.parametrize(
+    "overrides, reads",
+    [
+        (["pretrain.fit_start=cold", "pretrain.validate_batch=0"], False),  # the configured network
+        (["pretrain.validate_batch=0"], True),  # the PI start's fit, kept as is
+        (["pretrain.select_min_gain=0.99"], False),  # nothing qualifies: the configured cold start is saved
+    ],
+)
+def test_the_summary_says_whether_the_saved_network_reads_the_draws(tmp_path, overrides, reads):
     pt.pretrain(
-        compose_cfg("pretrain", [*TINY, "pretrain.collect_param_shift=1", "pretrain.fit_start=cold"]),
-        tmp_path,
-        quiet=True,
+        compose_cfg("pretrain", [*TINY, "pretrain.collect_param_shift=1", *overrides]), tmp_path, quiet=True
     )
     note = json.loads((tmp_path / "summary.json").read_text())["param_note"]
-    assert note.endswith(
-        "the network reads none of them (list th_<name> in controller.features, or use pretrain.fit_start=pi)"
-    )
+    saved = read_controller(tmp_path / "controller.pt")["features"]
+    assert ("th_beta" in saved) is reads, saved
+    if reads:
+        assert note.endswith("the saved network reads them as th_beta")
+    else:
+        assert note.endswith(
+            "the saved network reads none of them (the configured network's cold start, or a fit without "
+            "th_<name> features: list them in controller.features, or use pretrain.fit_start=pi)"
+        )
 
 
 def test_the_recorded_samples_reproduce_the_loops_objective_with_the_drawn_parameters():
@@ -111,7 +126,7 @@ def test_the_recorded_samples_reproduce_the_loops_objective_with_the_drawn_param
     traj, samples = pt.collect(loop, 15)
     ctrl = loop.controller
     c = samples.c.reshape(3, 15, -1)
-    # the th_beta column is θ̂/θ_nominal − 1 = β − 1 (the nominal β is 1)
+    # the th_beta column is (θ̂ − θ_nom)/|θ_nom| = β − 1 (the nominal β is 1)
     torch.testing.assert_close(
         c[:, :, -1],
         (params[:, plant.param_names.index("beta")] - 1.0)[:, None].expand(3, 15),
@@ -134,7 +149,7 @@ def test_without_a_shift_nothing_is_drawn_and_the_network_reads_no_parameter(tmp
     assert calls and all(p is None for _, p, _, _ in calls)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert "param_note" not in summary
-    feats = read_controller(tmp_path / "controller.pt")["config"]["controller"]["features"] or []
+    feats = read_controller(tmp_path / "controller.pt")["features"]
     assert not any(f.startswith("th_") for f in feats)
 
 
@@ -214,6 +229,16 @@ def test_the_parameter_feature_is_the_estimate_relative_to_its_nominal_value():
         spec.build(u, y, y, e_hist)
     with pytest.raises(ValueError, match=r"'nope' is not a parameter of the plant"):
         FeatureSpec(("th_nope",), n_y=2, n_u=2, params=tuple(plant.param_names))
+    with pytest.raises(ValueError, match=r"reads a parameter estimate, but no parameter names were given"):
+        FeatureSpec(("th_beta",), n_y=2, n_u=2)
+    # a negative nominal value (the CSTR's reaction enthalpy dH_bc = −11 kJ/mol): a larger
+    # magnitude is a negative deviation, a smaller one positive — the sign of θ̂ − θ_nom
+    jd = plant.param_names.index("dH_bc")
+    q = plant.nominal_params(2, torch.float64).clone()
+    q[0, jd], q[1, jd] = -12.1, -9.9
+    torch.testing.assert_close(
+        relative_params(plant, q)[:, jd], torch.tensor([-0.1, 0.1], dtype=torch.float64), rtol=0, atol=1e-14
+    )
 
     # a parameter whose nominal value is 0 is taken absolutely
     class Zero:

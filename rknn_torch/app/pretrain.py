@@ -41,7 +41,9 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
      the model alike (the observer's θ̂[0], no estimator), and with the PI start the network's
      ``th_<name>`` features, which read θ̂: a fit of the nominal model alone learns where the
      nominal model's inputs rest, which a drifting plant's do not (measured on the CSTR's
-     uncertain case, docs/pretraining.md). The validation stays on the nominal model.
+     uncertain case, docs/pretraining.md). The validation stays on the nominal model, and the
+     references and initial states are still drawn for it (feasibility and steady states with
+     the nominal θ): an environment starts near, not at, its drawn plant's rest.
 
    Every step records the features C[n] (through a recording wrapper around the loop's
    feature builder — one call per step, checked), x̃[n] and r: one sample of the K-step
@@ -560,6 +562,25 @@ def param_features(laws: dict) -> list[str]:
     return [f"th_{name}" for name in laws]
 
 
+def _param_note(plant: Plant, plain: dict, shift: float) -> str:
+    """The summary's line on a collecting parameter shift: what was drawn, and whether the saved
+    network (``plain``'s controller) reads the draws."""
+    laws = plain["plant"]["uncertain"]
+    have = plain["controller"]["features"] or plant.controller_features()
+    reads = [f for f in param_features(laws) if f in have]
+    if reads:
+        tail = f"the saved network reads them as {', '.join(reads)}"
+    else:
+        tail = (
+            "the saved network reads none of them (the configured network's cold start, or a fit "
+            "without th_<name> features: list them in controller.features, or use pretrain.fit_start=pi)"
+        )
+    return (
+        f"collected with the uncertain parameters drawn in centre ± {shift:g}·half-width of their "
+        f"range ({', '.join(laws)}), known to the model; {tail}"
+    )
+
+
 def collect_shift(st: PretrainSettings, plant_cfg: dict) -> float:
     """s of the collecting loop's parameter draws: ``pretrain.collect_param_shift``, or the
     plant's ``pretrain_param_shift`` when that is null."""
@@ -1073,20 +1094,6 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         summary["network_note"] = network_note
     if hold_note:
         summary["hold_note"] = hold_note
-    if shift > 0:
-        laws = plain["plant"]["uncertain"]
-        have = plain["controller"]["features"] or plant.controller_features()
-        reads = [f for f in param_features(laws) if f in have]
-        summary["param_note"] = (
-            f"collected with the uncertain parameters drawn in centre ± {shift:g}·half-width of their "
-            f"range ({', '.join(laws)}), known to the model; "
-            + (
-                f"the network reads them as {', '.join(reads)}"
-                if reads
-                else "the network reads none of them (list th_<name> in controller.features, or use "
-                "pretrain.fit_start=pi)"
-            )
-        )
     theta = None
     cold_theta = None
     step_base, fit_base = 0, 0
@@ -1096,7 +1103,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         scen = random_scenario(plant, lo, hi, st.steps, seed + 7919 * rnd, env_ids, st)
         theta0 = theta_start if theta is None else theta.expand(st.batch, -1).clone()
         params = (
-            collected_params(plant, plain["plant"]["uncertain"], shift, seed + rnd, env_ids)
+            collected_params(plant, plain["plant"]["uncertain"], shift, seed + 7919 * rnd, env_ids)
             if shift > 0
             else None
         )
@@ -1218,6 +1225,8 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
             if chosen == "cold"
             else f"kept: {chosen}"
         )
+    if shift > 0:  # after the selection: the saved network's features
+        summary["param_note"] = _param_note(plant, plain, shift)
     wall = time.perf_counter() - wall
     if bar is not None:
         bar.close()

@@ -9,7 +9,7 @@ output q (1-based, as in the paper):
     ``de{q}``  e_q[n] − e_q[n−1]                       its first difference
     ``d2e{q}`` e_q[n] − 2 e_q[n−1] + e_q[n−2]          its second difference
     ``pe{q}_{k}`` r_q[n+k] − y_q[n], 1 ≤ k ≤ K          the error previewed k steps ahead
-    ``th_{name}`` θ̂_name[n] / θ_name,nominal − 1         the model's parameter estimate, relative
+    ``th_{name}`` (θ̂_name[n] − θ_nom)/|θ_nom|            the model's parameter estimate, relative
 
 The paper's lists (section 5), held by each plant class (``Plant.features``):
 
@@ -60,6 +60,11 @@ def _parse(name: str, params: tuple[str, ...] = ()) -> tuple[str, int, int]:
     ``th_<name>`` q is the parameter's 0-based index in ``params``)."""
     m = _PARAM.match(name)
     if m is not None:
+        if not params:
+            raise ValueError(
+                f"feature {name!r} reads a parameter estimate, but no parameter names were given "
+                "(FeatureSpec(..., params=plant.param_names))"
+            )
         if m.group(1) not in params:
             raise ValueError(
                 f"feature {name!r}: {m.group(1)!r} is not a parameter of the plant: {list(params)}"
@@ -143,7 +148,7 @@ class FeatureSpec:
             e_hist: ``(B, 3, n_y)``: e[n], e[n−1], e[n−2] (scaled).
             r_ahead: r[n+1..n+K] scaled, ``(B, K, n_y)`` with K ≥ :attr:`preview_steps` (needed
                 only by ``pe{q}_{k}`` features).
-            p_rel: θ̂[n] / θ_nominal − 1, ``(B, n_p)`` in the order of :attr:`params` (needed only
+            p_rel: (θ̂[n] − θ_nom)/|θ_nom| (:func:`relative_params`), ``(B, n_p)`` in the order of :attr:`params` (needed only
                 by ``th_<name>`` features).
         """
         k_max = self.preview_steps
