@@ -116,6 +116,32 @@ def test_a_compiled_step_with_preview_error_features_follows_the_eager_step():
         assert err < 1e-9, f"{name}: compiled vs eager, relative error {err:.1e}"
 
 
+def test_a_compiled_step_with_a_parameter_estimate_feature_follows_the_eager_step():
+    # th_az13 reads the estimator's θ̂ inside the graph (the three tanks' uncertain case)
+    def theta_controller():
+        sc = rk.paper("tts_uncertain")
+        base = sc.controller(batch=2).config
+        paper = base.controller.features or make_plant("three_tank").controller_features()
+        cc = dataclasses.replace(base.controller, horizon=2, features=(*paper, "th_az13"))
+        return sc, sc.controller(batch=2, config=dataclasses.replace(base, controller=cc))
+
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    sc, eager = theta_controller()
+    ref = run(sc, eager)
+    sc, ctrl = theta_controller()
+    ctrl.compile(backend="aot_eager")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would warn
+        got = run(sc, ctrl)
+    assert ctrl._compiled_core is not None and ctrl.features.reads_params
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1
+    for name in ("u", "x_hat", "theta_hat", "theta", "F"):
+        err = relative_error(getattr(got, name), getattr(ref, name))
+        assert err < 1e-9, f"{name}: compiled vs eager, relative error {err:.1e}"
+    assert float(ref.theta_hat.sub(ref.theta_hat[:1]).abs().max()) > 0, "the estimator should move"
+
+
 def test_a_step_that_fails_to_compile_warns_once_and_runs_eagerly():
     def failing_backend(gm, example_inputs):
         raise RuntimeError("this backend cannot compile")
