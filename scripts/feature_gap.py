@@ -55,6 +55,12 @@ def samples_of(name: str, batch: int, steps: int | None, overrides: Sequence[str
     sample's environment."""
     plain = compose_config([f"plant={name}", "logger=none", *overrides], config_name="pretrain")
     st = pt.settings_of(plain)
+    shift = pt.collect_shift(st, plain["plant"])
+    if shift > 0:  # the samples below are the nominal model's: say so rather than measure them
+        raise ValueError(
+            f"a collecting parameter shift (pretrain.collect_param_shift / plant.pretrain_param_shift "
+            f"= {shift:g}) is not measured here: the feature gap is the nominal model's"
+        )
     steps = st.steps if steps is None else steps
     plant = make_plant(name)
     lo, hi = pt.operating_range(plant, plain["plant"], st.range_margin)
@@ -151,7 +157,10 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|---|---|---|",
     ]
     for name in args.plants:
-        plain, ctrl, samples, u_opt, u_box, env = samples_of(name, args.batch, args.steps, args.overrides)
+        try:
+            plain, ctrl, samples, u_opt, u_box, env = samples_of(name, args.batch, args.steps, args.overrides)
+        except ValueError as err:
+            ap.error(str(err))
         with_preview = torch.cat([samples.c, preview_errors(ctrl, samples)], 1)
         for S in args.neurons:
             for label, c in (("the plant's", samples.c), ("+ `pe<q>_<k>`", with_preview)):

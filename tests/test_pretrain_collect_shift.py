@@ -332,3 +332,16 @@ def test_a_run_warm_started_from_such_a_checkpoint_reads_its_estimate(tmp_path):
     run(compose_cfg("config", overrides), tmp_path / "run", quiet=True)
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["nonfinite_steps"]["worst"] == 0
+
+
+def test_the_feature_gap_script_refuses_a_collecting_shift_it_would_not_measure(capsys):
+    import feature_gap
+
+    with pytest.raises(SystemExit) as exc:
+        feature_gap.main(
+            ["--plants", "cstr", "--batch", "2", "--steps", "5", "pretrain.collect_param_shift=1"]
+        )
+    assert exc.value.code == 2
+    assert "pretrain.collect_param_shift / plant.pretrain_param_shift = 1) is not measured here" in (
+        capsys.readouterr().err
+    )
