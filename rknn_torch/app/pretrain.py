@@ -532,11 +532,17 @@ def shifted_params(plant: Plant, laws: dict, shift: float, env_ids: torch.Tensor
     (:func:`law_range`) in the environments of even id and at centre − shift·half-width in the
     others: with shift = 1 both ends of the documented range, constant over the run. Only the
     range is used, not the law's time course."""
-    p = plant.nominal_params(env_ids.shape[0], torch.float64).clone()
     sign = 1.0 - 2.0 * (env_ids % 2).to(torch.float64)
-    for name, law in laws.items():
+    return _params_in_range(plant, laws, shift, sign[:, None].expand(-1, len(laws)))
+
+
+def _params_in_range(plant: Plant, laws: dict, shift: float, where: torch.Tensor) -> torch.Tensor:
+    """The nominal parameters ``(B, n_p)`` with parameter j of ``laws`` at centre + shift·half-width
+    ·where[:, j] of its range (:func:`law_range`); ``where (B, len(laws))`` in [−1, 1]."""
+    p = plant.nominal_params(where.shape[0], torch.float64).clone()
+    for j, (name, law) in enumerate(laws.items()):
         centre, half = law_range(law)
-        p[:, plant.param_names.index(name)] = centre + shift * half * sign
+        p[:, plant.param_names.index(name)] = centre + shift * half * where[:, j]
     return p
 
 
@@ -548,12 +554,8 @@ def collected_params(
     (:func:`law_range`), U uniform in (0, 1), one draw per environment and parameter
     (counter-based: environment i's draw does not depend on B). The collecting loop's truth and
     model with ``collect_param_shift`` = shift."""
-    p = plant.nominal_params(env_ids.shape[0], torch.float64).clone()
     v = _uniform(seed, env_ids, 0, len(laws), _STREAM_PARAMS)
-    for j, (name, law) in enumerate(laws.items()):
-        centre, half = law_range(law)
-        p[:, plant.param_names.index(name)] = centre + shift * half * (2.0 * v[:, j] - 1.0)
-    return p
+    return _params_in_range(plant, laws, shift, 2.0 * v - 1.0)
 
 
 def param_features(laws: dict) -> list[str]:
