@@ -90,55 +90,49 @@ def test_a_compiled_step_follows_the_eager_step_with_the_estimator_on(backend):
     assert float(got.times_ms["misc"][5:].min()) > 0.0
 
 
-def test_a_compiled_step_with_preview_error_features_follows_the_eager_step():
-    # pe<q>_<k> reads the references ahead inside the graph; a staircase step within the horizon
-    def preview_controller():
-        sc = rk.paper("tts_nominal_staircase")
+def compiled_against_eager(scenario: str, extra_features: tuple[str, ...], fields: tuple[str, ...]):
+    """The three tanks' ``scenario`` with the paper's features plus ``extra_features`` (K = 2, B = 2),
+    run eagerly and compiled (aot_eager): the compiled controller, after checking that it compiled
+    into one graph and that ``fields`` of both trajectories agree to 1e-9; and the eager trajectory."""
+
+    def controller():
+        sc = rk.paper(scenario)
         base = sc.controller(batch=2).config
         paper = base.controller.features or make_plant("three_tank").controller_features()
-        feats = (*paper, "pe1_1", "pe1_2")
-        cc = dataclasses.replace(base.controller, horizon=2, features=feats)
+        cc = dataclasses.replace(base.controller, horizon=2, features=(*paper, *extra_features))
         return sc, sc.controller(batch=2, config=dataclasses.replace(base, controller=cc))
 
     torch._dynamo.reset()
     torch._dynamo.utils.counters.clear()
-    sc, eager = preview_controller()
+    sc, eager = controller()
     ref = run(sc, eager)
-    sc, ctrl = preview_controller()
+    sc, ctrl = controller()
     ctrl.compile(backend="aot_eager")
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would warn
         got = run(sc, ctrl)
-    assert ctrl._compiled_core is not None and ctrl.features.preview_steps == 2
+    assert ctrl._compiled_core is not None, "the compiled step fell back to eager"
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1
-    for name in ("u", "x_hat", "theta", "F"):
+    for name in fields:
         err = relative_error(getattr(got, name), getattr(ref, name))
         assert err < 1e-9, f"{name}: compiled vs eager, relative error {err:.1e}"
+    return ctrl, ref
+
+
+def test_a_compiled_step_with_preview_error_features_follows_the_eager_step():
+    # pe<q>_<k> reads the references ahead inside the graph; a staircase step within the horizon
+    ctrl, _ = compiled_against_eager(
+        "tts_nominal_staircase", ("pe1_1", "pe1_2"), ("u", "x_hat", "theta", "F")
+    )
+    assert ctrl.features.preview_steps == 2
 
 
 def test_a_compiled_step_with_a_parameter_estimate_feature_follows_the_eager_step():
     # th_az13 reads the estimator's θ̂ inside the graph (the three tanks' uncertain case)
-    def theta_controller():
-        sc = rk.paper("tts_uncertain")
-        base = sc.controller(batch=2).config
-        paper = base.controller.features or make_plant("three_tank").controller_features()
-        cc = dataclasses.replace(base.controller, horizon=2, features=(*paper, "th_az13"))
-        return sc, sc.controller(batch=2, config=dataclasses.replace(base, controller=cc))
-
-    torch._dynamo.reset()
-    torch._dynamo.utils.counters.clear()
-    sc, eager = theta_controller()
-    ref = run(sc, eager)
-    sc, ctrl = theta_controller()
-    ctrl.compile(backend="aot_eager")
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would warn
-        got = run(sc, ctrl)
-    assert ctrl._compiled_core is not None and ctrl.features.reads_params
-    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1
-    for name in ("u", "x_hat", "theta_hat", "theta", "F"):
-        err = relative_error(getattr(got, name), getattr(ref, name))
-        assert err < 1e-9, f"{name}: compiled vs eager, relative error {err:.1e}"
+    ctrl, ref = compiled_against_eager(
+        "tts_uncertain", ("th_az13",), ("u", "x_hat", "theta_hat", "theta", "F")
+    )
+    assert ctrl.features.reads_params
     assert float(ref.theta_hat.sub(ref.theta_hat[:1]).abs().max()) > 0, "the estimator should move"
 
 
