@@ -5,7 +5,7 @@ python scripts/warmstart_compare.py --checkpoint cstr=outputs/pretrain/<dir>/con
 python scripts/warmstart_compare.py --batch 64 --out outputs/warmstart/b64.md     # the aims' batch
 
 For each plant (``--plants``; a checkpoint per plant from ``--checkpoint PLANT=PATH``, or a
-pretraining with the defaults, ≤ 70 s a plant):
+pretraining with the defaults, ≤ 100 s a plant):
 
 - **its experiments** (``--experiments``; default: the plant's nominal and noise staircase, and
   for the three tanks and the reactor the rest of the paper's eight scenarios, for the CSTR its

@@ -62,7 +62,12 @@ def test_the_shifted_validation_runs_the_candidates_on_the_shifted_truth_with_th
     # the candidates' loop and the configured network's cold start (a loop of its own), shifted
     assert len(shifted) == 2, [c[0].shape for c in calls]
     # … with the same candidates (Θ0, row for row) as the nominal validation's two loops
-    nominal_val = [c for c in plain if c[4] is not None and bool((c[0] >= pt._VALIDATION_ENV_OFFSET).all())]
+    nominal_val = [  # (not the held-output staircases' loops, pretrain.validate_held)
+        c
+        for c in plain
+        if c[4] is not None
+        and bool(((c[0] >= pt._VALIDATION_ENV_OFFSET) & (c[0] < pt._HELD_ENV_OFFSET)).all())
+    ]
     assert len(nominal_val) == 2
     for (ids_s, _, _, _, th_s), (ids_n, _, _, _, th_n) in zip(shifted, nominal_val, strict=True):
         assert torch.equal(ids_s, ids_n) and torch.equal(th_s, th_n)

@@ -97,6 +97,16 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
    them, so a default run warm-started from such a checkpoint is its cold start, bit for bit,
    rather than something worse, and the summary says so in one line ("warm start = cold start").
 
+   With ``validate_held`` = m > 0 (8 by default) the candidates run once more, on m other random
+   staircases that each hold one output (staircase j: output j mod n_y) at its initial level for
+   the whole run while the others step, and none may hold that output worse than the cold start
+   by more than ``select_worst_tol`` (:func:`held_excess`). The paper's three-tank staircases hold
+   y2 while y1 steps; on the selection's other staircases every output moves, so a held output's
+   coupling error — tiny beside a stepping output's ISE — is invisible there (measured: the
+   three-tank fits the selection kept without it made y2's ISE on the paper's staircase 2.2–5.5×
+   the cold start's, and raise a held output's error here by 19 to 13 500 times the cold start's;
+   the CSTR's pass, docs/pretraining.md).
+
    With ``validate_param_shift`` = s > 0 the same candidates run once more on the same staircases
    with the truth's uncertain parameters at centre ± s·half-width of their range in the plant's
    ``uncertain:`` section (for a sinusoid law offset ± s·amplitude; the two ends in alternate
@@ -154,6 +164,7 @@ _STREAM_MIX = 13
 _STREAM_START = 14
 _STREAM_PARAMS = 15
 _VALIDATION_ENV_OFFSET = 1_000_000
+_HELD_ENV_OFFSET = 2_000_000  # the held-output validation loop's environments (validate_held)
 
 
 @dataclass
@@ -220,6 +231,13 @@ class PretrainSettings:
     # (collected_params). In [0, 1]; 0: the nominal model everywhere. None → the plant's
     # ``pretrain_param_shift`` (0 unless conf/plant/<plant>.yaml sets it)
     collect_param_shift: float | None = None
+    # staircases of a second validation loop, each holding one output (environment j: output
+    # j mod n_y) at its initial level for the whole run while the others step, as the paper's
+    # three-tank staircases hold y2 while y1 steps: the held output's whole-run ISE is its coupling
+    # error, and no candidate may be worse in it than the cold start by more than
+    # select_worst_tol (held_excess) — a veto, like validate_param_shift. 0: off (and no
+    # effect with validate_batch = 0, which selects nothing)
+    validate_held: int = 8
 
 
 # The run lengths where neither ``pretrain.*`` nor the plant sets them: a collecting run of 300
@@ -423,10 +441,20 @@ class Scenario:
 
 
 def random_scenario(
-    plant: Plant, lo, hi, steps: int, seed: int, env_ids: torch.Tensor, st: PretrainSettings
+    plant: Plant,
+    lo,
+    hi,
+    steps: int,
+    seed: int,
+    env_ids: torch.Tensor,
+    st: PretrainSettings,
+    held: torch.Tensor | None = None,
 ) -> Scenario:
     """Random feasible staircases over ``steps`` (+ margin) and random steady initial states.
-    ``st`` with its run lengths resolved (:func:`settings_of`)."""
+    ``st`` with its run lengths resolved (:func:`settings_of`). ``held (B,)``: per environment an
+    output whose reference stays at its initial level for the whole run while the others step
+    (−1: none; a switch that would leave no feasible steady state with it held keeps every
+    level)."""
     if st.hold_min is None or st.hold_max is None:
         raise ValueError(
             "random_scenario: hold_min / hold_max are null; resolve them with settings_of(config)"
@@ -458,6 +486,12 @@ def random_scenario(
             cand[torch.arange(B), which] = new[torch.arange(B), which]
             ok, _, _ = sampler.feasible(cand)
             new = torch.where((single & ok).unsqueeze(-1), cand, new)
+        if held is not None and bool((held >= 0).any()):
+            keep = held >= 0
+            cand = new.clone()
+            cand[keep, held[keep]] = y_init[keep, held[keep]]
+            ok, _, _ = sampler.feasible(cand)
+            new = torch.where(keep.unsqueeze(-1), torch.where(ok.unsqueeze(-1), cand, level), new)
         hold = st.hold_min + (
             _uniform(seed, env_ids, k, 1, _STREAM_HOLD)[:, 0] * (st.hold_max - st.hold_min + 1)
         ).long().clamp(max=st.hold_max - st.hold_min)
@@ -922,6 +956,11 @@ def validate_pretrain(plain: dict) -> None:
         raise ConfigError(f"plant.pretrain_imitation: must be a finite β ≥ 0, got {beta!r}")
     need(st["validate_batch"] >= 0, "validate_batch", "≥ 0")
     need(st["validate_steps"] >= 1, "validate_steps", "≥ 1")
+    need(
+        isinstance(st["validate_held"], int) and st["validate_held"] >= 0,
+        "validate_held",
+        "a count ≥ 0 (0: no held-output staircases)",
+    )
     need(st["select_ise_tol"] >= 0, "select_ise_tol", "≥ 0")
     need(st["select_worst_tol"] >= 0, "select_worst_tol", "≥ 0")
     need(0 <= st["select_min_gain"] < 1, "select_min_gain", "in [0, 1)")
@@ -1039,7 +1078,8 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     bar = None
     n_fits = 2 if st.fit_start == "pi" else 1  # the PI start fits from the cold start and from the PI law
     n_val = 2 if st.fit_start == "pi" else 1  # … and validates against the configured network's cold start
-    n_val *= 2 if st.validate_param_shift > 0 else 1  # … and again with the parameters shifted
+    # … and again with the parameters shifted, and on the held-output staircases
+    n_val *= 1 + (st.validate_param_shift > 0) + (st.validate_held > 0)
     total = st.rounds * (st.steps + n_fits * st.fit_iterations) + (
         n_val * st.validate_steps if st.validate_batch else 0
     )
@@ -1319,6 +1359,25 @@ def validation_fitness(
     return fitness, ratio, eligible
 
 
+def held_excess(full: torch.Tensor, held: torch.Tensor) -> torch.Tensor:
+    """``(C,)`` each candidate's largest relative excess over the cold start (row 0) of ``full
+    (C, n, Q)`` (whole-run ISE) in the output each environment holds (``held (n,)``, −1: none):
+    the held output's ISE is its coupling error, small beside a stepping output's, so it is
+    compared with the cold start's in the same environment, plus the cold start's mean over the
+    environments that hold the same output (as :func:`validation_fitness` does over all
+    environments: one whose reference hardly moves does not veto on round-off; per output, since
+    outputs have their own units). 0 where no environment holds an output."""
+    envs = (held >= 0).nonzero().flatten()
+    if envs.numel() == 0:
+        return torch.zeros(full.shape[0], dtype=full.dtype)
+    q = held[envs]
+    h = full[:, envs, q]  # (C, m)
+    cold = h[0]
+    mean = torch.stack([cold[q == j].mean() for j in q.tolist()])  # (m,) the same output's mean
+    tiny = torch.finfo(full.dtype).tiny
+    return ((h - cold) / (cold + mean).clamp_min(tiny)).amax(-1)
+
+
 def _worst_excess(full: torch.Tensor, k: int) -> float:
     """Candidate k's largest whole-run ISE excess over the cold start (row 0) of ``full (C, n, Q)``,
     relative to each environment's cold ISE plus the cold mean (as :func:`validation_fitness`)."""
@@ -1387,7 +1446,8 @@ def _validate(
     summary says so). With ``base_plain`` (the PI start enlarged the network) the reference row is
     the *configured* network's cold start — what a run without ``controller.init`` does — run as a
     loop of its own on the same references and environment ids; the enlarged network's cold start
-    is one more candidate.
+    is one more candidate. With ``validate_held`` > 0 the candidates also run on staircases that
+    each hold one output, as a veto (:func:`held_excess`).
     """
     n = st.validate_batch
     scales = list(st.select_scales)
@@ -1431,6 +1491,24 @@ def _validate(
         C += 1
     fit, ratio, eligible = validation_fitness(ise, share, st.select_ise_tol, full, st.select_worst_tol)
     eligible &= fit <= 1.0 - st.select_min_gain
+    h_excess = None
+    if st.validate_held > 0:  # a veto: no output held worse than by the cold start
+        h_ids = torch.arange(st.validate_held) + _HELD_ENV_OFFSET
+        held = torch.arange(st.validate_held) % plant.n_y
+        h_scen = random_scenario(plant, lo, hi, st.validate_steps, seed, h_ids, st, held)
+        h_full = _run_candidates(
+            plain,
+            plant,
+            h_scen,
+            h_ids,
+            cands[1:] if base_cold is not None else cands,
+            st,
+            tick,
+            base_plain=base_plain,
+            base_cold=base_cold,
+        )[2]
+        h_excess = held_excess(h_full, held)
+        eligible &= h_excess <= st.select_worst_tol
     if shifted is not None:  # a veto: no worse than the cold start with the parameters shifted either
         s_ise, s_share, s_full, _ = shifted
         _, s_ratio, s_ok = validation_fitness(s_ise, s_share, st.select_ise_tol, s_full, st.select_worst_tol)
@@ -1445,6 +1523,10 @@ def _validate(
         if shifted is not None:
             s_excess = _worst_excess(s_full, k)
             why += _ise_failures(s_ratio[k], s_excess, st, "with the uncertain parameters shifted, ")
+        if h_excess is not None and not h_excess[k] <= st.select_worst_tol:
+            why.append(
+                f"holds an output worse by more than {100 * st.select_worst_tol:g} % while the others step"
+            )
         if not fit[k] <= 1.0 - st.select_min_gain:
             why.append(f"δu share not {100 * st.select_min_gain:g} % below the cold start's")
         if not why:
@@ -1462,6 +1544,8 @@ def _validate(
                 "du_share": share[k].mean(0).tolist(),
             }
         )
+        if h_excess is not None:
+            rows[-1]["held_excess"] = float(h_excess[k])
         if shifted is not None:
             rows[-1]["shifted_ise_ratio"] = s_ratio[k].tolist()
             rows[-1]["shifted_worst_excess"] = s_excess
@@ -1503,9 +1587,11 @@ def format_summary(summary: dict, path: Path) -> str:
             worst = row.get("worst_excess", 0.0)
             ok = "" if row["eligible"] else f"  ({row.get('why', 'not better')}: not eligible)"
             shifted = ""
+            if "held_excess" in row:
+                shifted += f"; held output {100 * row['held_excess']:+.0f} %"
             if "shifted_ise_ratio" in row:
                 s_rat = ", ".join(f"{x:.3f}" for x in row["shifted_ise_ratio"])
-                shifted = (
+                shifted += (
                     f"; parameters shifted: ISE ÷ cold [{s_rat}], worst environment "
                     f"{100 * row['shifted_worst_excess']:+.0f} %"
                 )
