@@ -29,12 +29,12 @@ def _held_scenario(plant_name: str, n: int = 6, steps: int = 400):
     lo, hi = pt.operating_range(plant, cfg["plant"], st.range_margin)
     ids = torch.arange(n) + pt._HELD_ENV_OFFSET
     held = torch.arange(n) % plant.n_y
-    return plant, st, pt.random_scenario(plant, lo, hi, steps, 1, ids, st, held), held, (lo, hi, ids)
+    return plant, st, pt.random_scenario(plant, lo, hi, steps, 1, ids, st, held), held
 
 
 @pytest.mark.parametrize("plant_name", ["three_tank", "cstr"])
 def test_a_held_staircase_keeps_one_output_at_its_initial_level_and_steps_the_others(plant_name):
-    plant, _, scen, held, _ = _held_scenario(plant_name)
+    plant, _, scen, held = _held_scenario(plant_name)
     y0 = plant.g(scen.x0, plant.unscale_u(scen.u0))  # the initial steady state's output
     for b in range(scen.reference.shape[0]):
         q = int(held[b])
@@ -47,7 +47,7 @@ def test_a_held_staircase_keeps_one_output_at_its_initial_level_and_steps_the_ot
 def test_every_level_of_a_held_staircase_is_a_feasible_steady_state():
     """scipy's least squares on f(x, u) = 0, g(x) = r from the documented steady state: a solution
     with the inputs inside their bounds (2 % margin), for every distinct level."""
-    plant, st, scen, _, _ = _held_scenario("three_tank", n=4)
+    plant, st, scen, _ = _held_scenario("three_tank", n=4)
     p = plant.nominal_params(1, torch.float64)
     x_ss, u_ss = plant.steady_state(1, torch.float64)
     lo_u, hi_u = np.array(plant.u_min), np.array(plant.u_max)

@@ -1483,6 +1483,15 @@ def _validate(
             params=shifted_params(plant, plain["plant"]["uncertain"], shift, ids),
             base_cold=base_cold,
         )
+    h_excess = None
+    if st.validate_held > 0:  # the same candidates on staircases that each hold one output
+        h_ids = torch.arange(st.validate_held) + _HELD_ENV_OFFSET
+        held = torch.arange(st.validate_held) % plant.n_y
+        h_scen = random_scenario(plant, lo, hi, st.validate_steps, seed, h_ids, st, held)
+        h_full = _run_candidates(
+            plain, plant, h_scen, h_ids, cands, st, tick, base_plain=base_plain, base_cold=base_cold
+        )[2]
+        h_excess = held_excess(h_full, held)
     C = len(names)
     if base_cold is not None:  # row 0: the configured network's cold start
         names.insert(0, "cold")
@@ -1491,23 +1500,7 @@ def _validate(
         C += 1
     fit, ratio, eligible = validation_fitness(ise, share, st.select_ise_tol, full, st.select_worst_tol)
     eligible &= fit <= 1.0 - st.select_min_gain
-    h_excess = None
-    if st.validate_held > 0:  # a veto: no output held worse than by the cold start
-        h_ids = torch.arange(st.validate_held) + _HELD_ENV_OFFSET
-        held = torch.arange(st.validate_held) % plant.n_y
-        h_scen = random_scenario(plant, lo, hi, st.validate_steps, seed, h_ids, st, held)
-        h_full = _run_candidates(
-            plain,
-            plant,
-            h_scen,
-            h_ids,
-            cands[1:] if base_cold is not None else cands,
-            st,
-            tick,
-            base_plain=base_plain,
-            base_cold=base_cold,
-        )[2]
-        h_excess = held_excess(h_full, held)
+    if h_excess is not None:
         eligible &= h_excess <= st.select_worst_tol
     if shifted is not None:  # a veto: no worse than the cold start with the parameters shifted either
         s_ise, s_share, s_full, _ = shifted
