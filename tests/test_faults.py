@@ -194,3 +194,38 @@ def test_a_stalled_network_is_restarted_at_todays_features_and_counted():
     )
     off.run(2)
     assert int(off.counters()["lm_resets"].sum()) == 0
+
+
+def test_a_restart_holds_the_input_even_when_the_initial_weights_do_not_vanish():
+    """A loop at rest stalls too: with nothing to improve every LM step is rejected and μ climbs to
+    mu_max. The restart must then leave the plant at rest. Initial output weights W0 ≠ 0 (a warm
+    start, or ``controller.weight_scale`` > 0) belong to Θ0's own centres; restarted with the
+    centres moved to C[n] and W0 kept, such a network stepped u at rest and knocked a settled level
+    off by 3e-4 to 7e-4 m (measured on this loop); the restart uses W = 0. Independent check: the
+    restarted network's output at the restart's features is u[n−1] to round-off, and the level
+    stays within the settled error (8e-8 m) afterwards."""
+    lm = LMConfig(stall_patience=20)
+    cfg = RKNNConfig(controller=ControllerConfig(lm=lm, weight_scale=0.05))
+    loop = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), cfg, batch=4)
+    ctrl = loop.controller
+    assert float(ctrl.theta_init[:, : ctrl.network.layout.R * ctrl.network.layout.S].abs().min()) > 0
+    tr = loop.run(600)
+    mu = tr.mu
+    restarts = ((mu[:, 1:] == lm.mu0) & (mu[:, :-1] >= lm.mu_max)).nonzero().tolist()
+    assert len(restarts) >= 3, f"expected the settled loops to stall and restart, got {restarts}"
+    for b, k in restarts:
+        k += 1  # the step whose μ shows the restart
+        settled = float((tr.r[b, k] - tr.y[b, k]).abs().max())
+        after = float((tr.r[b, k + 1 : k + 40] - tr.y[b, k + 1 : k + 40]).abs().max())
+        assert settled < 1e-6, f"env {b}: not at rest before the restart at step {k} ({settled:.2e} m)"
+        assert after < 1e-6, f"env {b}: the restart at step {k} moved the level by {after:.2e} m"
+    # the restart itself, on features away from Θ0's centres: the network holds the u it is given
+    lay = ctrl.network.layout
+    c = torch.cat(
+        [torch.full((4, lay.R), 0.4), torch.linspace(-0.5, 0.5, 4 * (lay.N - lay.R)).view(4, -1)], 1
+    )
+    c = c.to(ctrl.theta)
+    fresh = ctrl._restart_where(torch.ones(4, dtype=torch.bool), ctrl.theta.clone(), c)
+    torch.testing.assert_close(ctrl.network.control(fresh, c), c[:, : lay.R], rtol=0, atol=1e-15)
+    rho = fresh[:, lay.R * lay.S : lay.R * lay.S + lay.S * lay.N].view(4, lay.S, lay.N)
+    torch.testing.assert_close(rho.mean(1), c, rtol=0, atol=1e-12)  # the centres moved to C[n]

@@ -402,14 +402,21 @@ class RKNNController(ControllerBase):
         return self._restart_where(restart, theta, c), recover
 
     def _restart_where(self, restart: torch.Tensor, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        """Θ with the environments ``restart (B,)`` re-initialised: Θ0's weights and widths, the
-        centres moved so that their mean is the features ``c (B, N)`` (W = Θ0's, 0 by default: the
-        network then holds the u in ``c``); μ = μ0, ν = 2 there."""
+        """Θ with the environments ``restart (B,)`` re-initialised: Θ0's widths, the centres moved
+        so that their mean is the features ``c (B, N)``, and W = 0, so the network then holds the u
+        in ``c`` and the control stays continuous; μ = μ0, ν = 2 there.
+
+        Decision: W = 0 even where Θ0's is not (a warm start, ``controller.init``, or
+        ``controller.weight_scale`` > 0). Θ0's output weights belong to Θ0's centres: with the
+        centres moved they are another law, whose step at rest is not 0, and a stall is what a loop
+        at rest ends in (every LM step is rejected when there is nothing to improve, so μ climbs to
+        ``mu_max``). Measured on the three tanks: a warm-started network restarted with its own W
+        knocked a level that had rested for over 200 steps off by 5.8e-3 m (docs/decisions.md)."""
         st, lay = self.lm_state, self.network.layout
         w0, rho0, raw0 = lay.blocks(self.theta_init)
         rho0 = rho0.reshape(-1, lay.S, lay.N)
         rho = rho0 - rho0.mean(1, keepdim=True) + c.unsqueeze(1)
-        fresh = torch.cat([w0, rho.reshape(-1, lay.S * lay.N), raw0], 1)
+        fresh = torch.cat([torch.zeros_like(w0), rho.reshape(-1, lay.S * lay.N), raw0], 1)
         st.mu = torch.where(restart, self.mu0, st.mu)
         st.nu = torch.where(restart, torch.full_like(st.nu, 2.0), st.nu)
         return torch.where(restart.unsqueeze(-1), fresh, theta)
