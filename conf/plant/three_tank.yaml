@@ -21,8 +21,8 @@ constant:
   value: [0.25, 0.2]  # m
   steps: 400
 # Pretraining (docs/pretraining.md): the slowest open-loop time constant is about 170 s (steps);
-# holds of 40–100 steps never let a level settle, and a network fitted on them drove pump 1 into
-# a limit cycle on long holds. Holds of 40–800 steps in runs of 900 give the fit transients and
-# settled levels both.
+# holds of 40–100 steps never let a level settle, and a network fitted on them holds y2 worse
+# while y1 steps. Holds of 40–800 steps in runs of 900 give the fit transients and settled
+# levels both.
 pretrain_hold: [40, 800]
 pretrain_steps: 900

@@ -27,8 +27,8 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
      ``single_change``. The run lengths (``steps``, ``validate_steps``, ``hold_min``,
      ``hold_max``) are the plant's where the section leaves them null (:func:`resolve_run_lengths`):
      a fit that never sees a settled level (holds shorter than the plant's slowest open-loop time
-     constant, which the summary then notes) can fail where a level is held long — measured on
-     the three tanks, whose plant file sets holds of 40–800 steps in runs of 900.
+     constant, which the summary then notes) has learned transients only — on the three tanks,
+     whose plant file sets holds of 40–800 steps in runs of 900, it holds y2 worse while y1 steps.
    - randomised initial states: the steady state of another feasible random level (so an
      environment starts with a set-point step, like the three-tank staircase), the plant's
      documented steady state for a fraction ``nominal_start`` of the environments (where the
@@ -104,8 +104,8 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
    y2 while y1 steps; on the selection's other staircases every output moves, so a held output's
    coupling error — tiny beside a stepping output's ISE — is invisible there (measured: the
    three-tank fits the selection kept without it made y2's ISE on the paper's staircase 2.2–5.5×
-   the cold start's, and raise a held output's error here by 19 to 13 500 times the cold start's;
-   the CSTR's pass, docs/pretraining.md).
+   the cold start's, and raise a held output's error here to 3–75 times the cold start's; the
+   CSTR's pass, docs/pretraining.md).
 
    With ``validate_param_shift`` = s > 0 the same candidates run once more on the same staircases
    with the truth's uncertain parameters at centre ± s·half-width of their range in the plant's
@@ -1044,7 +1044,7 @@ def pretrain(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -
 def _hold_note(plant: Plant, st: PretrainSettings) -> str | None:
     """A line for the summary when the reference holds are all shorter than the plant's slowest
     open-loop time constant at its documented steady state: the fit then never sees a settled
-    level (on the three tanks such a fit drove a pump into a limit cycle on long holds,
+    level (on the three tanks such a fit holds y2 worse while y1 steps,
     docs/pretraining.md). None otherwise, or where the time constant cannot be computed."""
     try:
         tau = slowest_time_constant(plant, *plant.steady_state(1, torch.float64)) / plant.T_s
