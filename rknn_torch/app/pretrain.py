@@ -103,9 +103,9 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
    by more than ``select_worst_tol`` (:func:`held_excess`). The paper's three-tank staircases hold
    y2 while y1 steps; on the selection's other staircases every output moves, so a held output's
    coupling error — tiny beside a stepping output's ISE — is invisible there (measured: the
-   three-tank fits the selection kept without it made y2's ISE on the paper's staircase 2.2–5.5×
-   the cold start's, and raise a held output's error here to 3–75 times the cold start's; the
-   CSTR's pass, docs/pretraining.md).
+   three-tank fit the selection keeps without it makes y2's ISE on the paper's staircase 1.6×
+   the cold start's, and the fits raise a held output's error here to 3–75 times the cold
+   start's; the CSTR's pass, docs/pretraining.md).
 
    With ``validate_param_shift`` = s > 0 the same candidates run once more on the same staircases
    with the truth's uncertain parameters at centre ± s·half-width of their range in the plant's
