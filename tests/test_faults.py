@@ -159,7 +159,7 @@ def test_faults_can_target_chosen_environments():
 def test_a_stalled_network_is_restarted_at_todays_features_and_counted():
     """Numerical fault found by the soak: a network whose features lie far from every centre has
     ∂u/∂Θ ≈ 0, every LM step is rejected and μ sits at mu_max for good. After
-    ``lm.stall_patience`` steps there the environment restarts from Θ0 re-centred at C[n]."""
+    ``lm.stall_patience`` steps there the environment restarts from Θ0 re-centred at C[n], W = 0."""
     lm = LMConfig(stall_patience=20)
     cfg = RKNNConfig(controller=ControllerConfig(lm=lm))
     loop = closed_loop("three_tank", Case(), Constant((0.25, 0.2)), cfg, batch=2)
@@ -212,6 +212,7 @@ def test_a_restart_holds_the_input_even_when_the_initial_weights_do_not_vanish()
     tr = loop.run(600)
     mu = tr.mu
     restarts = ((mu[:, 1:] == lm.mu0) & (mu[:, :-1] >= lm.mu_max)).nonzero().tolist()
+    restarts = [(b, k) for b, k in restarts if k + 41 <= tr.y.shape[1]]  # a full window after each
     assert len(restarts) >= 3, f"expected the settled loops to stall and restart, got {restarts}"
     for b, k in restarts:
         k += 1  # the step whose μ shows the restart

@@ -22,7 +22,7 @@ constant:
   steps: 400
 # Pretraining (docs/pretraining.md): the slowest open-loop time constant is about 170 s (steps);
 # holds of 40–100 steps never let a level settle, and a network fitted on them holds y2 worse
-# while y1 steps. Holds of 40–800 steps in runs of 900 give the fit transients and settled
-# levels both.
+# while y1 steps than one fitted on 40–800-step holds in runs of 900 (ISE 2.57× against 1.61×
+# the cold start's), which give the fit transients and settled levels both.
 pretrain_hold: [40, 800]
 pretrain_steps: 900

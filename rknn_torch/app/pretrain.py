@@ -27,8 +27,9 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
      ``single_change``. The run lengths (``steps``, ``validate_steps``, ``hold_min``,
      ``hold_max``) are the plant's where the section leaves them null (:func:`resolve_run_lengths`):
      a fit that never sees a settled level (holds shorter than the plant's slowest open-loop time
-     constant, which the summary then notes) has learned transients only — on the three tanks,
-     whose plant file sets holds of 40–800 steps in runs of 900, it holds y2 worse while y1 steps.
+     constant, which the summary then notes) has learned transients only — on the three tanks it
+     holds y2 worse while y1 steps than a fit of 40–800-step holds in runs of 900, which their
+     plant file sets (ISE 2.57× against 1.61× the cold start's).
    - randomised initial states: the steady state of another feasible random level (so an
      environment starts with a set-point step, like the three-tank staircase), the plant's
      documented steady state for a fraction ``nominal_start`` of the environments (where the
@@ -1044,7 +1045,7 @@ def pretrain(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -
 def _hold_note(plant: Plant, st: PretrainSettings) -> str | None:
     """A line for the summary when the reference holds are all shorter than the plant's slowest
     open-loop time constant at its documented steady state: the fit then never sees a settled
-    level (on the three tanks such a fit holds y2 worse while y1 steps,
+    level (on the three tanks such a fit holds y2 worse while y1 steps than one of longer holds,
     docs/pretraining.md). None otherwise, or where the time constant cannot be computed."""
     try:
         tau = slowest_time_constant(plant, *plant.steady_state(1, torch.float64)) / plant.T_s

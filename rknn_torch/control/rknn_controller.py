@@ -362,8 +362,8 @@ class RKNNController(ControllerBase):
           wrecked by one huge near-Gauss–Newton step — and then every LM step is rejected and μ sits
           at ``mu_max`` for good: the network holds u[n−1] and δu alone controls. After
           ``lm.stall_patience`` consecutive steps at ``mu_max`` (counting only steps on which the LM
-          ran, ``active``) the environment restarts from its initial weights Θ0 with the centres
-          moved so that their mean is today's features C[n] and W = 0 (:meth:`_restart_where`: the
+          ran, ``active``) the environment restarts with Θ0's widths and centre pattern, the centres
+          moved so that their mean is today's features C[n], and W = 0 (:meth:`_restart_where`: the
           restarted network holds u[n−1], so the control stays continuous), μ = μ0, ν = 2; counted as
           ``lm_resets``.
         - **Non-finite objective**: where the K-step prediction itself is non-finite the LM cannot
