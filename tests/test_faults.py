@@ -208,7 +208,8 @@ def test_a_restart_holds_the_input_even_when_the_initial_weights_do_not_vanish()
     cfg = RKNNConfig(controller=ControllerConfig(lm=lm, weight_scale=0.05))
     loop = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), cfg, batch=4)
     ctrl = loop.controller
-    assert float(ctrl.theta_init[:, : ctrl.network.layout.R * ctrl.network.layout.S].abs().min()) > 0
+    lay = ctrl.network.layout
+    assert float(lay.blocks(ctrl.theta_init)[0].abs().min()) > 0  # W0 ≠ 0 everywhere
     tr = loop.run(600)
     mu = tr.mu
     restarts = ((mu[:, 1:] == lm.mu0) & (mu[:, :-1] >= lm.mu_max)).nonzero().tolist()
@@ -221,12 +222,11 @@ def test_a_restart_holds_the_input_even_when_the_initial_weights_do_not_vanish()
         assert settled < 1e-6, f"env {b}: not at rest before the restart at step {k} ({settled:.2e} m)"
         assert after < 1e-6, f"env {b}: the restart at step {k} moved the level by {after:.2e} m"
     # the restart itself, on features away from Θ0's centres: the network holds the u it is given
-    lay = ctrl.network.layout
     c = torch.cat(
         [torch.full((4, lay.R), 0.4), torch.linspace(-0.5, 0.5, 4 * (lay.N - lay.R)).view(4, -1)], 1
     )
     c = c.to(ctrl.theta)
     fresh = ctrl._restart_where(torch.ones(4, dtype=torch.bool), ctrl.theta.clone(), c)
     torch.testing.assert_close(ctrl.network.control(fresh, c), c[:, : lay.R], rtol=0, atol=1e-15)
-    rho = fresh[:, lay.R * lay.S : lay.R * lay.S + lay.S * lay.N].view(4, lay.S, lay.N)
+    rho = lay.split(fresh)[1]  # (4, S, N)
     torch.testing.assert_close(rho.mean(1), c, rtol=0, atol=1e-12)  # the centres moved to C[n]
