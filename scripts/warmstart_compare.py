@@ -17,6 +17,11 @@ pretraining with the defaults, ≤ 100 s a plant):
   random feasible operating points, three simultaneous multi-output steps, the first at the
   start and rated as change 1, seed 99; ``--heldout-seeds`` for other draws, a row each) — other
   references than the pretraining's and the paper's;
+- **other cold starts** (``--cold-seeds S …``): the rows again against the cold start a run of
+  seed S draws (its RBF centres; the noise streams stay the run's), one row per seed — a worst
+  environment of one cold draw can make a warm start look better or worse than it is
+  (``scripts/cold_spread.py``: how far two cold starts differ); ``--experiments`` with no names
+  runs the held-out staircase and the notes only;
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
 - **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
@@ -144,14 +149,26 @@ def _simulation(plant, plain, case, reference, theta0, ids, x0=None, u0=None) ->
 
 
 def side_by_side(
-    plant, cold_plain: dict, warm_plain: dict, case, reference, warm: torch.Tensor, B: int, x0=None, u0=None
+    plant,
+    cold_plain: dict,
+    warm_plain: dict,
+    case,
+    reference,
+    warm: torch.Tensor,
+    B: int,
+    x0=None,
+    u0=None,
+    cold_seed: int | None = None,
 ):
     """``(cold, warm)`` trajectories of B environments each, the same noise streams (environment
     ids 0…B−1 in both). The cold start is what a plain run of ``cold_plain`` (the configured
-    network, no ``controller.init``) draws; the warm start runs the checkpoint's network
-    (``warm_plain``, adopted). One loop of 2B environments when the networks agree, else two."""
+    network, no ``controller.init``) draws — with ``cold_seed``, what a run of that seed draws,
+    while the noise stays the one of ``warm_plain``'s seed; the warm start runs the checkpoint's
+    network (``warm_plain``, adopted). One loop of 2B environments when the networks agree, else
+    two."""
+    seed = int(cold_plain["seed"] if cold_seed is None else cold_seed)
     cold_sim, _, _ = build_simulation(
-        {**cold_plain, "batch": B, "controller": {**cold_plain["controller"], "init": None}}
+        {**cold_plain, "batch": B, "seed": seed, "controller": {**cold_plain["controller"], "init": None}}
     )
     cold = cold_sim.controller.theta
     steps = run_steps(warm_plain)
@@ -312,9 +329,11 @@ def heldout(
     batch: int = HELDOUT_BATCH,
     steps: int | None = None,
     runs: bool = False,
+    cold_seed: int | None = None,
 ):
     """The held-out staircase, cold against warm: :func:`compare`'s result, or with ``runs`` the
-    two trajectories, the constant stretches and the horizon (to compare them otherwise)."""
+    two trajectories, the constant stretches and the horizon (to compare them otherwise).
+    ``cold_seed``: the cold start a run of that seed draws (:func:`side_by_side`)."""
     import stress  # a sibling script: scripts/ is on the path
 
     x0, u0, ref, holds, hold, _, _ = stress.scenario(plant, batch, 3, 0.05, 4.0, seed, 100)
@@ -330,16 +349,17 @@ def heldout(
     }
     cold_cfg = {**cold_plain, "steps": cfg["steps"], "case": cfg["case"]}
     case = build_case(cfg["case"])
-    cold, warm_t = side_by_side(plant, cold_cfg, cfg, case, ref, warm, batch, x0, u0)
+    cold, warm_t = side_by_side(plant, cold_cfg, cfg, case, ref, warm, batch, x0, u0, cold_seed)
     if runs:
         return cold, warm_t, holds, int(cfg["controller"]["horizon"])
     lead = int(cfg["controller"]["horizon"])
     return compare(plant, cold, warm_t, holds, {}, lead, first_change=HELDOUT_FIRST_CHANGE)
 
 
-def limit_row(plant, cold_plain, cold, B, reference, t_grid, amps, exp) -> str:
-    """The table row of the zero-δu limit against the cold start, for one experiment."""
-    label = f"| {plant.name} | `{exp}`: zero-δu limit (K-step NMPC) |"
+def limit_row(plant, cold_plain, cold, B, reference, t_grid, amps, exp, against: str = "") -> str:
+    """The table row of the zero-δu limit against the cold start ``cold``, for one experiment
+    (``against``: which cold start, in the row's label)."""
+    label = f"| {plant.name} | `{exp}`: zero-δu limit (K-step NMPC{against}) |"
     if not limit_is_exact(plant, cold_plain):
         return f"{label} – | not the NMPC here (retarget or margin rows) | – | – | – |"
     lim = zero_du_limit(cold_plain, B)
@@ -371,10 +391,17 @@ def early_cell(res: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("overrides", nargs="*", help="Hydra overrides for every experiment")
+    ap.add_argument(
+        "overrides", nargs="*", help="Hydra overrides for every experiment (before the options, or after --)"
+    )
     ap.add_argument("--plants", nargs="+", default=list(PLANTS))
     ap.add_argument("--checkpoint", action="append", default=[], metavar="PLANT=PATH")
-    ap.add_argument("--experiments", nargs="+", default=None, help="default: the plant's (module docstring)")
+    ap.add_argument(
+        "--experiments",
+        nargs="*",
+        default=None,
+        help="default: the plant's (module docstring); none: only the held-out staircase and the notes",
+    )
     ap.add_argument("--batch", type=int, default=1, help="environments per start in each experiment")
     ap.add_argument("--out", type=Path, default=None, help="also write the Markdown here")
     ap.add_argument("--threads", type=int, default=1)
@@ -398,7 +425,18 @@ def main(argv: list[str] | None = None) -> int:
         metavar="KEY=VALUE",
         help="overrides of the pretraining it runs (repeatable)",
     )
+    ap.add_argument(
+        "--cold-seeds",
+        nargs="+",
+        type=int,
+        default=None,
+        metavar="SEED",
+        help="compare with the cold start each seed draws (its centres; the noise stays the run's): "
+        "a row per seed (default: the run's own cold start)",
+    )
     args = ap.parse_args(argv)
+    if args.cold_seeds is not None and len(set(args.cold_seeds)) < len(args.cold_seeds):
+        ap.error(f"--cold-seeds: distinct seeds, got {args.cold_seeds}")
     if args.steps is not None:
         args.overrides = [*args.overrides, f"steps={args.steps}"]
     torch.set_num_threads(args.threads)
@@ -408,6 +446,11 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|---|---|---|",
     ]
     notes = []
+    seeds = [None] if args.cold_seeds is None else args.cold_seeds
+
+    def against(cold_seed: int | None) -> str:
+        return "" if cold_seed is None else f", cold start of seed {cold_seed}"
+
     for name in args.plants:
         plant = make_plant(name)
         if name not in ckpts:
@@ -426,8 +469,8 @@ def main(argv: list[str] | None = None) -> int:
         if summary.get("verdict"):
             notes.append(f"{name}: {summary['verdict']}")
         warm = ck["theta"][:1]
-        exps = args.experiments or EXPERIMENTS.get(name, [])
-        for exp in exps:
+        exps = EXPERIMENTS.get(name, []) if args.experiments is None else args.experiments
+        for exp, cold_seed in ((e, s) for e in exps for s in seeds):
             cold_plain = compose_config([f"experiment={exp}", "logger=none", *args.overrides])
             plain = compose_config(
                 [f"experiment={exp}", "logger=none", f"controller.init={ckpts[name]}", *args.overrides]
@@ -440,7 +483,9 @@ def main(argv: list[str] | None = None) -> int:
                 {**plain, "batch": 1, "controller": {**plain["controller"], "init": None}}
             )[2]
             case = build_case(plain["case"])
-            cold, warm_t = side_by_side(plant, cold_plain, plain, case, reference, warm, args.batch)
+            cold, warm_t = side_by_side(
+                plant, cold_plain, plain, case, reference, warm, args.batch, cold_seed=cold_seed
+            )
             steps = cold.t.shape[0]
             t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
             amps = {n: law["amplitude"] for n, law in plain["case"]["param_laws"].items()}
@@ -449,22 +494,25 @@ def main(argv: list[str] | None = None) -> int:
             )
             early = early_cell(res)
             cells = " | ".join(worst_cells(res))
-            lines.append(f"| {name} | `{exp}` (B = {args.batch}) | {early} | {cells} |")
-            if not args.no_limit:
-                lines.append(limit_row(plant, cold_plain, cold, args.batch, reference, t_grid, amps, exp))
+            lines.append(f"| {name} | `{exp}` (B = {args.batch}{against(cold_seed)}) | {early} | {cells} |")
+            if not args.no_limit and cold_seed == seeds[0]:  # once, against the first cold start
+                lines.append(
+                    limit_row(
+                        plant, cold_plain, cold, args.batch, reference, t_grid, amps, exp, against(cold_seed)
+                    )
+                )
             print(f"{exp}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         plain = compose_config(
             [f"plant={name}", "logger=none", f"controller.init={ckpts[name]}", *args.overrides]
         )
         adopt_init_network(plain)
         cold_plain = compose_config([f"plant={name}", "logger=none", *args.overrides])
-        for hseed in args.heldout_seeds:
-            res = heldout(plant, cold_plain, plain, warm, seed=hseed, steps=args.steps)
+        for hseed, cold_seed in ((h, s) for h in args.heldout_seeds for s in seeds):
+            res = heldout(plant, cold_plain, plain, warm, seed=hseed, steps=args.steps, cold_seed=cold_seed)
             early = early_cell(res)
             cells = " | ".join(worst_cells(res))
-            lines.append(
-                f"| {name} | held-out staircase (stress draws, seed {hseed}, B = {HELDOUT_BATCH}) | {early} | {cells} |"
-            )
+            run = f"held-out staircase (stress draws, seed {hseed}, B = {HELDOUT_BATCH}{against(cold_seed)})"
+            lines.append(f"| {name} | {run} | {early} | {cells} |")
         if not args.no_limit and limit_is_exact(plant, cold_plain):
             nominal = compose_config(
                 [f"plant={name}", "case=nominal", "reference=staircase", "logger=none", *args.overrides]

@@ -248,3 +248,56 @@ def test_the_two_columns_hold_every_final_metric_and_nothing_else(scenario):
     assert tracking | other == final and not tracking & other
     assert tracking and other and all(k.startswith("outputs/") for k in tracking)
     assert any(k.startswith("params/") for k in other) is (scenario == "tts_uncertain")
+
+
+@pytest.mark.parametrize("exp", ["tts_nominal_staircase", "tts_noise_staircase"])
+def test_another_cold_seed_draws_that_runs_centres_and_keeps_the_noise(exp, monkeypatch):
+    """``side_by_side(…, cold_seed=S)``: the cold half starts from the weights a plain run of seed
+    S draws (a nominal run is then that run, step for step), on the noise of the run's own seed
+    (the measurement noise y_meas − y is the default comparison's); the warm half does not change."""
+    from rknn_torch.app.compose import compose_config
+    from rknn_torch.app.runner import build_case
+
+    plant = wc.make_plant("three_tank")
+    plain = compose_config([f"experiment={exp}", "logger=none", "steps=15"])
+    ref = build_simulation({**plain, "batch": 1})[2]
+    warm = build_simulation({**plain, "batch": 1, "seed": 7})[0].controller.theta.clone()
+    case = build_case(plain["case"])
+    seen = []  # the Θ0 each loop starts from
+    real = wc._simulation
+    monkeypatch.setattr(wc, "_simulation", lambda *a, **k: seen.append(a[4].clone()) or real(*a, **k))
+    c0, w0 = wc.side_by_side(plant, plain, plain, case, ref, warm, 2)
+    c3, w3 = wc.side_by_side(plant, plain, plain, case, ref, warm, 2, cold_seed=3)
+    alone = build_simulation({**plain, "batch": 2, "seed": 3})[0]
+    assert len(seen) == 2, "one loop of 2B environments each (one network)"
+    torch.testing.assert_close(seen[1][:2], alone.controller.theta, rtol=0, atol=0)
+    assert not torch.equal(seen[1][:2], seen[0][:2]), "seed 3 draws other centres"
+    assert torch.equal(seen[1][2:], seen[0][2:]), "the warm half starts from the checkpoint"
+    torch.testing.assert_close(c3.y_meas - c3.y, c0.y_meas - c0.y, rtol=0, atol=1e-15)  # y + n − y
+    for key in ("y", "u", "theta"):
+        assert torch.equal(getattr(w3, key), getattr(w0, key)), key
+    if exp == "tts_nominal_staircase":  # no noise: the cold half is the plain run of seed 3
+        run = alone.run(15)  # (a loop of another batch size: round-off may differ)
+        for key in ("y", "u", "du", "theta"):
+            torch.testing.assert_close(getattr(c3, key), getattr(run, key), rtol=1e-9, atol=1e-12)
+
+
+def test_the_script_gives_a_row_per_cold_seed_and_runs_only_the_heldout_staircase_when_told(tmp_path):
+    """``--experiments`` with no names and ``--cold-seeds 0 2``: two held-out rows, labelled with
+    their seed, the first the default comparison's (seed 0 is the run's own draw); a repeated seed
+    is refused."""
+    from rknn_torch.control import RKNNController
+
+    ckpt = tmp_path / "w.pt"
+    RKNNController("three_tank", seed=5).save_weights(ckpt)  # any weights of the default network
+    common = ["--plants", "three_tank", "--checkpoint", f"three_tank={ckpt}", "--steps", "20", "--no-limit"]
+    wc.main([*common, "--experiments", "--cold-seeds", "0", "2", "--out", str(tmp_path / "s.md")])
+    wc.main([*common, "--experiments", "--out", str(tmp_path / "d.md")])
+    rows = [r for r in (tmp_path / "s.md").read_text().splitlines() if r.startswith("| three_tank")]
+    plain = [r for r in (tmp_path / "d.md").read_text().splitlines() if r.startswith("| three_tank")]
+    assert len(rows) == 2 and len(plain) == 1 and all("held-out staircase" in r for r in rows + plain)
+    assert "cold start of seed 0" in rows[0] and "cold start of seed 2" in rows[1]
+    assert rows[0].replace(", cold start of seed 0", "") == plain[0], "seed 0: the default comparison"
+    assert rows[1].split("|")[3:] != rows[0].split("|")[3:], "another draw, other ratios"
+    with pytest.raises(SystemExit):
+        wc.main([*common, "--experiments", "--cold-seeds", "1", "1"])
