@@ -412,9 +412,10 @@ def test_no_warm_start_can_halve_the_three_tank_staircase_early_ise():
 
 def test_the_pi_start_gives_the_checkpoint_its_network_and_a_pi_candidate(tmp_path):
     """fit_start=pi (the default): the network grows to the plant's pretrain_neurons (Van de Vusse:
-    6) and gets e1, e2; two fits (from the cold start and from the PI law); the PI law itself is
-    a selection candidate beside the configured network's cold start (row 0) and the enlarged
-    network's; the checkpoint of a fit carries the network, and a run takes it."""
+    6) and gets e1, e2 (and the plant's preview errors); two fits (from the cold start and from the
+    PI law); the PI law itself is a selection candidate beside the configured network's cold start
+    (row 0) and the enlarged network's; the checkpoint of a fit carries the network, and a run
+    takes it."""
     path = pt.pretrain(compose_cfg("pretrain", TINY[:-1]), tmp_path / "sel", quiet=True)
     summary = json.loads((tmp_path / "sel" / "summary.json").read_text())
     assert [f["start"] for f in summary["rounds"][0]["fits"]] == ["cold", "pi"]
@@ -428,7 +429,8 @@ def test_the_pi_start_gives_the_checkpoint_its_network_and_a_pi_candidate(tmp_pa
         compose_cfg("pretrain", [*TINY[:-1], "pretrain.validate_batch=0"]), tmp_path, quiet=True
     )
     ck = torch.load(path, weights_only=False)
-    assert ck["neurons"] == 6 and list(ck["features"]) == [*VanDeVusse.features, "e1", "e2"]
+    pe = [f"pe{q}_{k}" for q in (1, 2) for k in range(1, 6)]  # the plant's pretrain_preview
+    assert ck["neurons"] == 6 and list(ck["features"]) == [*VanDeVusse.features, "e1", "e2", *pe]
     cfg = plain(compose_cfg("config", ["plant=van_de_vusse", "logger=none", f"controller.init={path}"]))
     loop, _, _ = build_simulation(cfg)
     assert loop.controller.network.layout.S == 6 and loop.controller.features.names == tuple(ck["features"])
@@ -441,12 +443,14 @@ def test_the_pi_start_gives_the_checkpoint_its_network_and_a_pi_candidate(tmp_pa
         ("cstr", "pretrain.preview_features=false", False),
         ("three_tank", None, False),
         ("three_tank", "pretrain.preview_features=true", True),
+        ("van_de_vusse", None, True),
     ],
 )
 def test_the_preview_errors_join_the_checkpoints_features_where_the_plant_or_the_setting_says(
     tmp_path, plant, override, preview
 ):
-    """``pretrain.preview_features`` (null: the plant's ``pretrain_preview``, true for the CSTR)
+    """``pretrain.preview_features`` (null: the plant's ``pretrain_preview``, true for the CSTR and
+    the Van de Vusse reactor)
     adds pe<q>_<k>, k = 1..K, to a PI-started checkpoint's network; a run that loads it builds
     them from the references ahead (its features reproduce r[n+k] − y[n] of its own trajectory)."""
     tiny = [f"plant={plant}", *TINY[1:-1], "pretrain.validate_batch=0"] + ([override] if override else [])

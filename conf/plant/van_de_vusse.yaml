@@ -20,8 +20,14 @@ sinusoid:
 constant:
   value: [1.0, 407.25]
   steps: 1000
-# pretraining (pretrain.fit_start=pi): six neurons — on the reactor's validation staircases the
-# selected fit lowered the early δu share to 0.71× the cold start's with six, 0.79× with four (a
-# PI pair per output), measured before the reactor's retarget; with it the selection refuses
-# every fit (the best, 0.72×, is 6 % worse in one validation environment) (docs/pretraining.md)
+# pretraining (pretrain.fit_start=pi): six neurons (with four the validation early δu share is
+# 0.35×, with six 0.31×) and the preview errors pe<q>_<k> among the features. Without the previews
+# the selection refuses every fit (the lowest validation δu share, 0.62×, is 15 % worse in one
+# validation environment) and the checkpoint is the cold start; with them it keeps the fit from the
+# PI law (no validation environment worse). Measured (scripts/warmstart_compare.py, B = 64): early
+# δu shares 0.31–0.54× the cold start's on the paper's staircases, no final tracking metric worse,
+# frozen network 0.19 % (the cold start's 5.56 %); but T's coupling error over one set-point change
+# 1.5× the cold start's, the sinusoid's and the uncertain case's late δu shares 5× and 50× (of 4e-4
+# or less), and on the held-out staircase inside the spread of the cold starts (docs/pretraining.md)
 pretrain_neurons: 6
+pretrain_preview: true

@@ -199,7 +199,8 @@ class PretrainSettings:
     # with fit_start=pi and controller.preview: also the preview errors pe<q>_<k> = r_q[n+k] − y_q[n],
     # k = 1..K, of every output (rknn_torch/control/features.py), so the network can see a
     # set-point change coming, as the K-step objective does; None → the plant's choice
-    # (``pretrain_preview`` in conf/plant/<plant>.yaml: true for the CSTR, docs/pretraining.md)
+    # (``pretrain_preview`` in conf/plant/<plant>.yaml: true for the CSTR and the Van de Vusse
+    # reactor, docs/pretraining.md)
     preview_features: bool | None = None
     # β of the fit's imitation term β·mean ‖u⁻ − u_box‖² (scaled inputs, u_box each sample's K-step
     # optimum over the input box), added to the pooled K-step loss; 0: the K-step loss alone. With
