@@ -22,6 +22,9 @@ pretraining with the defaults, ≤ 100 s a plant):
   environment of one cold draw can make a warm start look better or worse than it is
   (``scripts/cold_spread.py``: how far two cold starts differ); ``--experiments`` with no names
   runs the held-out staircase and the notes only;
+- **restarts**: a note wherever a warm environment's network restarted (a stall at rest, a
+  recovery, a retarget jump: ``RESTARTS``), from which on it goes on from W = 0 — a single
+  warm run can lose its weights so (docs/pretraining.md);
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
 - **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
@@ -235,6 +238,28 @@ def compare(
     out["tracking"] = worst_ratio(fc, fw, is_tracking)
     out["other"] = worst_ratio(fc, fw, is_other)
     return out
+
+
+#: the events after which an environment's network goes on from W = 0 (RKNNController._restart_where)
+RESTARTS = ("lm_resets", "recoveries", "retargets")
+
+
+def restarted(traj: Trajectory) -> torch.Tensor:
+    """``(B,)``: the environments whose network restarted at least once (a stall, a recovery from
+    a non-finite prediction or a retarget jump): a warm start gives its weights up there."""
+    n = sum(traj.counters[k] for k in RESTARTS if k in traj.counters)
+    return torch.as_tensor(n) > 0
+
+
+def restart_note(label: str, cold: Trajectory, warm: Trajectory) -> str | None:
+    """A note when a warm environment's network restarted (None if none did)."""
+    w, c = restarted(warm), restarted(cold)
+    if not bool(w.any()):
+        return None
+    return (
+        f"{label}: the network restarted (stall, recovery or retarget; W = 0 from then on) in "
+        f"{int(w.sum())} of {w.numel()} warm and {int(c.sum())} of {c.numel()} cold environments"
+    )
 
 
 def worst_ratio(cold: dict, warm: dict, keep) -> tuple[float, str] | None:
@@ -495,6 +520,8 @@ def main(argv: list[str] | None = None) -> int:
             early = early_cell(res)
             cells = " | ".join(worst_cells(res))
             lines.append(f"| {name} | `{exp}` (B = {args.batch}{against(cold_seed)}) | {early} | {cells} |")
+            note = restart_note(f"{name}, `{exp}` (B = {args.batch}{against(cold_seed)})", cold, warm_t)
+            notes += [note] if note else []
             if not args.no_limit and cold_seed == seeds[0]:  # once, against the first cold start
                 lines.append(
                     limit_row(
@@ -508,11 +535,16 @@ def main(argv: list[str] | None = None) -> int:
         adopt_init_network(plain)
         cold_plain = compose_config([f"plant={name}", "logger=none", *args.overrides])
         for hseed, cold_seed in ((h, s) for h in args.heldout_seeds for s in seeds):
-            res = heldout(plant, cold_plain, plain, warm, seed=hseed, steps=args.steps, cold_seed=cold_seed)
+            c, w, holds, lead = heldout(
+                plant, cold_plain, plain, warm, seed=hseed, steps=args.steps, runs=True, cold_seed=cold_seed
+            )
+            res = compare(plant, c, w, holds, {}, lead, first_change=HELDOUT_FIRST_CHANGE)
             early = early_cell(res)
             cells = " | ".join(worst_cells(res))
             run = f"held-out staircase (stress draws, seed {hseed}, B = {HELDOUT_BATCH}{against(cold_seed)})"
             lines.append(f"| {name} | {run} | {early} | {cells} |")
+            note = restart_note(f"{name}, {run}", c, w)
+            notes += [note] if note else []
         if not args.no_limit and limit_is_exact(plant, cold_plain):
             nominal = compose_config(
                 [f"plant={name}", "case=nominal", "reference=staircase", "logger=none", *args.overrides]

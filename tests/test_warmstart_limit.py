@@ -301,3 +301,29 @@ def test_the_script_gives_a_row_per_cold_seed_and_runs_only_the_heldout_staircas
     assert rows[1].split("|")[3:] != rows[0].split("|")[3:], "another draw, other ratios"
     with pytest.raises(SystemExit):
         wc.main([*common, "--experiments", "--cold-seeds", "1", "1"])
+
+
+def test_the_restart_note_counts_the_environments_whose_network_went_back_to_w_zero():
+    """A loop at rest with random initial output weights (W0 ≠ 0, as a warm start) stalls and
+    restarts with W = 0 (``controller.lm.stall_patience``): ``restarted`` must flag exactly the
+    environments whose W block is 0 at some step — which random weights never are otherwise — and
+    the note must count them; without restarts there is no note."""
+    from helpers import closed_loop
+
+    from rknn_torch.config import ControllerConfig, LMConfig, RKNNConfig
+    from rknn_torch.scenarios import Case, Constant
+
+    def run(patience: int):
+        cc = ControllerConfig(lm=LMConfig(stall_patience=patience), weight_scale=0.05)
+        loop = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), RKNNConfig(controller=cc), batch=4)
+        return loop.run(600), loop.controller.network.layout
+
+    tr, lay = run(20)
+    w_zero = torch.stack([(lay.blocks(tr.theta[:, k])[0] == 0).all(-1) for k in range(600)], 1).any(1)
+    assert bool(w_zero.any()), "the settled loops must stall and restart here"
+    assert torch.equal(wc.restarted(tr), w_zero)
+    calm, _ = run(0)  # no stall restarts
+    assert not bool(wc.restarted(calm).any())
+    note = wc.restart_note("x", calm, tr)
+    assert note is not None and f"in {int(w_zero.sum())} of 4 warm and 0 of 4 cold environments" in note
+    assert wc.restart_note("x", tr, calm) is None, "no note when no warm environment restarted"
