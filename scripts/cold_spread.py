@@ -31,17 +31,12 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
 import warmstart_compare as wc  # noqa: E402  (a sibling script: scripts/ is on the path)
+from warmstart_compare import cold_theta  # noqa: E402
 
 from rknn_torch.app.cli import emit_markdown  # noqa: E402
 from rknn_torch.app.compose import compose_config  # noqa: E402
 from rknn_torch.app.runner import build_case, build_simulation  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
-
-
-def cold_theta(plain: dict, batch: int, seed: int) -> torch.Tensor:
-    """The ``(batch, Z)`` cold start a plain run of ``plain`` with ``seed`` draws."""
-    cfg = {**plain, "batch": batch, "seed": seed, "controller": {**plain["controller"], "init": None}}
-    return build_simulation(cfg)[0].controller.theta.clone()
 
 
 def spread(plant, exp: str, seed: int, batch: int, overrides: list[str]) -> tuple[dict, dict]:
@@ -61,7 +56,7 @@ def heldout_spread(plant, seed: int, overrides: list[str], steps: int | None) ->
     """:func:`spread` on ``warmstart_compare``'s held-out staircase."""
     plain = compose_config([f"plant={plant.name}", "logger=none", "seed=0", *overrides])
     other = cold_theta(plain, wc.HELDOUT_BATCH, seed)
-    cold, again, holds, lead = wc.heldout(plant, plain, plain, other, steps=steps, runs=True)
+    cold, again, holds, lead = wc.heldout(plant, plain, plain, other, steps=steps)
     kw = {"first_change": wc.HELDOUT_FIRST_CHANGE}
     return wc.compare(plant, cold, again, holds, {}, lead, **kw), wc.compare(
         plant, again, cold, holds, {}, lead, **kw

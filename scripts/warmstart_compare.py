@@ -151,6 +151,12 @@ def _simulation(plant, plain, case, reference, theta0, ids, x0=None, u0=None) ->
     return Simulation(ctrl, case, reference, seed=int(plain["seed"]), env_ids=ids, **kw)
 
 
+def cold_theta(plain: dict, batch: int, seed: int) -> torch.Tensor:
+    """The ``(batch, Z)`` cold start a plain run of ``plain`` with ``seed`` draws."""
+    cfg = {**plain, "batch": batch, "seed": seed, "controller": {**plain["controller"], "init": None}}
+    return build_simulation(cfg)[0].controller.theta.clone()
+
+
 def side_by_side(
     plant,
     cold_plain: dict,
@@ -169,11 +175,7 @@ def side_by_side(
     while the noise stays the one of ``warm_plain``'s seed; the warm start runs the checkpoint's
     network (``warm_plain``, adopted). One loop of 2B environments when the networks agree, else
     two."""
-    seed = int(cold_plain["seed"] if cold_seed is None else cold_seed)
-    cold_sim, _, _ = build_simulation(
-        {**cold_plain, "batch": B, "seed": seed, "controller": {**cold_plain["controller"], "init": None}}
-    )
-    cold = cold_sim.controller.theta
+    cold = cold_theta(cold_plain, B, int(cold_plain["seed"] if cold_seed is None else cold_seed))
     steps = run_steps(warm_plain)
     per_env = isinstance(reference, torch.Tensor) and reference.dim() == 3  # per-environment references
     if _network(cold_plain) == _network(warm_plain):
@@ -353,11 +355,10 @@ def heldout(
     seed: int = 99,
     batch: int = HELDOUT_BATCH,
     steps: int | None = None,
-    runs: bool = False,
     cold_seed: int | None = None,
 ):
-    """The held-out staircase, cold against warm: :func:`compare`'s result, or with ``runs`` the
-    two trajectories, the constant stretches and the horizon (to compare them otherwise).
+    """The held-out staircase, cold against warm: the two trajectories, the constant stretches
+    and the horizon (for :func:`compare` with ``first_change=HELDOUT_FIRST_CHANGE``).
     ``cold_seed``: the cold start a run of that seed draws (:func:`side_by_side`)."""
     import stress  # a sibling script: scripts/ is on the path
 
@@ -375,10 +376,7 @@ def heldout(
     cold_cfg = {**cold_plain, "steps": cfg["steps"], "case": cfg["case"]}
     case = build_case(cfg["case"])
     cold, warm_t = side_by_side(plant, cold_cfg, cfg, case, ref, warm, batch, x0, u0, cold_seed)
-    if runs:
-        return cold, warm_t, holds, int(cfg["controller"]["horizon"])
-    lead = int(cfg["controller"]["horizon"])
-    return compare(plant, cold, warm_t, holds, {}, lead, first_change=HELDOUT_FIRST_CHANGE)
+    return cold, warm_t, holds, int(cfg["controller"]["horizon"])
 
 
 def limit_row(plant, cold_plain, cold, B, reference, t_grid, amps, exp, against: str = "") -> str:
@@ -519,8 +517,9 @@ def main(argv: list[str] | None = None) -> int:
             )
             early = early_cell(res)
             cells = " | ".join(worst_cells(res))
-            lines.append(f"| {name} | `{exp}` (B = {args.batch}{against(cold_seed)}) | {early} | {cells} |")
-            note = restart_note(f"{name}, `{exp}` (B = {args.batch}{against(cold_seed)})", cold, warm_t)
+            run = f"`{exp}` (B = {args.batch}{against(cold_seed)})"
+            lines.append(f"| {name} | {run} | {early} | {cells} |")
+            note = restart_note(f"{name}, {run}", cold, warm_t)
             notes += [note] if note else []
             if not args.no_limit and cold_seed == seeds[0]:  # once, against the first cold start
                 lines.append(
@@ -536,7 +535,7 @@ def main(argv: list[str] | None = None) -> int:
         cold_plain = compose_config([f"plant={name}", "logger=none", *args.overrides])
         for hseed, cold_seed in ((h, s) for h in args.heldout_seeds for s in seeds):
             c, w, holds, lead = heldout(
-                plant, cold_plain, plain, warm, seed=hseed, steps=args.steps, runs=True, cold_seed=cold_seed
+                plant, cold_plain, plain, warm, seed=hseed, steps=args.steps, cold_seed=cold_seed
             )
             res = compare(plant, c, w, holds, {}, lead, first_change=HELDOUT_FIRST_CHANGE)
             early = early_cell(res)
