@@ -63,6 +63,9 @@ class LMConfig:
     max_step: float = 1.0  # cap on ‖ΔΘ‖, scaled units (0 = none)
     # re-initialise an environment's network after μ has sat at mu_max for this many steps (0 = never)
     stall_patience: int = 200
+    # a stall over which max |δu| (scaled) stayed ≤ this is a loop at rest: Θ is kept and only μ, ν
+    # restart (counted in lm_rest_stalls); 0 = every stall restarts the network (rknn_controller)
+    stall_rest_du: float = 0.0
     # recover an environment whose objective has been non-finite this many steps in a row: back to its
     # last input with a finite prediction, the network restarted there (0 = never)
     nonfinite_patience: int = 3
@@ -87,6 +90,7 @@ class LMConfig:
         require(self.damping_floor >= 0, f"{prefix}.damping_floor", "≥ 0", self.damping_floor)
         require(0 <= self.accept_ratio < 1, f"{prefix}.accept_ratio", "in [0, 1)", self.accept_ratio)
         require(self.stall_patience >= 0, f"{prefix}.stall_patience", "≥ 0 (0 = never)", self.stall_patience)
+        require(self.stall_rest_du >= 0, f"{prefix}.stall_rest_du", "≥ 0 (0 = off)", self.stall_rest_du)
         require(
             self.nonfinite_patience >= 0,
             f"{prefix}.nonfinite_patience",
@@ -196,6 +200,13 @@ class ControllerConfig:
         _one_of(self.correction_order, f"{prefix}.correction_order", ("paper", "post"))
         _one_of(self.correction_bounds, f"{prefix}.correction_bounds", ("project", "clip"))
         self.lm.validate(f"{prefix}.lm")
+        require(
+            self.correction or self.lm.stall_rest_du == 0,
+            f"{prefix}.lm.stall_rest_du",
+            f"0 when {prefix}.correction is off (without δu a loop at rest cannot be told from a "
+            "network the LM cannot move)",
+            self.lm.stall_rest_du,
+        )
         self.retarget.validate(f"{prefix}.retarget")
         if plant is None:
             return

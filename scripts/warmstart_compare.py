@@ -334,7 +334,8 @@ def frozen(plant, network: dict, warm: torch.Tensor, steps: int | None = None) -
     cfg = compose_config([f"plant={plant.name}", "case=nominal", "reference=staircase", "logger=none"])
     cfg["controller"] = {**network, "init": None, "correction": False}
     cfg["controller"]["retarget"] = {**network["retarget"], "patience": 0}  # no jump to u_ss either
-    cfg["controller"]["lm"] = {**network["lm"], "epsilon": float("inf")}  # ε = ∞: no LM step, no δu
+    # ε = ∞: no LM step, no δu, so no stall (and stall_rest_du, which needs δu, has nothing to do)
+    cfg["controller"]["lm"] = {**network["lm"], "epsilon": float("inf"), "stall_rest_du": 0.0}
     _, _, reference = build_simulation(cfg)  # validates
     ctrl = RKNNController(plant, rknn_config(cfg), theta0=warm)
     sim = Simulation(ctrl, build_case(cfg["case"]), reference, seed=int(cfg["seed"]))

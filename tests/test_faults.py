@@ -230,3 +230,120 @@ def test_a_restart_holds_the_input_even_when_the_initial_weights_do_not_vanish()
     torch.testing.assert_close(ctrl.network.control(fresh, c), c[:, : lay.R], rtol=0, atol=1e-15)
     rho = lay.split(fresh)[1]  # (4, S, N)
     torch.testing.assert_close(rho.mean(1), c, rtol=0, atol=1e-12)  # the centres moved to C[n]
+
+
+REST = 1e-6  # controller.lm.stall_rest_du of the tests below (at-rest stall runs: |δu| 1e-12 to 1e-9)
+
+
+def _mu_restarts(tr, lm):
+    """(env, step) where μ went from mu_max back to μ0: a restart or a stall at rest."""
+    mu = tr.mu
+    hits = ((mu[:, 1:] == lm.mu0) & (mu[:, :-1] >= lm.mu_max)).nonzero().tolist()
+    return [(b, k + 1) for b, k in hits]
+
+
+def test_a_stall_at_rest_keeps_the_weights_with_stall_rest_du():
+    """``lm.stall_rest_du`` > 0: a loop at rest stalls (nothing to improve, every LM step rejected),
+    and where δu stayed below the tolerance over the whole stall run the network is what held the
+    input, so Θ is kept and only μ restarts (counted in ``lm_rest_stalls``). Independent checks from
+    the trajectory: at each μ restart the max |δu| over the preceding stall run decides whether Θ
+    is the previous step's (at rest; a restart moves the centres by O(1)) or was re-initialised (centres moved, W = 0); the
+    counters agree; the kept networks keep their W ≠ 0; and the levels stay settled."""
+    lm = LMConfig(stall_patience=20, stall_rest_du=REST)
+    cfg = RKNNConfig(controller=ControllerConfig(lm=lm, weight_scale=0.05))
+    loop = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), cfg, batch=4)
+    ctrl = loop.controller
+    lay = ctrl.network.layout
+    tr = loop.run(600)
+    events = _mu_restarts(tr, lm)
+    kept = restarted = 0
+    for b, k in events:
+        du_run = float(tr.du[b, k - lm.stall_patience + 1 : k + 1].abs().max())
+        if du_run <= REST:
+            kept += 1
+            # not re-initialised: at most an accepted LM step at mu_max (measured ≤ 1.4e-17)
+            step = float((tr.theta[b, k] - tr.theta[b, k - 1]).abs().max())
+            assert step < 1e-12, f"env {b}: Θ moved by {step:.2e} at the rest stall {k}"
+            assert float(lay.blocks(tr.theta[b, k : k + 1])[0].abs().min()) > 0, "W kept (≠ 0)"
+        else:
+            restarted += 1
+            assert float(lay.blocks(tr.theta[b, k : k + 1])[0].abs().max()) == 0, "a real restart: W = 0"
+    counters = loop.counters()
+    assert kept >= 3, f"expected the settled loops to stall at rest, got {events}"
+    assert int(counters["lm_rest_stalls"].sum()) == kept
+    assert int(counters["lm_resets"].sum()) == restarted
+    settled = (tr.r[:, -200:] - tr.y[:, -200:]).abs().max()
+    assert float(settled) < 1e-6, f"the levels left rest ({float(settled):.2e} m)"
+    # off (the default): the same loop restarts those networks (W = 0) and has no such counter
+    off = closed_loop(
+        "three_tank",
+        Case(),
+        Constant((0.2, 0.15)),
+        RKNNConfig(controller=ControllerConfig(lm=LMConfig(stall_patience=20), weight_scale=0.05)),
+        batch=4,
+    )
+    tr_off = off.run(600)
+    assert "lm_rest_stalls" not in off.counters()
+    assert int(off.counters()["lm_resets"].sum()) >= 3
+    b, k = _mu_restarts(tr_off, lm)[0]
+    assert float(lay.blocks(tr_off.theta[b, k : k + 1])[0].abs().max()) == 0
+
+
+def test_a_stuck_network_held_up_by_du_still_restarts_with_stall_rest_du():
+    """The soak's stall (features far from every centre, ψ ≈ 0) with ``lm.stall_rest_du`` on: δu
+    carries the control there (u⁺ holds its own last output), so the stall is not one at rest and
+    the network restarts at today's features, as with the option off."""
+    lm = LMConfig(stall_patience=20, stall_rest_du=REST)
+    loop = closed_loop(
+        "three_tank", Case(), Constant((0.25, 0.2)), RKNNConfig(controller=ControllerConfig(lm=lm)), batch=2
+    )
+    ctrl = loop.controller
+    loop.run(10)  # in the transient: δu over the stall run measured 5.3e-5 (at step 30: 4.9e-6)
+    lay = ctrl.network.layout
+    R, S, N = lay.R, lay.S, lay.N
+    theta = ctrl.theta.clone()
+    theta[1, R * S : R * S + S * N] += 1e3
+    theta[1, : R * S] = 0.7
+    ctrl.theta = theta
+    tr = loop.run(lm.stall_patience + 40)
+    counters = loop.counters()
+    assert int(counters["lm_resets"][1]) == 1 and int(counters["lm_rest_stalls"][1]) == 0
+    (k,) = [k for b, k in _mu_restarts(tr, lm) if b == 1]
+    assert float(tr.du[1, k - lm.stall_patience + 1 : k + 1].abs().max()) > 10 * REST  # δu did control
+    rho = ctrl.theta[1, R * S : R * S + S * N].view(S, N)
+    assert float(rho.abs().max()) < 10.0, "the centres are back where the features are"
+    assert float((tr.y[:, -20:] - tr.r[:, -20:]).abs().max()) < 5e-3
+
+
+def test_stall_rest_du_is_validated_and_its_state_resumes():
+    from rknn_torch.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"controller\.lm\.stall_rest_du: must be ≥ 0"):
+        ControllerConfig(lm=LMConfig(stall_rest_du=-1.0)).validate()
+    with pytest.raises(
+        ConfigError, match=r"controller\.lm\.stall_rest_du: must be 0 when controller\.correction"
+    ):
+        ControllerConfig(correction=False, lm=LMConfig(stall_rest_du=REST)).validate()
+    cfg = RKNNConfig(
+        controller=ControllerConfig(lm=LMConfig(stall_patience=20, stall_rest_du=REST), weight_scale=0.05)
+    )
+
+    def make():
+        return closed_loop("three_tank", Case(), Constant((0.2, 0.15)), cfg, batch=2)
+
+    a = make()
+    a.run(250)
+    state = a.state_dict()
+    rest_a = a.run(200)
+    b = make()
+    b.load_state_dict(state)
+    rest_b = b.run(200)
+    assert int(a.counters()["lm_rest_stalls"].sum()) > 0
+    assert torch.equal(rest_b.theta, rest_a.theta)
+    torch.testing.assert_close(b.counters()["lm_rest_stalls"], a.counters()["lm_rest_stalls"])
+    # a state saved without the option lacks the stall run's |δu|: refused, naming it
+    c = make()
+    legacy = c.controller.state_dict()
+    del legacy["lm_state"]["stall_du"]
+    with pytest.raises(ValueError, match=r"controller\.lm_state\.stall_du"):
+        c.controller.load_state_dict(legacy)

@@ -163,7 +163,9 @@ def test_a_run_takes_the_checkpoints_network_and_says_so(small_checkpoint, overr
         compose_cfg("config", ["logger=none", "steps=2", f"controller.init={small_checkpoint}", *overrides])
     )
     lines = adopt_init_network(cfg)
-    assert len(lines) == 1 and "the checkpoint's network replaces the configured one" in lines[0]
+    assert (
+        len([line for line in lines if "the checkpoint's network replaces the configured one" in line]) == 1
+    )
     ck = torch.load(small_checkpoint, weights_only=False)
     assert cfg["controller"]["neurons"] == ck["neurons"] and cfg["controller"]["features"] == list(
         ck["features"]
@@ -177,6 +179,26 @@ def test_a_run_takes_the_checkpoints_network_and_says_so(small_checkpoint, overr
         quiet=True,
     )
     assert "the checkpoint's network replaces the configured one" in (out / "run.log").read_text()
+
+
+def test_a_warm_start_is_told_how_to_keep_its_weights_through_a_stall_at_rest(tmp_path):
+    """A real warm start (not "warm start = cold start") with ``lm.stall_rest_du`` off gets one
+    line saying that a stall at rest gives the fitted weights up and which option keeps them; with
+    the option on, or with the stall restart off, the line is gone."""
+    names = ThreeTank.features
+    ctl = RKNNNetwork(2, 2 + len(names), neurons=2, T_c=1.0)
+    theta = torch.randn(1, ctl.Z, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    path = save_controller(tmp_path / "ck.pt", theta, "three_tank", names, 2, 2, 1.0)
+    hint = "controller.lm.stall_rest_du=1e-6 keeps them"
+
+    def lines(*extra):
+        return adopt_init_network(
+            plain(compose_cfg("config", ["logger=none", f"controller.init={path}", *extra]))
+        )
+
+    assert [line for line in lines() if hint in line] != []
+    assert not any(hint in line for line in lines("controller.lm.stall_rest_du=1e-6"))
+    assert not any(hint in line for line in lines("controller.lm.stall_patience=0"))
 
 
 def test_the_default_stays_the_cold_start():

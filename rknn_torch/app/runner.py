@@ -259,7 +259,8 @@ def adopt_init_network(cfg: dict) -> list[str]:
     """With ``controller.init``: the run takes the checkpoint's network — its neurons S and its
     features Ω (a pretraining may choose them per plant) — in place of ``controller.neurons`` and
     ``controller.features`` (``cfg`` is changed). Returns the lines that say so, and
-    "warm start = cold start" when the checkpoint's pretraining kept the cold start's weights."""
+    "warm start = cold start" when the checkpoint's pretraining kept the cold start's weights, or
+    else a hint where a stall at rest would give the fitted weights up (``lm.stall_rest_du`` off)."""
     init = cfg["controller"].get("init")
     if not init:
         return []
@@ -283,6 +284,14 @@ def adopt_init_network(cfg: dict) -> list[str]:
             f"controller.init: warm start = cold start ({init}: its pretraining found no weights "
             "better than the cold start's)"
         )
+    else:
+        lm = cc.get("lm") or {}
+        if lm.get("stall_patience", 1) > 0 and not lm.get("stall_rest_du", 0.0):
+            lines.append(
+                "controller.init: a stall at rest restarts the network with W = 0, which gives the "
+                "fitted weights up; controller.lm.stall_rest_du=1e-6 keeps them there "
+                "(docs/pretraining.md, 'A restart at rest')"
+            )
     return lines
 
 

@@ -56,6 +56,8 @@ class LMState:
     nonfinite: torch.Tensor = field(default=None)  # (B,) long, cumulative
     stall_run: torch.Tensor = field(default=None)  # (B,) long, consecutive steps with μ at mu_max
     resets: torch.Tensor = field(default=None)  # (B,) long, cumulative stall re-initialisations
+    stall_du: torch.Tensor = field(default=None)  # (B,) max |δu| over the current stall run (scaled)
+    rest_stalls: torch.Tensor = field(default=None)  # (B,) long, cumulative stalls at rest (Θ kept)
 
     @classmethod
     def new(cls, batch: int, cfg: LMConfig, dtype: torch.dtype, device) -> LMState:
@@ -67,6 +69,8 @@ class LMState:
             nonfinite=z.clone(),
             stall_run=z.clone(),
             resets=z.clone(),
+            stall_du=torch.zeros(batch, dtype=dtype, device=device),
+            rest_stalls=z.clone(),
         )
 
 

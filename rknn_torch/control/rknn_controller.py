@@ -316,7 +316,7 @@ class RKNNController(ControllerBase):
         du = torch.where(active.unsqueeze(-1), du, torch.zeros_like(du))
         self.skipped_lm += (~active).long()
         theta, recover = self._restart_stalled(
-            res.theta, c, (F > cc.lm.epsilon) & reading_ok, torch.isfinite(F)
+            res.theta, c, (F > cc.lm.epsilon) & reading_ok, torch.isfinite(F), du
         )
         u_star, u_nn = torch.clamp(res.u + du, 0.0, 1.0), res.u
         if recover is not None:  # back to the last input with a finite prediction (module docstring)
@@ -350,12 +350,18 @@ class RKNNController(ControllerBase):
         return correction(e, jm, cc.correction_reg)
 
     def _restart_stalled(
-        self, theta: torch.Tensor, c: torch.Tensor, active: torch.Tensor, finite: torch.Tensor
+        self,
+        theta: torch.Tensor,
+        c: torch.Tensor,
+        active: torch.Tensor,
+        finite: torch.Tensor,
+        du: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Re-initialise the networks that cannot go on; returns the weights to keep and the
-        environments recovering from a non-finite objective (None when recovery is off).
+        environments recovering from a non-finite objective (None when recovery is off). ``du (B, R)``
+        is this step's applied correction δu.
 
-        Two decisions (the paper is silent; docs/reliability.md):
+        Three decisions (the paper is silent; docs/reliability.md):
 
         - **Stall** (found by a 100 000-step soak): an environment's network can end where the LM
           cannot move it — its features far from every centre (ψ ≈ 0, so ∂u/∂Θ ≈ 0) or its weights
@@ -366,6 +372,16 @@ class RKNNController(ControllerBase):
           moved so that their mean is today's features C[n], and W = 0 (:meth:`_restart_where`: the
           restarted network holds u[n−1], so the control stays continuous), μ = μ0, ν = 2; counted as
           ``lm_resets``.
+        - **Stall at rest** (``lm.stall_rest_du`` > 0; off by default): a loop at rest stalls too —
+          with nothing left to improve every LM step is rejected — and there the network is not
+          broken: it is what holds the input. Where max |δu| over the whole stall run stayed
+          ≤ ``lm.stall_rest_du`` (δu did no control, so the network did), Θ is kept and only μ = μ0,
+          ν = 2 restart; counted as ``lm_rest_stalls``. A network that cannot move and is held up by
+          δu has |δu| of the input's offset (u⁺ holds its own last output), so it still restarts;
+          one at rest by chance stalls again once the set-point moves, and restarts then (so does
+          one stuck while its input sits at a bound, where the projected δu is 0). Measured
+          (docs/pretraining.md): stall runs at rest have |δu| of 4e-12 to 2e-9, transients 1e-5
+          and more.
         - **Non-finite objective**: where the K-step prediction itself is non-finite the LM cannot
           run (no step, μ unchanged), so a stall never shows; an input that made the prediction
           diverge would be held for good. After ``lm.nonfinite_patience`` consecutive non-finite
@@ -373,7 +389,7 @@ class RKNNController(ControllerBase):
           prediction (``u_good``), and its network restarts there as above; counted as
           ``recoveries`` (and each step as ``nonfinite_steps``).
 
-        No host sync: both are ``where`` over the batch, so the step stays sync-free
+        No host sync: all are ``where`` over the batch, so the step stays sync-free
         (``tests/test_controller.py`` checks that it reads no value back).
         """
         lm, st = self.config.controller.lm, self.lm_state
@@ -381,11 +397,22 @@ class RKNNController(ControllerBase):
             return theta, None
         restart = torch.zeros_like(active)
         if lm.stall_patience > 0:
-            run = torch.where(st.mu >= lm.mu_max, st.stall_run + 1, torch.zeros_like(st.stall_run))
+            pinned = st.mu >= lm.mu_max
+            run = torch.where(pinned, st.stall_run + 1, torch.zeros_like(st.stall_run))
             st.stall_run = torch.where(active, run, st.stall_run)
-            restart = st.stall_run >= lm.stall_patience
-            st.stall_run = torch.where(restart, torch.zeros_like(st.stall_run), st.stall_run)
-            st.resets += restart.long()
+            stall = st.stall_run >= lm.stall_patience
+            st.stall_run = torch.where(stall, torch.zeros_like(st.stall_run), st.stall_run)
+            if lm.stall_rest_du > 0:
+                du_max = torch.where(pinned, torch.maximum(st.stall_du, du.abs().amax(-1)), 0.0)
+                st.stall_du = torch.where(active, du_max, st.stall_du)
+                rest = stall & (st.stall_du <= lm.stall_rest_du)
+                st.stall_du = torch.where(stall, torch.zeros_like(st.stall_du), st.stall_du)
+                st.mu = torch.where(rest, self.mu0, st.mu)
+                st.nu = torch.where(rest, torch.full_like(st.nu, 2.0), st.nu)
+                st.rest_stalls += rest.long()
+                stall = stall & ~rest
+            st.resets += stall.long()
+            restart = stall
         recover = None
         if lm.nonfinite_patience > 0:
             self.nonfinite_run = torch.where(
@@ -422,6 +449,14 @@ class RKNNController(ControllerBase):
         return torch.where(restart.unsqueeze(-1), fresh, theta)
 
     # ---- bookkeeping -------------------------------------------------------------------------
+    @property
+    def _rest_stalls_on(self) -> bool:
+        return self.config.controller.lm.stall_rest_du > 0 and self.config.controller.lm.stall_patience > 0
+
+    @property
+    def _lm_state_names(self) -> tuple[str, ...]:
+        return (*_LM_STATE, "stall_du", "rest_stalls") if self._rest_stalls_on else _LM_STATE
+
     def counters(self) -> dict[str, torch.Tensor]:
         """Per-environment fault and event counters ``(B,)``."""
         return {
@@ -429,6 +464,7 @@ class RKNNController(ControllerBase):
             "lm_rejected": self.lm_state.rejected.clone(),
             "lm_nonfinite": self.lm_state.nonfinite.clone(),
             "lm_resets": self.lm_state.resets.clone(),
+            **({"lm_rest_stalls": self.lm_state.rest_stalls.clone()} if self._rest_stalls_on else {}),
             "lm_skipped": self.skipped_lm.clone(),
             "recoveries": self.recoveries.clone(),
             **({"retargets": self.retarget.count.clone()} if self.retarget is not None else {}),
@@ -438,7 +474,7 @@ class RKNNController(ControllerBase):
         """Everything the next step depends on: the observer, Θ, μ, u[n−1], the error history,
         the step counter and the counters (tensors cloned)."""
         out = super().state_dict()
-        out["lm_state"] = {a: getattr(self.lm_state, a).clone() for a in _LM_STATE}
+        out["lm_state"] = {a: getattr(self.lm_state, a).clone() for a in self._lm_state_names}
         if self.retarget is not None:
             out["retarget"] = self.retarget.state_dict()
         return out
@@ -447,7 +483,7 @@ class RKNNController(ControllerBase):
         if "lm_state" not in state:
             raise ValueError("controller state: no 'lm_state' section")
         super()._load_state(state)
-        load_attrs(self.lm_state, state["lm_state"], _LM_STATE, "controller.lm_state")
+        load_attrs(self.lm_state, state["lm_state"], self._lm_state_names, "controller.lm_state")
         if self.retarget is not None:
             if "retarget" not in state:
                 raise ValueError("controller state: no 'retarget' section")
