@@ -92,6 +92,12 @@ class LMConfig:
         require(self.stall_patience >= 0, f"{prefix}.stall_patience", "≥ 0 (0 = never)", self.stall_patience)
         require(self.stall_rest_du >= 0, f"{prefix}.stall_rest_du", "≥ 0 (0 = off)", self.stall_rest_du)
         require(
+            self.stall_patience > 0 or self.stall_rest_du == 0,
+            f"{prefix}.stall_rest_du",
+            f"0 when {prefix}.stall_patience = 0 (no stall is ever found)",
+            self.stall_rest_du,
+        )
+        require(
             self.nonfinite_patience >= 0,
             f"{prefix}.nonfinite_patience",
             "≥ 0 (0 = never)",

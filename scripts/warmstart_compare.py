@@ -24,7 +24,8 @@ pretraining with the defaults, ≤ 100 s a plant):
   runs the held-out staircase and the notes only;
 - **restarts**: a note wherever a warm environment's network restarted (a stall at rest, a
   recovery, a retarget jump: ``RESTARTS``), from which on it goes on from W = 0 — a single
-  warm run can lose its weights so (docs/pretraining.md);
+  warm run can lose its weights so (docs/pretraining.md); it counts the warm environments by
+  cause and, after a stall, names ``controller.lm.stall_rest_du``, which keeps Θ at a stall at rest;
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
 - **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
@@ -253,15 +254,32 @@ def restarted(traj: Trajectory) -> torch.Tensor:
     return torch.as_tensor(n) > 0
 
 
+#: the causes of a restart, as the note names them
+CAUSES = {"lm_resets": "stall", "recoveries": "recovery", "retargets": "retarget"}
+
+
 def restart_note(label: str, cold: Trajectory, warm: Trajectory) -> str | None:
-    """A note when a warm environment's network restarted (None if none did)."""
+    """A note when a warm environment's network restarted (None if none did): how many warm and
+    cold environments did, the warm ones by cause, and — where a warm network restarted at a stall
+    and the run had ``controller.lm.stall_rest_du`` off — the option that keeps Θ at a stall at
+    rest."""
     w, c = restarted(warm), restarted(cold)
     if not bool(w.any()):
         return None
-    return (
+    by = {
+        name: int((torch.as_tensor(warm.counters[k]) > 0).sum())
+        for k, name in CAUSES.items()
+        if k in warm.counters
+    }
+    causes = ", ".join(f"{name} {n}" for name, n in by.items() if n)
+    note = (
         f"{label}: the network restarted (stall, recovery or retarget; W = 0 from then on) in "
-        f"{int(w.sum())} of {w.numel()} warm and {int(c.sum())} of {c.numel()} cold environments"
+        f"{int(w.sum())} of {w.numel()} warm ({causes}) and {int(c.sum())} of {c.numel()} cold "
+        "environments"
     )
+    if by.get("stall") and "lm_rest_stalls" not in warm.counters:
+        note += "; `controller.lm.stall_rest_du=1e-6` keeps the weights where a stall is one at rest"
+    return note
 
 
 def worst_ratio(cold: dict, warm: dict, keep) -> tuple[float, str] | None:

@@ -315,6 +315,46 @@ def test_a_stuck_network_held_up_by_du_still_restarts_with_stall_rest_du():
     assert float((tr.y[:, -20:] - tr.r[:, -20:]).abs().max()) < 5e-3
 
 
+def test_a_stall_at_rest_is_decided_by_the_largest_du_over_the_whole_stall_run():
+    """``_restart_stalled`` driven directly, μ held at mu_max: the decision takes the largest
+    |δu| over the stall run's active steps — one large δu early in the run makes it a restart even
+    though the last steps' δu are tiny — and a step on which the LM did not run (``active`` False)
+    counts neither for the run nor for its δu."""
+    lm = LMConfig(stall_patience=5, stall_rest_du=REST)
+    loop = closed_loop(
+        "three_tank", Case(), Constant((0.2, 0.15)), RKNNConfig(controller=ControllerConfig(lm=lm)), batch=3
+    )
+    ctrl = loop.controller
+    loop.run(2)
+    st, lay = ctrl.lm_state, ctrl.network.layout
+    theta = ctrl.theta.clone()
+    c = torch.full((3, lay.N), 0.3, dtype=theta.dtype)
+    finite = torch.ones(3, dtype=torch.bool)
+    st.mu = torch.full_like(st.mu, lm.mu_max)
+    st.stall_run = torch.zeros_like(st.stall_run)
+    st.stall_du = torch.zeros_like(st.stall_du)
+    st.resets, st.rest_stalls = torch.zeros_like(st.resets), torch.zeros_like(st.rest_stalls)
+    # env 0: tiny δu throughout; env 1: a large δu on the first step; env 2: the large δu on a
+    # step where the LM did not run, which must not count (so its run is one step longer)
+    for n in range(6):
+        du = torch.full((3, 2), 1e-9, dtype=theta.dtype)
+        active = torch.ones(3, dtype=torch.bool)
+        if n == 0:
+            du[1, 0] = du[2, 1] = 1e-3
+            active[2] = False
+        with torch.inference_mode():  # as in the loop (its state tensors are inference tensors)
+            out, _ = ctrl._restart_stalled(theta, c, active, finite, du)
+        if n == 4:  # the 5th active step of envs 0 and 1
+            assert st.rest_stalls.tolist() == [1, 0, 0] and st.resets.tolist() == [0, 1, 0]
+            assert torch.equal(out[0], theta[0]) and not torch.equal(out[1], theta[1])
+            assert float(st.mu[0]) == lm.mu0 and float(st.mu[1]) == lm.mu0
+            st.mu = torch.full_like(st.mu, lm.mu_max)
+        theta = out
+    assert st.rest_stalls.tolist() == [1, 0, 1] and st.resets.tolist() == [0, 1, 0], (
+        "env 2: at rest, a step later"
+    )
+
+
 def test_stall_rest_du_is_validated_and_its_state_resumes():
     from rknn_torch.config import ConfigError
 
@@ -324,6 +364,10 @@ def test_stall_rest_du_is_validated_and_its_state_resumes():
         ConfigError, match=r"controller\.lm\.stall_rest_du: must be 0 when controller\.correction"
     ):
         ControllerConfig(correction=False, lm=LMConfig(stall_rest_du=REST)).validate()
+    with pytest.raises(
+        ConfigError, match=r"stall_rest_du: must be 0 when controller\.lm\.stall_patience = 0"
+    ):
+        ControllerConfig(lm=LMConfig(stall_patience=0, stall_rest_du=REST)).validate()
     cfg = RKNNConfig(
         controller=ControllerConfig(lm=LMConfig(stall_patience=20, stall_rest_du=REST), weight_scale=0.05)
     )
@@ -332,13 +376,17 @@ def test_stall_rest_du_is_validated_and_its_state_resumes():
         return closed_loop("three_tank", Case(), Constant((0.2, 0.15)), cfg, batch=2)
 
     a = make()
-    a.run(250)
+    a.run(660)  # measured: stalls at rest at steps 349 and 619, the next one's run under way, at 668
     state = a.state_dict()
-    rest_a = a.run(200)
+    before = a.counters()["lm_rest_stalls"].clone()
+    saved_du = a.controller.lm_state.stall_du.clone()
+    rest_a = a.run(100)
     b = make()
     b.load_state_dict(state)
-    rest_b = b.run(200)
-    assert int(a.counters()["lm_rest_stalls"].sum()) > 0
+    assert torch.equal(b.controller.lm_state.stall_du, saved_du) and bool((saved_du > 0).any())
+    assert torch.equal(b.counters()["lm_rest_stalls"], before) and int(before.sum()) > 0
+    rest_b = b.run(100)
+    assert int(a.counters()["lm_rest_stalls"].sum()) > int(before.sum()), "a stall at rest after the save too"
     assert torch.equal(rest_b.theta, rest_a.theta)
     torch.testing.assert_close(b.counters()["lm_rest_stalls"], a.counters()["lm_rest_stalls"])
     # a state saved without the option lacks the stall run's |δu|: refused, naming it

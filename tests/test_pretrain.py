@@ -199,6 +199,7 @@ def test_a_warm_start_is_told_how_to_keep_its_weights_through_a_stall_at_rest(tm
     assert [line for line in lines() if hint in line] != []
     assert not any(hint in line for line in lines("controller.lm.stall_rest_du=1e-6"))
     assert not any(hint in line for line in lines("controller.lm.stall_patience=0"))
+    assert not any(hint in line for line in lines("controller.correction=false")), "the option needs δu"
 
 
 def test_the_default_stays_the_cold_start():

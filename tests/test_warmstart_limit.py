@@ -325,5 +325,14 @@ def test_the_restart_note_counts_the_environments_whose_network_went_back_to_w_z
     calm, _ = run(0)  # no stall restarts
     assert not bool(wc.restarted(calm).any())
     note = wc.restart_note("x", calm, tr)
-    assert note is not None and f"in {int(w_zero.sum())} of 4 warm and 0 of 4 cold environments" in note
+    n = int(w_zero.sum())
+    assert note is not None and f"in {n} of 4 warm (stall {n}) and 0 of 4 cold environments" in note
+    assert "controller.lm.stall_rest_du=1e-6" in note, "the option that keeps Θ at a stall at rest"
     assert wc.restart_note("x", tr, calm) is None, "no note when no warm environment restarted"
+    # with the option on, these stalls at rest keep Θ: no restart, no note
+    cc = ControllerConfig(lm=LMConfig(stall_patience=20, stall_rest_du=1e-6), weight_scale=0.05)
+    kept = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), RKNNConfig(controller=cc), batch=4).run(
+        600
+    )
+    assert int(kept.counters["lm_rest_stalls"].sum()) >= n and not bool(wc.restarted(kept).any())
+    assert wc.restart_note("x", tr, kept) is None

@@ -284,7 +284,7 @@ def adopt_init_network(cfg: dict) -> list[str]:
             f"controller.init: warm start = cold start ({init}: its pretraining found no weights "
             "better than the cold start's)"
         )
-    else:
+    elif ck["plant"] == plant and cc.get("correction", True):  # the option needs δu
         lm = cc.get("lm") or {}
         if lm.get("stall_patience", 1) > 0 and not lm.get("stall_rest_du", 0.0):
             lines.append(

@@ -379,9 +379,13 @@ class RKNNController(ControllerBase):
           ν = 2 restart; counted as ``lm_rest_stalls``. A network that cannot move and is held up by
           δu has |δu| of the input's offset (u⁺ holds its own last output), so it still restarts;
           one at rest by chance stalls again once the set-point moves, and restarts then (so does
-          one stuck while its input sits at a bound, where the projected δu is 0). Measured
-          (docs/pretraining.md): stall runs at rest have |δu| of 4e-12 to 2e-9, transients 1e-5
-          and more.
+          one stuck while its input sits at a bound, where the projected δu is 0). μ = μ0 as after
+          any stall: at rest it climbs back to ``mu_max`` within a few rejected steps, so the reset
+          matters only where the set-point moves soon after, and there the LM can adapt at once.
+          Measured: stall runs at rest have |δu| of 4e-12 to 2e-9 on the reactor
+          (docs/pretraining.md) and 1e-17 to 2e-14 on the three tanks; a stuck three-tank network
+          in its transient 5e-5 (``tests/test_faults.py``). A retarget jump on the step of a stall
+          at rest restarts the network all the same (it is counted in both).
         - **Non-finite objective**: where the K-step prediction itself is non-finite the LM cannot
           run (no step, μ unchanged), so a stall never shows; an input that made the prediction
           diverge would be held for good. After ``lm.nonfinite_patience`` consecutive non-finite
