@@ -156,6 +156,18 @@ def test_faults_can_target_chosen_environments():
     assert loop.counters()["measurement_faults"].tolist() == [0, 5, 0]
 
 
+def _kill_network(ctrl, b: int) -> tuple[int, int, int]:
+    """Environment ``b``'s network stuck as the soak found it: centres 1e3 away (ψ = 0), non-zero
+    output weights. Returns the layout's (R, S, N)."""
+    lay = ctrl.network.layout
+    R, S, N = lay.R, lay.S, lay.N
+    theta = ctrl.theta.clone()
+    theta[b, R * S : R * S + S * N] += 1e3
+    theta[b, : R * S] = 0.7
+    ctrl.theta = theta
+    return R, S, N
+
+
 def test_a_stalled_network_is_restarted_at_todays_features_and_counted():
     """Numerical fault found by the soak: a network whose features lie far from every centre has
     ∂u/∂Θ ≈ 0, every LM step is rejected and μ sits at mu_max for good. After
@@ -165,13 +177,7 @@ def test_a_stalled_network_is_restarted_at_todays_features_and_counted():
     loop = closed_loop("three_tank", Case(), Constant((0.25, 0.2)), cfg, batch=2)
     ctrl = loop.controller
     loop.run(30)
-    lay = ctrl.network.layout
-    R, S, N = lay.R, lay.S, lay.N
-    # kill environment 1's network: centres 1e3 away (ψ = 0), non-zero output weights
-    theta = ctrl.theta.clone()
-    theta[1, R * S : R * S + S * N] += 1e3
-    theta[1, : R * S] = 0.7
-    ctrl.theta = theta
+    R, S, N = _kill_network(ctrl, 1)
     before = ctrl.theta[0].clone()
     tr = loop.run(lm.stall_patience + 40)
     counters = loop.counters()
@@ -299,12 +305,7 @@ def test_a_stuck_network_held_up_by_du_still_restarts_with_stall_rest_du():
     )
     ctrl = loop.controller
     loop.run(10)  # in the transient: δu over the stall run measured 5.3e-5 (at step 30: 4.9e-6)
-    lay = ctrl.network.layout
-    R, S, N = lay.R, lay.S, lay.N
-    theta = ctrl.theta.clone()
-    theta[1, R * S : R * S + S * N] += 1e3
-    theta[1, : R * S] = 0.7
-    ctrl.theta = theta
+    R, S, N = _kill_network(ctrl, 1)
     tr = loop.run(lm.stall_patience + 40)
     counters = loop.counters()
     assert int(counters["lm_resets"][1]) == 1 and int(counters["lm_rest_stalls"][1]) == 0
