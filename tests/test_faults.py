@@ -238,7 +238,9 @@ def test_a_restart_holds_the_input_even_when_the_initial_weights_do_not_vanish()
     torch.testing.assert_close(rho.mean(1), c, rtol=0, atol=1e-12)  # the centres moved to C[n]
 
 
-REST = 1e-6  # controller.lm.stall_rest_du of the tests below (at-rest stall runs: |δu| 1e-12 to 1e-9)
+# controller.lm.stall_rest_du of the tests below; stall runs at rest measured |δu| 1e-17 to 2e-14
+# on these three-tank loops, 4e-12 to 2e-9 on the reactor's staircase
+REST = 1e-6
 
 
 def _mu_restarts(tr, lm):
@@ -251,10 +253,10 @@ def _mu_restarts(tr, lm):
 def test_a_stall_at_rest_keeps_the_weights_with_stall_rest_du():
     """``lm.stall_rest_du`` > 0: a loop at rest stalls (nothing to improve, every LM step rejected),
     and where δu stayed below the tolerance over the whole stall run the network is what held the
-    input, so Θ is kept and only μ restarts (counted in ``lm_rest_stalls``). Independent checks from
-    the trajectory: at each μ restart the max |δu| over the preceding stall run decides whether Θ
-    is the previous step's (at rest; a restart moves the centres by O(1)) or was re-initialised (centres moved, W = 0); the
-    counters agree; the kept networks keep their W ≠ 0; and the levels stay settled."""
+    input, so Θ is kept and only μ and ν restart (counted in ``lm_rest_stalls``). Independent
+    checks from the trajectory: at each μ restart the max |δu| over the preceding stall run decides
+    whether Θ is the previous step's (at rest) or was re-initialised (centres moved by O(1),
+    W = 0); the counters agree; the kept networks keep their W ≠ 0; and the levels stay settled."""
     lm = LMConfig(stall_patience=20, stall_rest_du=REST)
     cfg = RKNNConfig(controller=ControllerConfig(lm=lm, weight_scale=0.05))
     loop = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), cfg, batch=4)
