@@ -14,7 +14,7 @@ from helpers import closed_loop
 from scipy import stats
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from rknn_torch.config import ModelConfig, RKNNConfig
+from rknn_torch.config import ControllerConfig, LMConfig, ModelConfig, RKNNConfig
 from rknn_torch.control.rbf import SIGMA_MIN
 from rknn_torch.noise import counter_normal
 from rknn_torch.scenarios import Case, Constant, SinusoidalLaw, Staircase
@@ -258,18 +258,20 @@ class _SyncSpy(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
+@pytest.mark.parametrize("rest_du", [0.0, 1e-6], ids=["stall-restart", "stall-rest-du"])
 @pytest.mark.parametrize("plant", sorted(NOISE_CASES))
-def test_a_step_reads_no_value_back_to_the_host(plant):
+def test_a_step_reads_no_value_back_to_the_host(plant, rest_du):
     """No host-device syncs in a step, so device=cuda runs it without stalls. Checked on the CPU
-    through the dispatcher: a step (EKF, estimator, features, δu, LM with its stall restart,
-    guards, a NaN reading and an actuator fault, the true plant) dispatches none of the ops that
-    read a value back."""
+    through the dispatcher: a step (EKF, estimator, features, δu, LM with its stall restart — and
+    with ``lm.stall_rest_du`` on, its stall-at-rest branch — guards, a NaN reading and an actuator
+    fault, the true plant) dispatches none of the ops that read a value back."""
     case, ref = NOISE_CASES[plant]
     faults = [
         {"kind": "nan", "start": 2, "length": 2, "envs": (1,)},
         {"kind": "stuck", "start": 3, "length": 2, "channel": 0},
     ]
-    loop = closed_loop(plant, case, ref, batch=3, seed=5, faults=faults)
+    cfg = RKNNConfig(controller=ControllerConfig(lm=LMConfig(stall_rest_du=rest_du)))
+    loop = closed_loop(plant, case, ref, cfg, batch=3, seed=5, faults=faults)
     r_grid = loop.reference_grid(8)
     loop.step(r_grid, {})  # the first step has its own set-up
     with _SyncSpy() as spy:
