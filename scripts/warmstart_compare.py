@@ -26,6 +26,7 @@ pretraining with the defaults, ≤ 100 s a plant):
   recovery, a retarget jump: ``RESTARTS``), from which on it goes on from W = 0 — a single
   warm run can lose its weights so (docs/pretraining.md); it counts the warm environments by
   cause and, after a stall, names ``controller.lm.stall_rest_du``, which keeps Θ at a stall at rest;
+  with that option on, a second note counts the stalls at rest that kept the weights;
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
 - **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
@@ -280,6 +281,23 @@ def restart_note(label: str, cold: Trajectory, warm: Trajectory) -> str | None:
     if by.get("stall") and "lm_rest_stalls" not in warm.counters:
         note += "; `controller.lm.stall_rest_du=1e-6` keeps the weights where a stall is one at rest"
     return note
+
+
+def rest_stall_note(label: str, cold: Trajectory, warm: Trajectory) -> str | None:
+    """With ``controller.lm.stall_rest_du`` on: a note counting the environments where a stall at
+    rest kept the weights (``lm_rest_stalls``), warm and cold; None where the option is off or
+    no warm environment had one."""
+    if "lm_rest_stalls" not in warm.counters:
+        return None
+    w = torch.as_tensor(warm.counters["lm_rest_stalls"])
+    c = torch.as_tensor(cold.counters.get("lm_rest_stalls", torch.zeros_like(w)))
+    if not bool((w > 0).any()):
+        return None
+    return (
+        f"{label}: stalls at rest kept the weights (controller.lm.stall_rest_du) {int(w.sum())} times in "
+        f"{int((w > 0).sum())} of {w.numel()} warm environments, {int(c.sum())} times in "
+        f"{int((c > 0).sum())} of {c.numel()} cold ones"
+    )
 
 
 def worst_ratio(cold: dict, warm: dict, keep) -> tuple[float, str] | None:
@@ -538,8 +556,14 @@ def main(argv: list[str] | None = None) -> int:
             cells = " | ".join(worst_cells(res))
             run = f"`{exp}` (B = {args.batch}{against(cold_seed)})"
             lines.append(f"| {name} | {run} | {early} | {cells} |")
-            note = restart_note(f"{name}, {run}", cold, warm_t)
-            notes += [note] if note else []
+            notes += [
+                n
+                for n in (
+                    restart_note(f"{name}, {run}", cold, warm_t),
+                    rest_stall_note(f"{name}, {run}", cold, warm_t),
+                )
+                if n
+            ]
             if not args.no_limit and cold_seed == seeds[0]:  # once, against the first cold start
                 lines.append(
                     limit_row(
@@ -561,8 +585,11 @@ def main(argv: list[str] | None = None) -> int:
             cells = " | ".join(worst_cells(res))
             run = f"held-out staircase (stress draws, seed {hseed}, B = {HELDOUT_BATCH}{against(cold_seed)})"
             lines.append(f"| {name} | {run} | {early} | {cells} |")
-            note = restart_note(f"{name}, {run}", c, w)
-            notes += [note] if note else []
+            notes += [
+                n
+                for n in (restart_note(f"{name}, {run}", c, w), rest_stall_note(f"{name}, {run}", c, w))
+                if n
+            ]
         if not args.no_limit and limit_is_exact(plant, cold_plain):
             nominal = compose_config(
                 [f"plant={name}", "case=nominal", "reference=staircase", "logger=none", *args.overrides]

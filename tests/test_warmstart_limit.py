@@ -336,3 +336,8 @@ def test_the_restart_note_counts_the_environments_whose_network_went_back_to_w_z
     )
     assert int(kept.counters["lm_rest_stalls"].sum()) >= n and not bool(wc.restarted(kept).any())
     assert wc.restart_note("x", tr, kept) is None
+    rests = kept.counters["lm_rest_stalls"]
+    note = wc.rest_stall_note("x", tr, kept)
+    assert note is not None and f"{int(rests.sum())} times in {int((rests > 0).sum())} of 4 warm" in note
+    assert "0 times in 0 of 4 cold" in note, "the cold half ran without the option: no such stalls"
+    assert wc.rest_stall_note("x", kept, tr) is None, "option off in the warm half: no note"
