@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from rknn_torch.config import RKNNConfig
@@ -81,3 +83,19 @@ def synthetic_trajectory(y, r, u, u_nn, du) -> Trajectory:
         times_ms={k: torch.zeros(T, dtype=dt) for k in (*OPERATIONS, "plant")},
         counters={"nonfinite_steps": torch.zeros(B, dtype=torch.long)},
     )
+
+
+@functools.cache
+def settled_three_tank(rest_du: float = 0.0) -> tuple[Simulation, Trajectory]:
+    """The three tanks held at their steady state r = (0.2, 0.15) m for 600 steps, 4 environments
+    with random initial output weights (``controller.weight_scale`` = 0.05, W0 ≠ 0 as a warm start)
+    and ``lm.stall_patience`` = 20, so the settled loops stall at rest several times; with
+    ``lm.stall_rest_du`` = ``rest_du``. ``(loop, trajectory)``, run once per test session and
+    shared: read it, do not step it."""
+    from rknn_torch.config import ControllerConfig, LMConfig
+    from rknn_torch.scenarios import Constant
+
+    lm = LMConfig(stall_patience=20, stall_rest_du=rest_du)
+    cfg = RKNNConfig(controller=ControllerConfig(lm=lm, weight_scale=0.05))
+    loop = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), cfg, batch=4)
+    return loop, loop.run(600)

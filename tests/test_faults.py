@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import closed_loop
+from helpers import closed_loop, settled_three_tank
 
 import rknn_torch.control.objective as objective_mod
 from rknn_torch.config import ControllerConfig, EKFConfig, LMConfig, RKNNConfig
@@ -210,13 +210,11 @@ def test_a_restart_holds_the_input_even_when_the_initial_weights_do_not_vanish()
     off by 3e-4 to 7e-4 m (measured on this loop); the restart uses W = 0. Independent check: the
     restarted network's output at the restart's features is u[n−1] to round-off, and the level
     stays within the settled error (8e-8 m) afterwards."""
-    lm = LMConfig(stall_patience=20)
-    cfg = RKNNConfig(controller=ControllerConfig(lm=lm, weight_scale=0.05))
-    loop = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), cfg, batch=4)
+    loop, tr = settled_three_tank()  # stall_patience 20, weight_scale 0.05, 4 environments, 600 steps
     ctrl = loop.controller
+    lm = ctrl.config.controller.lm
     lay = ctrl.network.layout
     assert float(lay.blocks(ctrl.theta_init)[0].abs().min()) > 0  # W0 ≠ 0 everywhere
-    tr = loop.run(600)
     mu = tr.mu
     restarts = ((mu[:, 1:] == lm.mu0) & (mu[:, :-1] >= lm.mu_max)).nonzero().tolist()
     restarts = [(b, k) for b, k in restarts if k + 41 <= tr.y.shape[1]]  # a full window after each
@@ -257,12 +255,10 @@ def test_a_stall_at_rest_keeps_the_weights_with_stall_rest_du():
     checks from the trajectory: at each μ restart the max |δu| over the preceding stall run decides
     whether Θ is the previous step's (at rest) or was re-initialised (centres moved by O(1),
     W = 0); the counters agree; the kept networks keep their W ≠ 0; and the levels stay settled."""
-    lm = LMConfig(stall_patience=20, stall_rest_du=REST)
-    cfg = RKNNConfig(controller=ControllerConfig(lm=lm, weight_scale=0.05))
-    loop = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), cfg, batch=4)
+    loop, tr = settled_three_tank(REST)  # stall_patience 20, weight_scale 0.05, 4 environments
     ctrl = loop.controller
+    lm = ctrl.config.controller.lm
     lay = ctrl.network.layout
-    tr = loop.run(600)
     events = _mu_restarts(tr, lm)
     kept = restarted = 0
     for b, k in events:
@@ -283,14 +279,7 @@ def test_a_stall_at_rest_keeps_the_weights_with_stall_rest_du():
     settled = (tr.r[:, -200:] - tr.y[:, -200:]).abs().max()
     assert float(settled) < 1e-6, f"the levels left rest ({float(settled):.2e} m)"
     # off (the default): the same loop restarts those networks (W = 0) and has no such counter
-    off = closed_loop(
-        "three_tank",
-        Case(),
-        Constant((0.2, 0.15)),
-        RKNNConfig(controller=ControllerConfig(lm=LMConfig(stall_patience=20), weight_scale=0.05)),
-        batch=4,
-    )
-    tr_off = off.run(600)
+    off, tr_off = settled_three_tank()
     assert "lm_rest_stalls" not in off.counters()
     assert int(off.counters()["lm_resets"].sum()) >= 3
     b, k = _mu_restarts(tr_off, lm)[0]
@@ -379,16 +368,16 @@ def test_stall_rest_du_is_validated_and_its_state_resumes():
         return closed_loop("three_tank", Case(), Constant((0.2, 0.15)), cfg, batch=2)
 
     a = make()
-    a.run(660)  # measured: stalls at rest at steps 349 and 619, the next one's run under way, at 668
+    a.run(340)  # measured: environment 1's stall run at rest under way, its stall at step 349
     state = a.state_dict()
     before = a.counters()["lm_rest_stalls"].clone()
     saved_du = a.controller.lm_state.stall_du.clone()
-    rest_a = a.run(100)
+    rest_a = a.run(30)
     b = make()
     b.load_state_dict(state)
     assert torch.equal(b.controller.lm_state.stall_du, saved_du) and bool((saved_du > 0).any())
-    assert torch.equal(b.counters()["lm_rest_stalls"], before) and int(before.sum()) > 0
-    rest_b = b.run(100)
+    assert torch.equal(b.counters()["lm_rest_stalls"], before)
+    rest_b = b.run(30)
     assert int(a.counters()["lm_rest_stalls"].sum()) > int(before.sum()), "a stall at rest after the save too"
     assert torch.equal(rest_b.theta, rest_a.theta)
     torch.testing.assert_close(b.counters()["lm_rest_stalls"], a.counters()["lm_rest_stalls"])

@@ -308,7 +308,7 @@ def test_the_restart_note_counts_the_environments_whose_network_went_back_to_w_z
     restarts with W = 0 (``controller.lm.stall_patience``): ``restarted`` must flag exactly the
     environments whose W block is 0 at some step — which random weights never are otherwise — and
     the note must count them; without restarts there is no note."""
-    from helpers import closed_loop
+    from helpers import closed_loop, settled_three_tank
 
     from rknn_torch.config import ControllerConfig, LMConfig, RKNNConfig
     from rknn_torch.scenarios import Case, Constant
@@ -318,7 +318,8 @@ def test_the_restart_note_counts_the_environments_whose_network_went_back_to_w_z
         loop = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), RKNNConfig(controller=cc), batch=4)
         return loop.run(600), loop.controller.network.layout
 
-    tr, lay = run(20)
+    loop, tr = settled_three_tank()  # run(20), shared with tests/test_faults.py
+    lay = loop.controller.network.layout
     w_zero = torch.stack([(lay.blocks(tr.theta[:, k])[0] == 0).all(-1) for k in range(600)], 1).any(1)
     assert bool(w_zero.any()), "the settled loops must stall and restart here"
     assert torch.equal(wc.restarted(tr), w_zero)
@@ -330,10 +331,7 @@ def test_the_restart_note_counts_the_environments_whose_network_went_back_to_w_z
     assert "controller.lm.stall_rest_du=1e-6" in note, "the option that keeps Θ at a stall at rest"
     assert wc.restart_note("x", tr, calm) is None, "no note when no warm environment restarted"
     # with the option on, these stalls at rest keep Θ: no restart, no note
-    cc = ControllerConfig(lm=LMConfig(stall_patience=20, stall_rest_du=1e-6), weight_scale=0.05)
-    kept = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), RKNNConfig(controller=cc), batch=4).run(
-        600
-    )
+    _, kept = settled_three_tank(1e-6)
     assert int(kept.counters["lm_rest_stalls"].sum()) >= n and not bool(wc.restarted(kept).any())
     assert wc.restart_note("x", tr, kept) is None
     rests = kept.counters["lm_rest_stalls"]
