@@ -300,6 +300,11 @@ def rest_stall_note(label: str, cold: Trajectory, warm: Trajectory) -> str | Non
     )
 
 
+def event_notes(label: str, cold: Trajectory, warm: Trajectory) -> list[str]:
+    """The notes of one row: :func:`restart_note` and :func:`rest_stall_note`, those that apply."""
+    return [n for n in (restart_note(label, cold, warm), rest_stall_note(label, cold, warm)) if n]
+
+
 def worst_ratio(cold: dict, warm: dict, keep) -> tuple[float, str] | None:
     """The largest warm ÷ cold over the flattened metrics whose key ``keep`` accepts, with its key;
     None if no ratio is formed (a cold value ≤ ``ZERO`` or a missing or non-finite one)."""
@@ -556,14 +561,7 @@ def main(argv: list[str] | None = None) -> int:
             cells = " | ".join(worst_cells(res))
             run = f"`{exp}` (B = {args.batch}{against(cold_seed)})"
             lines.append(f"| {name} | {run} | {early} | {cells} |")
-            notes += [
-                n
-                for n in (
-                    restart_note(f"{name}, {run}", cold, warm_t),
-                    rest_stall_note(f"{name}, {run}", cold, warm_t),
-                )
-                if n
-            ]
+            notes += event_notes(f"{name}, {run}", cold, warm_t)
             if not args.no_limit and cold_seed == seeds[0]:  # once, against the first cold start
                 lines.append(
                     limit_row(
@@ -585,11 +583,7 @@ def main(argv: list[str] | None = None) -> int:
             cells = " | ".join(worst_cells(res))
             run = f"held-out staircase (stress draws, seed {hseed}, B = {HELDOUT_BATCH}{against(cold_seed)})"
             lines.append(f"| {name} | {run} | {early} | {cells} |")
-            notes += [
-                n
-                for n in (restart_note(f"{name}, {run}", c, w), rest_stall_note(f"{name}, {run}", c, w))
-                if n
-            ]
+            notes += event_notes(f"{name}, {run}", c, w)
         if not args.no_limit and limit_is_exact(plant, cold_plain):
             nominal = compose_config(
                 [f"plant={name}", "case=nominal", "reference=staircase", "logger=none", *args.overrides]

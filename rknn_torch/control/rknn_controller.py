@@ -406,13 +406,12 @@ class RKNNController(ControllerBase):
             st.stall_run = torch.where(active, run, st.stall_run)
             stall = st.stall_run >= lm.stall_patience
             st.stall_run = torch.where(stall, torch.zeros_like(st.stall_run), st.stall_run)
-            if lm.stall_rest_du > 0:
+            if self._rest_stalls_on:
                 du_max = torch.where(pinned, torch.maximum(st.stall_du, du.abs().amax(-1)), 0.0)
                 st.stall_du = torch.where(active, du_max, st.stall_du)
                 rest = stall & (st.stall_du <= lm.stall_rest_du)
                 st.stall_du = torch.where(stall, torch.zeros_like(st.stall_du), st.stall_du)
-                st.mu = torch.where(rest, self.mu0, st.mu)
-                st.nu = torch.where(rest, torch.full_like(st.nu, 2.0), st.nu)
+                self._reset_damping(rest)
                 st.rest_stalls += rest.long()
                 stall = stall & ~rest
             st.resets += stall.long()
@@ -443,19 +442,25 @@ class RKNNController(ControllerBase):
         at rest ends in (every LM step is rejected when there is nothing to improve, so μ climbs to
         ``mu_max``). Measured on the three tanks: a warm-started network restarted with its own W
         knocked a level that had rested for over 200 steps off by 5.8e-3 m (docs/decisions.md)."""
-        st, lay = self.lm_state, self.network.layout
+        lay = self.network.layout
         w0, rho0, raw0 = lay.blocks(self.theta_init)
         rho0 = rho0.reshape(-1, lay.S, lay.N)
         rho = rho0 - rho0.mean(1, keepdim=True) + c.unsqueeze(1)
         fresh = torch.cat([torch.zeros_like(w0), rho.reshape(-1, lay.S * lay.N), raw0], 1)
-        st.mu = torch.where(restart, self.mu0, st.mu)
-        st.nu = torch.where(restart, torch.full_like(st.nu, 2.0), st.nu)
+        self._reset_damping(restart)
         return torch.where(restart.unsqueeze(-1), fresh, theta)
+
+    def _reset_damping(self, where: torch.Tensor) -> None:
+        """μ = μ0 and ν = 2 in the environments ``where (B,)`` (a restart, or a stall at rest)."""
+        st = self.lm_state
+        st.mu = torch.where(where, self.mu0, st.mu)
+        st.nu = torch.where(where, torch.full_like(st.nu, 2.0), st.nu)
 
     # ---- bookkeeping -------------------------------------------------------------------------
     @property
     def _rest_stalls_on(self) -> bool:
-        return self.config.controller.lm.stall_rest_du > 0 and self.config.controller.lm.stall_patience > 0
+        """``lm.stall_rest_du`` on (validation refuses it without the stall restart)."""
+        return self.config.controller.lm.stall_rest_du > 0
 
     @property
     def _lm_state_names(self) -> tuple[str, ...]:
