@@ -119,6 +119,7 @@ def compiled_against_eager(scenario: str, extra_features: tuple[str, ...], field
     return ctrl, ref
 
 
+@pytest.mark.slow  # 6–9 s; CI runs it with the slow compiled-step tests
 def test_a_compiled_step_with_preview_error_features_follows_the_eager_step():
     # pe<q>_<k> reads the references ahead inside the graph; a staircase step within the horizon
     ctrl, _ = compiled_against_eager(
@@ -127,6 +128,7 @@ def test_a_compiled_step_with_preview_error_features_follows_the_eager_step():
     assert ctrl.features.preview_steps == 2
 
 
+@pytest.mark.slow  # 6–9 s; CI runs it with the slow compiled-step tests
 def test_a_compiled_step_with_a_parameter_estimate_feature_follows_the_eager_step():
     # th_az13 reads the estimator's θ̂ inside the graph (the three tanks' uncertain case)
     ctrl, ref = compiled_against_eager(

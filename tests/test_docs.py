@@ -196,13 +196,19 @@ def finished_runs() -> Path:
     return _RUNS[0]
 
 
+def _slow_command(page: str, cmd: str) -> bool:
+    """docs/'s commands, and the README's multirun sweep (six jobs even in the short mode, about
+    25 s: a fifth of the README's commands' time in the default run)."""
+    return page != "README.md" or cmd.startswith("python scripts/run.py -m ")
+
+
 COMMANDS = [
-    pytest.param(page, cmd, marks=() if page == "README.md" else pytest.mark.slow, id=f"{page}: {cmd[:70]}")
+    pytest.param(page, cmd, marks=pytest.mark.slow if _slow_command(page, cmd) else (), id=f"{page}: {cmd[:70]}")
     for page, cmd in shell_commands()
 ]
-"""The README's commands run by default; docs/'s (dozens, a few seconds each) are marked slow and
-run by CI (``.ci/run``: ``python -m pytest -m slow tests/test_docs.py``). So are docs/'s Python
-blocks (``PYTHON``)."""
+"""The README's commands run by default, but for its sweep; docs/'s (dozens, a few seconds each)
+and the sweep are marked slow and run by CI (``.ci/run``: ``python -m pytest -m slow
+tests/test_docs.py``). So are docs/'s Python blocks (``PYTHON``)."""
 
 
 @pytest.mark.parametrize(("page", "cmd"), COMMANDS)

@@ -73,10 +73,8 @@ def test_the_embedding_refuses_a_network_that_cannot_hold_it():
     assert features_for_pi(plant)[: len(plant.controller_features())] == plant.controller_features()
 
 
-@pytest.mark.parametrize(
-    "plant_name",
-    [pytest.param(p, marks=pytest.mark.slow) if p == "van_de_vusse" else p for p in PLANTS],
-)  # the reactor's 5 000-step staircase: ~1 min (slow; CI runs it)
+@pytest.mark.slow  # the reactor's 5 000-step staircase ~1 min, the others 6–8 s each (CI runs them)
+@pytest.mark.parametrize("plant_name", PLANTS)
 def test_the_network_alone_tracks_the_nominal_staircase(plant_name):
     """The frozen-network test: online LM and δu both off (ε = ∞ skips both, correction off), the
     embedded network alone on the plant's nominal staircase: bounded and ≤ 2 % steady-state error."""
