@@ -31,7 +31,9 @@ pretraining with the defaults, ≤ 100 s a plant):
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
 - **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
   pulls u toward the nominal model's steady input at rest, which δu has to push against where
-  the plant's parameters are not the model's (the uncertain cases);
+  the plant's parameters are not the model's (the uncertain cases), and the same gain of the
+  K-step optimum itself (:func:`~rknn_torch.control.diagnostics.optimum_rest_gain`, near −1: a
+  network that imitates the nominal optimum inherits the pull);
 - **the zero-δu limit** (``--no-limit`` to skip): the loop every weight set tends to as its δu
   goes to 0, run beside the cold start on each experiment. Weights with δu = 0 put the network's
   u⁻ at the K-step optimum and the LM step leaves it there, so u* is the converged K-step NMPC
@@ -76,7 +78,7 @@ from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
 from rknn_torch.checkpoint import read_controller  # noqa: E402
 from rknn_torch.config import prediction_margin  # noqa: E402
 from rknn_torch.control import RKNNController  # noqa: E402
-from rknn_torch.control.diagnostics import format_gain, rest_gain  # noqa: E402
+from rknn_torch.control.diagnostics import format_gain, optimum_rest_gain, rest_gain  # noqa: E402
 from rknn_torch.control.objective import bounded_correction, stationary_point  # noqa: E402
 from rknn_torch.control.retarget import Retarget  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
@@ -598,11 +600,12 @@ def main(argv: list[str] | None = None) -> int:
             f"{name}: frozen network (warm weights, LM and δu off) on the nominal staircase: steady-state "
             f"error {100 * sse:.2f} % (worst output), {'bounded' if ok else 'NOT finite'}"
         )
-        gain = rest_gain(RKNNController(plant, rknn_config(plain), theta0=warm))
+        warm_ctrl = RKNNController(plant, rknn_config(plain), theta0=warm)
         notes.append(
             f"{name}: rest gain of the warm network (its step per unit of u[n−1] − u_ss at the nominal "
             f"rest point, scaled; 0: offset-free, −1: resets u to the model's u_ss in one step): "
-            f"{format_gain(gain)} (row: the input stepped, column: the input offset)"
+            f"{format_gain(rest_gain(warm_ctrl))} (row: the input stepped, column: the input offset); "
+            f"of the K-step optimum δu steps toward: {format_gain(optimum_rest_gain(warm_ctrl))}"
         )
     cmd = "python scripts/warmstart_compare.py " + " ".join(sys.argv[1:] if argv is None else argv)
     md = "\n".join([*lines, "", *[f"- {n}" for n in notes], f"- command: `{cmd.strip()}`"])

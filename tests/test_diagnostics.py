@@ -1,8 +1,9 @@
-"""The rest gain of a network's weights (rknn_torch/control/diagnostics.py).
+"""The rest gain of a network's weights and of the K-step optimum (rknn_torch/control/diagnostics.py).
 
 References: central finite differences of the network's step (eqs. 62–63) built here from the
 features of the rest point, and two networks whose step is zero at rest whatever u[n−1] is — the
-cold start (W = 0) and the embedded PI law (its antisymmetric pairs cancel where e = Δe = 0).
+cold start (W = 0) and the embedded PI law (its antisymmetric pairs cancel where e = Δe = 0). For
+the optimum: the implicit-function theorem on the stacked residual, its Jacobians by torch.func.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from test_pretrain import compose_cfg
 import rknn_torch.app.pretrain as pt
 from rknn_torch.config import ControllerConfig, RKNNConfig
 from rknn_torch.control import RKNNController
-from rknn_torch.control.diagnostics import rest_gain
+from rknn_torch.control.diagnostics import optimum_rest_gain, rest_gain
 from rknn_torch.control.features import preview_features
 from rknn_torch.control.pid_embedding import embed_pi, features_for_pi
 from rknn_torch.plants import make_plant
@@ -84,6 +85,32 @@ def test_networks_that_hold_every_rest_point_have_no_rest_gain(plant_name):
     S = 2 * plant.n_y
     pi = _controller(plant, names, S, theta0=embed_pi(plant, names, S))
     assert float(rest_gain(pi).abs().max()) < 1e-10
+
+
+@pytest.mark.parametrize("plant_name", ["three_tank", "van_de_vusse", "cstr"])
+def test_the_k_step_optimums_rest_gain_is_the_implicit_function_theorems(plant_name):
+    """At the rest point the residual ρ(u, u[n−1]) of the loop's K-step objective is 0 at
+    u = u[n−1] = u_ss, so its minimiser moves as du_opt = −(JᵀJ)⁻¹JᵀP du[n−1] (J = ∂ρ/∂u,
+    P = ∂ρ/∂u[n−1], both by torch.func here): the optimum's step has gain that minus I. Near −I
+    on the built-in plants (λ small beside the tracking rows): a network imitating the optimum
+    pulls as hard."""
+    plant = make_plant(plant_name)
+    one = RKNNController(plant, batch=1)
+    x, u = plant.steady_state(1, DT)
+    u_ss = plant.scale_u(u)
+    r = plant.scale_y(plant.g(x, u))[:, None].expand(1, one.config.controller.horizon, -1)
+
+    def rho(v: torch.Tensor, v_prev: torch.Tensor) -> torch.Tensor:
+        return one.prediction_problem(x, r, v_prev[None]).residual(v[None])[0]
+
+    # 0 up to the documented steady state's rounding (the three tanks: 1.3e-6, scaled)
+    assert float(rho(u_ss[0], u_ss[0]).abs().max()) < 1e-5, "the residual vanishes at rest"
+    J, P = torch.func.jacrev(rho, argnums=(0, 1))(u_ss[0], u_ss[0])
+    want = -torch.linalg.solve(J.T @ J, J.T @ P) - torch.eye(plant.n_u, dtype=DT)
+    batched = RKNNController(plant, batch=2)
+    for got in (optimum_rest_gain(one), optimum_rest_gain(batched, env=1)):
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-8)
+    assert float((got + torch.eye(plant.n_u, dtype=DT)).abs().max()) < 0.06, got
 
 
 def test_each_environment_keeps_its_own_step_size():

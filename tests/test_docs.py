@@ -203,7 +203,9 @@ def _slow_command(page: str, cmd: str) -> bool:
 
 
 COMMANDS = [
-    pytest.param(page, cmd, marks=pytest.mark.slow if _slow_command(page, cmd) else (), id=f"{page}: {cmd[:70]}")
+    pytest.param(
+        page, cmd, marks=pytest.mark.slow if _slow_command(page, cmd) else (), id=f"{page}: {cmd[:70]}"
+    )
     for page, cmd in shell_commands()
 ]
 """The README's commands run by default, but for its sweep; docs/'s (dozens, a few seconds each)

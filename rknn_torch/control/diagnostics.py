@@ -8,12 +8,17 @@ case), the input the plant needs is not u_ss, and the correction term δu has to
 network on every step. A network that is offset-free at rest (the cold start, W = 0, and the
 embedded PI law of :mod:`~rknn_torch.control.pid_embedding`: their step is zero wherever the
 errors are) has gain 0 and does not fight a shifted steady input.
+
+:func:`optimum_rest_gain` is the same number for the K-step optimum itself, the input δu steps
+toward: near −1 on every built-in plant (λ is small beside the tracking rows), so a network that
+learns the nominal model's optimum learns the pull with it.
 """
 
 from __future__ import annotations
 
 import torch
 
+from .objective import stationary_point
 from .rknn_controller import RKNNController
 
 
@@ -43,6 +48,39 @@ def rest_gain(ctrl: RKNNController, env: int = 0) -> torch.Tensor:
         p_rel = torch.zeros(B, len(plant.param_names), dtype=dt, device=ctrl.theta.device)  # θ̂ nominal
         c = ctrl.features.build(u_b, y_b, y_b, e_hist, r_ahead, p_rel)
         return (ctrl.network.control(ctrl.theta, c) - u_b)[env]
+
+    return torch.autograd.functional.jacobian(step, u_s[0])
+
+
+def optimum_rest_gain(ctrl: RKNNController, env: int = 0, iterations: int = 5) -> torch.Tensor:
+    """The K-step optimum's pull toward the model's steady input: ``(R, R)``, scaled inputs.
+
+    At the plant's documented steady state (x_ss, u_ss), the reference at y_ss over the whole
+    horizon, the loop's K-step objective (eqs. 2–5: :meth:`RKNNController.prediction_problem`,
+    the model with the controller's θ̂ — nominal for a fresh controller — and environment
+    ``env``'s λ) as a function of u[n−1] alone; returned is the Jacobian of the optimum's step
+    u_opt − u[n−1] at u[n−1] = u_ss (u_opt the stationary point of
+    :func:`~.objective.stationary_point`). Where the objective is ‖ê(u)‖² + ‖√λ (u − u[n−1])‖²
+    with ê(u_ss) = 0 this is −(A + Λ)⁻¹A, A the tracking rows' JᵀJ, Λ = diag(λ): −I when λ is
+    small beside A. Compare with :func:`rest_gain` of a network: imitating the optimum means
+    this gain. ``iterations`` Gauss–Newton steps from u[n−1]: at the rest point the residual is
+    0 and the first step is already exact to first order (measured on the built-in plants: 3 and
+    40 steps give the same gain to 1e-16).
+    """
+    plant = ctrl.plant
+    dt = ctrl.theta.dtype
+    x, u = plant.steady_state(1, dt)
+    x, u = x.to(ctrl.theta), u.to(ctrl.theta)
+    u_s = plant.scale_u(u)
+    B = ctrl.theta.shape[0]
+    y_s = plant.scale_y(plant.g(x, u)).expand(B, -1)
+    r_ahead = y_s[:, None].expand(B, ctrl.config.controller.horizon, plant.n_y)
+    x_b = x.expand(B, -1)
+
+    def step(u_prev: torch.Tensor) -> torch.Tensor:
+        u_b = u_prev[None].expand(B, -1)
+        problem = ctrl.prediction_problem(x_b, r_ahead, u_b)
+        return (stationary_point(problem, u_b, iterations) - u_b)[env]
 
     return torch.autograd.functional.jacobian(step, u_s[0])
 

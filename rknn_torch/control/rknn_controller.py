@@ -234,6 +234,35 @@ class RKNNController(ControllerBase):
         good = ok & torch.isfinite(out.F)
         self.u_good = torch.where(good.unsqueeze(-1), out.u, self.u_good)
 
+    def prediction_problem(
+        self,
+        x_hat: torch.Tensor,
+        r_ahead: torch.Tensor,
+        u_prev: torch.Tensor,
+        u_target: torch.Tensor | None = None,
+        sqrt_target: float | torch.Tensor = 0.0,
+    ) -> PredictionProblem:
+        """The K-step objective of a step (eqs. 2–5) as the loop builds it: x̃[n] ``x_hat (B, n_x)``
+        (physical), r[n+1..n+K] ``r_ahead (B, K, Q)`` and u[n−1] ``u_prev (B, R)`` (scaled), the
+        estimator's θ̂, λ, the input-bound and terminal rows, and the retarget's rows
+        (``u_target``, ``sqrt_target``) where it has them."""
+        cc = self.config.controller
+        return PredictionProblem(
+            self.model,
+            x_hat,
+            self.observer.p_hat,
+            r_ahead,
+            u_prev,
+            self.sqrt_lam,
+            self.sqrt_bound,
+            self.config.model.derivatives,
+            input_margin=prediction_margin(cc, self.plant),
+            sqrt_terminal=cc.terminal_weight**0.5,
+            x_ss=self.x_ss,
+            u_target=u_target,
+            sqrt_target=sqrt_target,
+        )
+
     def _law(self, ctx: StepContext) -> LawOutput:
         """The RK-NN law — pseudocode steps 2 and 5–8: features, u⁻, prediction, δu, LM, u⁺;
         u* = clip(u⁺ + δu)."""
@@ -267,21 +296,7 @@ class RKNNController(ControllerBase):
             u_target = rt.track(r_now if d_hat is None else r_now - d_hat, self.observer.p_hat)
             sqrt_target = rt.row_weight(u_target)
         # 5: prediction, objective, J_m, δu
-        problem = PredictionProblem(
-            self.model,
-            x_hat,
-            self.observer.p_hat,
-            r_s[:, 1:],
-            u_base,
-            self.sqrt_lam,
-            self.sqrt_bound,
-            self.config.model.derivatives,
-            input_margin=prediction_margin(cc, pl),
-            sqrt_terminal=cc.terminal_weight**0.5,
-            x_ss=self.x_ss,
-            u_target=u_target,
-            sqrt_target=sqrt_target,
-        )
+        problem = self.prediction_problem(x_hat, r_s[:, 1:], u_base, u_target, sqrt_target)
         e, jm = problem.residual_and_jacobian(u_minus)
         F = objective(e)
         active = (F > cc.lm.epsilon) & ctx.meas_used  # 5.2; δu only where the EKF used y[n]
