@@ -63,14 +63,20 @@ def test_the_imitation_target_is_scipys_optimum_over_the_input_box(samples):
     assert float((free[at_bound] - ref[at_bound]).abs().max()) > 1e-3
 
 
-@pytest.mark.parametrize("beta, subset", [(30.0, False), (0.0, False), (0.5, True)])
-def test_the_fits_normal_equations_are_gauss_newtons_of_the_stacked_residual(samples, beta, subset):
-    """L, H and g of the pooled loss (with the imitation term when β > 0; in a subset of Θ's
-    entries), against torch.func on the residual [ê_s; √β(u⁻_s − u_box,s)]_s / √M: L = ‖ρ‖²,
-    H = JᵀJ, g = Jᵀρ (J = ∂ρ/∂Θ_free)."""
+@pytest.mark.parametrize(
+    "beta, gamma, subset",
+    [(30.0, 0.0, False), (0.0, 0.0, False), (0.5, 0.0, True), (0.0, 20.0, False), (3.0, 5.0, True)],
+)
+def test_the_fits_normal_equations_are_gauss_newtons_of_the_stacked_residual(samples, beta, gamma, subset):
+    """L, H and g of the pooled loss (with the imitation term when β > 0, the rest-hold term when
+    γ > 0; in a subset of Θ's entries), against torch.func on the residual
+    [ê_s; √β(u⁻_s − u_box,s); √γ(u°_s − u_s[n−1])]_s / √M (u° the network at the rest features):
+    L = ‖ρ‖², H = JᵀJ, g = Jᵀρ (J = ∂ρ/∂Θ_free)."""
     ctrl, _, smp = samples
     idx = torch.arange(0, STEPS, 3)
     problem, c = smp.problem(ctrl, idx)
+    c_rest = pt.rest_features(ctrl.features, ctrl.plant, c, smp.r[idx], smp.p[idx])
+    rest = pt.RestHold(c_rest, c[:, : ctrl.plant.n_u], gamma) if gamma else None
     net = ctrl.network
     gen = torch.Generator().manual_seed(3)
     theta = ctrl.theta[:1].clone()
@@ -87,15 +93,19 @@ def test_the_fits_normal_equations_are_gauss_newtons_of_the_stacked_residual(sam
         t[:, free] = t_free
         u = net.control(t.expand(M, -1), c)
         rows = [problem.residual(u)] + ([beta**0.5 * (u - u_box)] if beta else [])
+        if gamma:
+            rows.append(gamma**0.5 * (net.control(t.expand(M, -1), c_rest) - c[:, : ctrl.plant.n_u]))
         return torch.cat(rows, 1).reshape(-1) / M**0.5
 
-    loss, H, g = pt.pooled_normal_equations(net, problem, c, theta, free, imitation)
+    loss, H, g = pt.pooled_normal_equations(net, problem, c, theta, free, imitation, rest)
     J = torch.func.jacrev(rho)(theta[:, free])[:, 0]  # (rows, Z_free)
     r = rho(theta[:, free])
     torch.testing.assert_close(loss, (r * r).sum(), rtol=1e-12, atol=0)
     torch.testing.assert_close(H, J.T @ J, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(g, J.T @ r, rtol=1e-9, atol=1e-12)
-    torch.testing.assert_close(pt.pooled_loss(net, problem, c, theta, imitation)[0], loss, rtol=1e-12, atol=0)
+    torch.testing.assert_close(
+        pt.pooled_loss(net, problem, c, theta, imitation, rest)[0], loss, rtol=1e-12, atol=0
+    )
 
 
 def test_the_imitation_term_brings_the_fitted_u_nearer_the_optimum(samples):

@@ -60,7 +60,11 @@ Design (three phases; each logged to TensorBoard and shown on the progress bar):
    summed over samples (Z × Z), the relative damping μ·(trace/Z + floor) and Nielsen's
    gain-ratio rule of :mod:`rknn_torch.control.lm`. ``fit_imitation`` = β > 0 adds
    β·mean_s ‖f_NN(Θ, C_s) − u_box,s‖² (:class:`Imitation`: u_box each sample's optimum over the
-   input box; measured, no built-in plant is better for it on every aim, docs/pretraining.md).
+   input box; measured, no built-in plant is better for it on every aim, docs/pretraining.md), and
+   ``fit_rest_hold`` = γ > 0 γ·mean_s ‖f_NN(Θ, C°_s) − u_s[n−1]‖² (:class:`RestHold`: C°_s the
+   sample's features at rest at its reference; it weakens the network's pull toward the nominal
+   u_ss, which is the nominal K-step optimum's own — measured on the CSTR, it trades the held-out
+   staircase for the uncertain case, docs/pretraining.md).
    With ``fit_start=pi`` (the default) the collecting loop starts from the generic PI law
    written into the network
    (:func:`rknn_torch.control.pid_embedding.embed_pi`; the network grows to
@@ -150,6 +154,7 @@ from ..checkpoint import load_controller, save_controller
 from ..config import SimConfig
 from ..control import RKNNController, RKNNNetwork
 from ..control.diagnostics import format_gain, rest_gain
+from ..control.features import relative_params
 from ..control.objective import PredictionProblem, objective, stationary_point
 from ..jacobians import batched_jacobian
 from ..noise import counter_normal
@@ -207,6 +212,12 @@ class PretrainSettings:
     # β > 0 the fit's losses (summary, TensorBoard fit/loss) include the term.
     # None → the plant's ``pretrain_imitation`` (0 unless conf/plant/<plant>.yaml sets it)
     fit_imitation: float | None = None
+    # γ of the fit's rest-hold term γ·mean ‖f_NN(Θ, C°) − u[n−1]‖² (scaled inputs; C° each sample's
+    # features at rest at its reference, every error zero: RestHold), added to the pooled loss:
+    # asks the network to hold any input at rest, as the cold start and the PI law do, instead of
+    # stepping it toward the nominal model's steady input. 0: off (measured: it trades the fit
+    # away, docs/pretraining.md, "The nominal model in the weights")
+    fit_rest_hold: float = 0.0
     newton_iterations: int = 30  # steady-state solves
     validate_batch: int = 16  # scenarios of the validation / selection loop (0 = keep the fit)
     validate_steps: int | None = None  # the validation runs' length (None: see steps above)
@@ -759,15 +770,55 @@ def imitation_targets(problem: PredictionProblem, iterations: int = 30) -> torch
     return stationary_point(problem, problem.u_prev, iterations, bounded=True)
 
 
+@dataclass
+class RestHold:
+    """The rest-hold term of the pooled fit, γ·mean_s ‖f_NN(Θ, C°_s) − u_s[n−1]‖² (scaled inputs).
+
+    ``c (M, N)``: each sample's features *at rest* — its own u[n−1], the outputs at its reference
+    over the whole horizon, every error, difference and preview error zero
+    (:func:`rest_features`) — and ``u_prev (M, R)`` that u[n−1]. The term asks the network to hold
+    whatever input it has where the loop is at rest, as the cold start (W = 0) and the embedded PI
+    law do exactly: its rest gain (:func:`rknn_torch.control.diagnostics.rest_gain`) toward 0.
+
+    Why: on the nominal model a loop at rest at r has u = u_ss(r), so the K-step samples never
+    show the network a rest with another input, and a fit extrapolates there — it learns to step
+    u toward the nominal model's u_ss (rest gain about −1.6 on the CSTR). A plant whose
+    parameters are not the model's rests at another input, and δu then pushes against the
+    network on every step (docs/pretraining.md, "The nominal model in the weights"). The rows
+    cost nothing where the data are: at a nominal rest, u[n−1] = u_ss and holding it is the
+    K-step optimum too. The paper is silent; it has no pretraining.
+    """
+
+    c: torch.Tensor
+    u_prev: torch.Tensor
+    gamma: float
+
+    def penalty(self, u: torch.Tensor) -> torch.Tensor:
+        """γ·mean_s ‖u_s − u_s[n−1]‖² of the network's inputs at the rest features ``u (M, R)``."""
+        return self.gamma * objective(u - self.u_prev).mean()
+
+
+def rest_features(features, plant: Plant, c: torch.Tensor, r: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """``C° (M, N)``: the features of each sample ``c (M, N)`` at rest at its reference — u[n−1]
+    its own (the first R features), y = r = the horizon's first reference ``r[:, 0] (M, Q)``
+    (scaled), e[n] = e[n−1] = e[n−2] = 0, r[n+1..n+K] = r, θ̂ its own ``p (M, n_p)``."""
+    R = plant.n_u
+    r0 = r[:, 0]
+    e_hist = torch.zeros(r0.shape[0], 3, r0.shape[1], dtype=r0.dtype, device=r0.device)
+    ahead = r0[:, None].expand(-1, max(features.preview_steps, 1), -1)
+    return features.build(c[:, :R], r0, r0, e_hist, ahead, relative_params(plant, p))
+
+
 def pooled_loss(
     controller: RKNNNetwork,
     problem: PredictionProblem,
     c: torch.Tensor,
     theta: torch.Tensor,
     imitation: Imitation | None = None,
+    rest: RestHold | None = None,
 ) -> torch.Tensor:
-    """Mean K-step objective (plus the ``imitation`` term, if any) of each candidate
-    ``theta (C, Z)`` over the samples: ``(C,)``."""
+    """Mean K-step objective (plus the ``imitation`` and ``rest`` terms, if any) of each
+    candidate ``theta (C, Z)`` over the samples: ``(C,)``."""
     M = c.shape[0]
     out = []
     for th in theta:
@@ -775,6 +826,10 @@ def pooled_loss(
         loss = objective(problem.residual(u)).mean()
         if imitation is not None:
             loss = loss + imitation.penalty(u)
+        if rest is not None:
+            loss = loss + rest.penalty(
+                controller.control(th.unsqueeze(0).expand(rest.c.shape[0], -1), rest.c)
+            )
         out.append(loss)
     return torch.stack(out)
 
@@ -786,10 +841,13 @@ def pooled_normal_equations(
     theta: torch.Tensor,
     free: torch.Tensor,
     imitation: Imitation | None = None,
+    rest: RestHold | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(L, H (Z, Z), g (Z,))`` of the pooled loss at ``theta (1, Z)``: L as :func:`pooled_loss`,
-    H = mean_s G_sᵀ(J_m,sᵀJ_m,s [+ βI])G_s and g = mean_s G_sᵀ(J_m,sᵀê_s [+ β(u⁻_s − u_box,s)]) — the
-    Gauss–Newton half-Hessian and half-gradient in the ``free`` entries of Θ (J_s = J_m,s G_s, eq. 6)."""
+    H = mean_s G_sᵀ(J_m,sᵀJ_m,s [+ βI])G_s [+ γ mean_s G°_sᵀG°_s] and
+    g = mean_s G_sᵀ(J_m,sᵀê_s [+ β(u⁻_s − u_box,s)]) [+ γ mean_s G°_sᵀ(u°_s − u_s[n−1])] — the
+    Gauss–Newton half-Hessian and half-gradient in the ``free`` entries of Θ (J_s = J_m,s G_s,
+    eq. 6; u°, G° the network's input and its Jacobian at the rest features)."""
     M = c.shape[0]
     u, g = controller.control_jacobian(theta.expand(M, -1), c, problem.derivatives)  # G (eqs. 72–76)
     g = g[..., free]  # (M, R, Z_free)
@@ -803,6 +861,13 @@ def pooled_normal_equations(
         loss = loss + imitation.penalty(u)
     H = torch.einsum("mrz,mrq,mqy->zy", g, m, g) / M
     grad = torch.einsum("mrz,mr->z", g, gu) / M
+    if rest is not None:
+        M0 = rest.c.shape[0]
+        u0, g0 = controller.control_jacobian(theta.expand(M0, -1), rest.c, problem.derivatives)
+        g0 = g0[..., free]
+        H = H + rest.gamma * torch.einsum("mrz,mry->zy", g0, g0) / M0
+        grad = grad + rest.gamma * torch.einsum("mrz,mr->z", g0, u0 - rest.u_prev) / M0
+        loss = loss + rest.penalty(u0)
     return loss, H, grad
 
 
@@ -825,9 +890,11 @@ def pooled_lm(
     free: torch.Tensor | None = None,
     patience: int = 5,
     imitation: Imitation | None = None,
+    rest: RestHold | None = None,
 ) -> FitResult:
     """LM on ``L(Θ) = mean_s ‖ê_s(f_NN(Θ, C_s))‖²`` for one ``theta (1, Z)`` (module docstring),
-    plus β·mean_s ‖f_NN(Θ, C_s) − u_box,s‖² with an ``imitation`` term.
+    plus β·mean_s ‖f_NN(Θ, C_s) − u_box,s‖² with an ``imitation`` term and
+    γ·mean_s ‖f_NN(Θ, C°_s) − u_s[n−1]‖² with a ``rest`` term (:class:`RestHold`).
 
     ``free``: indices of the entries of Θ that are fitted (default all); the others stay fixed.
     Stops after ``iterations`` or once ``patience`` accepted steps in a row lowered L by less
@@ -842,7 +909,7 @@ def pooled_lm(
     small = 0  # consecutive accepted steps with a relative decrease below tol
 
     def local(t: torch.Tensor):
-        return pooled_normal_equations(controller, problem, c, t, free, imitation)
+        return pooled_normal_equations(controller, problem, c, t, free, imitation, rest)
 
     f_old, H, grad = local(th)
     eye = torch.eye(Z, dtype=th.dtype, device=th.device)
@@ -851,7 +918,7 @@ def pooled_lm(
         step = -torch.linalg.solve(H + lam * eye, grad)
         cand = th.clone()
         cand[0, free] += step
-        f_new = pooled_loss(controller, problem, c, cand, imitation)[0]
+        f_new = pooled_loss(controller, problem, c, cand, imitation, rest)[0]
         predicted = -(2.0 * grad @ step + step @ H @ step)
         ratio = float((f_old - f_new) / predicted.clamp_min(1e-300))
         accepted = bool(torch.isfinite(f_new)) and float(predicted) > 0 and ratio > 1e-4
@@ -956,6 +1023,7 @@ def validate_pretrain(plain: dict) -> None:
     beta = plain["plant"].get("pretrain_imitation", 0.0)
     if not (isinstance(beta, (int, float)) and math.isfinite(beta) and beta >= 0):
         raise ConfigError(f"plant.pretrain_imitation: must be a finite β ≥ 0, got {beta!r}")
+    need(math.isfinite(st["fit_rest_hold"]) and st["fit_rest_hold"] >= 0, "fit_rest_hold", "a finite γ ≥ 0")
     need(st["validate_batch"] >= 0, "validate_batch", "≥ 0")
     need(st["validate_steps"] >= 1, "validate_steps", "≥ 1")
     need(
@@ -1099,6 +1167,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     theta_start = None
     pi_theta = None
     beta = imitation_beta(st, plain["plant"])
+    gamma = st.fit_rest_hold
     shift = collect_shift(st, plain["plant"])
     network_note = None
     base_plain = None  # the configured network, when the PI start enlarges it
@@ -1172,12 +1241,15 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         idx = torch.randperm(M, generator=gen)[: st.fit_samples] if 0 < st.fit_samples < M else None
         prob, c = samples.problem(ctrl, idx)
         imitation = Imitation(imitation_targets(prob), beta) if beta > 0 else None
+        rest = None  # the rest-hold rows: the same samples, at rest at their references
+        if gamma > 0:
+            rest = RestHold(rest_features(ctrl.features, plant, c, prob.r, prob.p), c[:, : plant.n_u], gamma)
         # candidates: [each environment's final Θ (fit_start=best)], the cold start, the previous fit
         finals = [ctrl.theta] if st.fit_start == "best" else []
         extra = [t.to(ctrl.theta) for t in (pi_theta, theta) if t is not None]
         cands = torch.cat([*finals, cold_theta.to(ctrl.theta), *extra])
         n_fin = finals[0].shape[0] if finals else 0
-        scores = pooled_loss(ctrl.network, prob, c, cands, imitation)
+        scores = pooled_loss(ctrl.network, prob, c, cands, imitation, rest)
         scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, math.inf))
         best = int(scores.argmin())
         starts = [best]
@@ -1204,6 +1276,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
                 tol=st.fit_tol,
                 callback=fit_cb,
                 imitation=imitation,
+                rest=rest,
             )
             if bar is not None:  # early stop: keep the bar's total honest
                 bar.update(st.fit_iterations - len(fit.history))
@@ -1223,6 +1296,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
                 "samples": M,
                 "fit_samples": int(c.shape[0]),
                 "fit_imitation": beta,
+                "fit_rest_hold": gamma,
                 "fits": [
                     {"start": f[0], "loss_start": f[2], "loss_final": f[3], "fit_iterations": f[4]}
                     for f in fits
@@ -1562,9 +1636,9 @@ def format_summary(summary: dict, path: Path) -> str:
             f"from {f['start']} {f['loss_start']:.4g} → {f['loss_final']:.4g} ({f['fit_iterations']} LM iterations)"
             for f in r.get("fits", [r])
         )
-        term = (
-            f", losses with the imitation term β = {r['fit_imitation']:g}" if r.get("fit_imitation") else ""
-        )
+        terms = [f"the imitation term β = {r['fit_imitation']:g}"] if r.get("fit_imitation") else []
+        terms += [f"the rest-hold term γ = {r['fit_rest_hold']:g}"] if r.get("fit_rest_hold") else []
+        term = f", losses with {' and '.join(terms)}" if terms else ""
         lines.append(
             f"  round {i + 1}: {r['samples']} samples (collect {r['collect_s']:.1f} s), fit on {r['fit_samples']} "
             f"(loss cold {r['loss_cold']:.4g}; {fits}; {r['fit_s']:.1f} s{term})"
