@@ -46,6 +46,21 @@ def per_input(value: float | Sequence[float] | None, n: int, key: str, default: 
     return vals
 
 
+WARM_STALL_REST_DU = 1e-6
+"""``lm.stall_rest_du`` of a warm start when the setting is null: between the largest max |δu|
+(scaled) measured over a stall run at rest (2e-9, the reactor) and the smallest over a stall of a
+network the LM cannot move (4.9e-6, the three tanks; docs/pretraining.md, "A restart at rest")."""
+
+
+def warm_stall_rest_du(lm: LMConfig, correction: bool) -> float:
+    """``lm.stall_rest_du`` in force for a controller that starts from a fitted checkpoint: the
+    setting where given, else :data:`WARM_STALL_REST_DU` — or 0 where the rule cannot apply (δu
+    off, or no stall restart)."""
+    if lm.stall_rest_du is not None:
+        return lm.stall_rest_du
+    return WARM_STALL_REST_DU if correction and lm.stall_patience > 0 else 0.0
+
+
 @dataclass
 class LMConfig:
     """Levenberg–Marquardt adaptation of Θ (eqs. 69–70; :mod:`rknn_torch.control.lm` says why each
@@ -64,8 +79,10 @@ class LMConfig:
     # re-initialise an environment's network after μ has sat at mu_max for this many steps (0 = never)
     stall_patience: int = 200
     # a stall over which max |δu| (scaled) stayed ≤ this is a loop at rest: Θ is kept and only μ, ν
-    # restart (counted in lm_rest_stalls); 0 = every stall restarts the network (rknn_controller)
-    stall_rest_du: float = 0.0
+    # restart (counted in lm_rest_stalls); 0 = every stall restarts the network (rknn_controller).
+    # None: WARM_STALL_REST_DU for a controller that starts from a fitted checkpoint
+    # (controller.init, RKNNController.from_checkpoint; with δu and the stall restart on), else 0
+    stall_rest_du: float | None = None
     # recover an environment whose objective has been non-finite this many steps in a row: back to its
     # last input with a finite prediction, the network restarted there (0 = never)
     nonfinite_patience: int = 3
@@ -90,9 +107,14 @@ class LMConfig:
         require(self.damping_floor >= 0, f"{prefix}.damping_floor", "≥ 0", self.damping_floor)
         require(0 <= self.accept_ratio < 1, f"{prefix}.accept_ratio", "in [0, 1)", self.accept_ratio)
         require(self.stall_patience >= 0, f"{prefix}.stall_patience", "≥ 0 (0 = never)", self.stall_patience)
-        require(self.stall_rest_du >= 0, f"{prefix}.stall_rest_du", "≥ 0 (0 = off)", self.stall_rest_du)
         require(
-            self.stall_patience > 0 or self.stall_rest_du == 0,
+            self.stall_rest_du is None or self.stall_rest_du >= 0,
+            f"{prefix}.stall_rest_du",
+            "≥ 0 (0 = off) or null",
+            self.stall_rest_du,
+        )
+        require(
+            self.stall_patience > 0 or not self.stall_rest_du,
             f"{prefix}.stall_rest_du",
             f"0 when {prefix}.stall_patience = 0 (no stall is ever found)",
             self.stall_rest_du,
@@ -207,7 +229,7 @@ class ControllerConfig:
         _one_of(self.correction_bounds, f"{prefix}.correction_bounds", ("project", "clip"))
         self.lm.validate(f"{prefix}.lm")
         require(
-            self.correction or self.lm.stall_rest_du == 0,
+            self.correction or not self.lm.stall_rest_du,
             f"{prefix}.lm.stall_rest_du",
             f"0 when {prefix}.correction is off (without δu a loop at rest cannot be told from a "
             "network the LM cannot move)",

@@ -25,8 +25,9 @@ pretraining with the defaults, ≤ 100 s a plant):
 - **restarts**: a note wherever a warm environment's network restarted (a stall at rest, a
   recovery, a retarget jump: ``RESTARTS``), from which on it goes on from W = 0 — a single
   warm run can lose its weights so (docs/pretraining.md); it counts the warm environments by
-  cause and, after a stall, names ``controller.lm.stall_rest_du``, which keeps Θ at a stall at rest;
-  with that option on, a second note counts the stalls at rest that kept the weights;
+  cause and, after a stall with ``controller.lm.stall_rest_du`` = 0, names the option, which keeps
+  Θ at a stall at rest; with it on (a warm start's default), a second note counts the stalls at
+  rest that kept the weights;
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
 - **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
@@ -286,20 +287,23 @@ def restart_note(label: str, cold: Trajectory, warm: Trajectory) -> str | None:
 
 
 def rest_stall_note(label: str, cold: Trajectory, warm: Trajectory) -> str | None:
-    """With ``controller.lm.stall_rest_du`` on: a note counting the environments where a stall at
-    rest kept the weights (``lm_rest_stalls``), warm and cold; None where the option is off or
-    no warm environment had one."""
+    """With ``controller.lm.stall_rest_du`` on in the warm half (a warm start's default): a note
+    counting the environments where a stall at rest kept the weights (``lm_rest_stalls``), warm
+    and — where the cold half ran with the option too — cold; None where the option is off or no
+    warm environment had one."""
     if "lm_rest_stalls" not in warm.counters:
         return None
     w = torch.as_tensor(warm.counters["lm_rest_stalls"])
-    c = torch.as_tensor(cold.counters.get("lm_rest_stalls", torch.zeros_like(w)))
     if not bool((w > 0).any()):
         return None
-    return (
+    note = (
         f"{label}: stalls at rest kept the weights (controller.lm.stall_rest_du) {int(w.sum())} times in "
-        f"{int((w > 0).sum())} of {w.numel()} warm environments, {int(c.sum())} times in "
-        f"{int((c > 0).sum())} of {c.numel()} cold ones"
+        f"{int((w > 0).sum())} of {w.numel()} warm environments"
     )
+    if "lm_rest_stalls" not in cold.counters:
+        return note + "; the cold half restarts at every stall (a cold start's rule, stall_rest_du = 0)"
+    c = torch.as_tensor(cold.counters["lm_rest_stalls"])
+    return note + f", {int(c.sum())} times in {int((c > 0).sum())} of {c.numel()} cold ones"
 
 
 def event_notes(label: str, cold: Trajectory, warm: Trajectory) -> list[str]:

@@ -181,25 +181,44 @@ def test_a_run_takes_the_checkpoints_network_and_says_so(small_checkpoint, overr
     assert "the checkpoint's network replaces the configured one" in (out / "run.log").read_text()
 
 
-def test_a_warm_start_is_told_how_to_keep_its_weights_through_a_stall_at_rest(tmp_path):
-    """A real warm start (not "warm start = cold start") with ``lm.stall_rest_du`` off gets one
-    line saying that a stall at rest gives the fitted weights up and which option keeps them; with
-    the option on, or with the stall restart off, the line is gone."""
+def test_a_warm_start_keeps_its_weights_through_a_stall_at_rest_unless_told_not_to(tmp_path):
+    """A real warm start (not "warm start = cold start") with ``lm.stall_rest_du`` null gets the
+    warm start's value, 1e-6, and a line that says so; set to 0 it stays 0, with a line that a stall
+    at rest gives the fitted weights up; set to another value, or where the rule cannot apply (δu
+    off, no stall restart), no line, and the value where it can. A run without ``controller.init``
+    keeps null, which the controller reads as 0."""
     names = ThreeTank.features
     ctl = RKNNNetwork(2, 2 + len(names), neurons=2, T_c=1.0)
     theta = torch.randn(1, ctl.Z, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     path = save_controller(tmp_path / "ck.pt", theta, "three_tank", names, 2, 2, 1.0)
-    hint = "controller.lm.stall_rest_du=1e-6 keeps them"
+    keeps, gives = "a stall at rest keeps the fitted weights", "which gives the fitted weights up"
 
-    def lines(*extra):
-        return adopt_init_network(
-            plain(compose_cfg("config", ["logger=none", f"controller.init={path}", *extra]))
+    def adopted(*extra, init=True):
+        cfg = plain(
+            compose_cfg("config", ["logger=none", *([f"controller.init={path}"] if init else []), *extra])
         )
+        return adopt_init_network(cfg), cfg["controller"]["lm"]["stall_rest_du"]
 
-    assert [line for line in lines() if hint in line] != []
-    assert not any(hint in line for line in lines("controller.lm.stall_rest_du=1e-6"))
-    assert not any(hint in line for line in lines("controller.lm.stall_patience=0"))
-    assert not any(hint in line for line in lines("controller.correction=false")), "the option needs δu"
+    lines, value = adopted()
+    assert value == 1e-6 and [line for line in lines if keeps in line] != [], lines
+    lines, value = adopted("controller.lm.stall_rest_du=0")
+    assert value == 0 and [line for line in lines if gives in line] != [], lines
+    for extra, want in (
+        ("controller.lm.stall_rest_du=1e-5", 1e-5),
+        ("controller.lm.stall_patience=0", 0.0),
+        ("controller.correction=false", 0.0),  # the rule needs δu
+    ):
+        lines, value = adopted(extra)
+        assert value == want and not any(keeps in line or gives in line for line in lines), (extra, lines)
+    assert adopted(init=False) == ([], None)
+    loop, _, _ = build_simulation(plain(compose_cfg("config", ["logger=none"])))
+    assert loop.controller.config.controller.lm.stall_rest_du == 0.0, "a cold start: every stall restarts"
+    warm, _, _ = build_simulation(plain(compose_cfg("config", ["logger=none", f"controller.init={path}"])))
+    assert warm.controller.config.controller.lm.stall_rest_du == 1e-6
+    from rknn_torch.control import RKNNController
+
+    assert RKNNController.from_checkpoint(path).config.controller.lm.stall_rest_du == 1e-6
+    assert RKNNController("three_tank", theta0=theta).config.controller.lm.stall_rest_du == 0.0
 
 
 def test_the_default_stays_the_cold_start():
@@ -515,6 +534,11 @@ def test_a_pretraining_that_keeps_the_cold_start_says_so_and_so_does_the_run(tmp
     b = torch.load(cold_dir / "trajectory.pt", weights_only=False)["traj"]
     for key in ("y", "u", "du", "theta"):
         assert torch.equal(a[key], b[key]), key
+    assert "a stall at rest keeps the fitted weights" not in (warm_dir / "run.log").read_text()
+    import rknn_torch as rk
+
+    cold_rule = rk.RKNNController.from_checkpoint(path).config.controller.lm.stall_rest_du
+    assert cold_rule == 0.0, "the cold start's weights: the cold start's rule"
 
 
 def test_a_python_user_builds_the_checkpoints_network_with_from_checkpoint(tmp_path):

@@ -150,23 +150,34 @@ def test_the_setting_takes_the_plants_beta_unless_given_and_the_summary_records_
 ):
     """The β in force reaches every fit (and its targets are the samples' box optima), and the
     summary records it."""
+
+    def check(term, problem, c):
+        torch.testing.assert_close(term.u_box, pt.imitation_targets(problem), rtol=0, atol=0)
+
+    seen, summary, printed = pretrain_spying_on_fits(tmp_path, monkeypatch, overrides, "imitation", check)
+    assert all((0.0 if i is None else i.beta) == beta for i in seen), [i and i.beta for i in seen]
+    assert summary["rounds"][0]["fit_imitation"] == beta
+    assert (f"losses with the imitation term β = {beta:g}" in printed) is (beta > 0), printed
+
+
+def pretrain_spying_on_fits(tmp_path, monkeypatch, overrides, term: str, check):
+    """Pretrain at toy sizes (``TINY``), recording the keyword ``term`` (``"imitation"``,
+    ``"rest"``) of every pooled fit and calling ``check(term, problem, c)`` where it is set;
+    returns ``(terms, summary, printed summary)``."""
     seen = []
     fit = pt.pooled_lm
 
-    def spy(controller, problem, c, theta, *args, imitation=None, **kwargs):
-        seen.append(imitation)
-        if imitation is not None:
-            torch.testing.assert_close(imitation.u_box, pt.imitation_targets(problem), rtol=0, atol=0)
-        return fit(controller, problem, c, theta, *args, imitation=imitation, **kwargs)
+    def spy(controller, problem, c, theta, *args, **kwargs):
+        seen.append(kwargs.get(term))
+        if seen[-1] is not None:
+            check(seen[-1], problem, c)
+        return fit(controller, problem, c, theta, *args, **kwargs)
 
     monkeypatch.setattr(pt, "pooled_lm", spy)
     pt.pretrain(compose_cfg("pretrain", [*overrides, *TINY]), tmp_path, quiet=True)
     assert seen, "no fit ran"
-    assert all((0.0 if i is None else i.beta) == beta for i in seen), [i and i.beta for i in seen]
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["rounds"][0]["fit_imitation"] == beta
-    printed = pt.format_summary(summary, tmp_path / "controller.pt")
-    assert (f"losses with the imitation term β = {beta:g}" in printed) is (beta > 0), printed
+    return seen, summary, pt.format_summary(summary, tmp_path / "controller.pt")
 
 
 def test_a_negative_beta_is_refused_before_work(tmp_path):

@@ -10,12 +10,10 @@ in test_pretrain_imitation.py.
 
 from __future__ import annotations
 
-import json
-
 import pytest
 import torch
 from test_pretrain import compose_cfg
-from test_pretrain_imitation import TINY
+from test_pretrain_imitation import TINY, pretrain_spying_on_fits
 
 import rknn_torch.app.pretrain as pt
 from rknn_torch.app.runner import ConfigError, build_simulation
@@ -89,23 +87,14 @@ def test_a_strong_rest_hold_term_takes_the_fits_pull_toward_u_ss_away(tank_sampl
 def test_the_setting_reaches_every_fit_and_the_summary_records_it(tmp_path, monkeypatch, overrides, gamma):
     """The γ in force reaches every fit (its rows the samples' rest features), and the summary
     records it."""
-    seen = []
-    fit = pt.pooled_lm
 
-    def spy(controller, problem, c, theta, *args, rest=None, **kwargs):
-        seen.append(rest)
-        if rest is not None:
-            torch.testing.assert_close(rest.u_prev, c[:, : rest.u_prev.shape[1]], rtol=0, atol=0)
-            assert rest.c.shape == c.shape
-        return fit(controller, problem, c, theta, *args, rest=rest, **kwargs)
+    def check(term, problem, c):
+        torch.testing.assert_close(term.u_prev, c[:, : term.u_prev.shape[1]], rtol=0, atol=0)
+        assert term.c.shape == c.shape
 
-    monkeypatch.setattr(pt, "pooled_lm", spy)
-    pt.pretrain(compose_cfg("pretrain", [*overrides, *TINY]), tmp_path, quiet=True)
-    assert seen, "no fit ran"
+    seen, summary, printed = pretrain_spying_on_fits(tmp_path, monkeypatch, overrides, "rest", check)
     assert all((0.0 if h is None else h.gamma) == gamma for h in seen), [h and h.gamma for h in seen]
-    summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["rounds"][0]["fit_rest_hold"] == gamma
-    printed = pt.format_summary(summary, tmp_path / "controller.pt")
     assert (f"the rest-hold term γ = {gamma:g}" in printed) is (gamma > 0), printed
 
 

@@ -337,5 +337,9 @@ def test_the_restart_note_counts_the_environments_whose_network_went_back_to_w_z
     rests = kept.counters["lm_rest_stalls"]
     note = wc.rest_stall_note("x", tr, kept)
     assert note is not None and f"{int(rests.sum())} times in {int((rests > 0).sum())} of 4 warm" in note
-    assert "0 times in 0 of 4 cold" in note, "the cold half ran without the option: no such stalls"
+    assert note.endswith("the cold half restarts at every stall (a cold start's rule, stall_rest_du = 0)")
+    both = wc.rest_stall_note("x", kept, kept)
+    assert both is not None and both.endswith(
+        f"{int(rests.sum())} times in {int((rests > 0).sum())} of 4 cold ones"
+    )
     assert wc.rest_stall_note("x", kept, tr) is None, "option off in the warm half: no note"

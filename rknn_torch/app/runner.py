@@ -38,6 +38,7 @@ from ..config import (
     RKNNConfig,
     SimConfig,
     require,
+    warm_stall_rest_du,
 )
 from ..control import GRID_KEYS, OPERATIONS, Controller
 from ..plants import PLANTS, Plant, make_plant
@@ -259,8 +260,10 @@ def adopt_init_network(cfg: dict) -> list[str]:
     """With ``controller.init``: the run takes the checkpoint's network — its neurons S and its
     features Ω (a pretraining may choose them per plant) — in place of ``controller.neurons`` and
     ``controller.features`` (``cfg`` is changed). Returns the lines that say so, and
-    "warm start = cold start" when the checkpoint's pretraining kept the cold start's weights, or
-    else a hint where a stall at rest would give the fitted weights up (``lm.stall_rest_du`` off)."""
+    "warm start = cold start" when the checkpoint's pretraining kept the cold start's weights.
+    Otherwise the weights are a fit, and a null ``lm.stall_rest_du`` becomes
+    :func:`~rknn_torch.config.warm_stall_rest_du`'s value, so that a stall at rest keeps them
+    (said in a line); with the option set to 0, a line says that a stall at rest gives them up."""
     init = cfg["controller"].get("init")
     if not init:
         return []
@@ -284,13 +287,21 @@ def adopt_init_network(cfg: dict) -> list[str]:
             f"controller.init: warm start = cold start ({init}: its pretraining found no weights "
             "better than the cold start's)"
         )
-    elif ck["plant"] == plant and cc.get("correction", True):  # the option needs δu
-        lm = cc.get("lm") or {}
-        if lm.get("stall_patience", 1) > 0 and not lm.get("stall_rest_du", 0.0):
+    elif ck["plant"] == plant:
+        lm = cc["lm"]
+        if lm.get("stall_rest_du") is None:
+            lm["stall_rest_du"] = warm_stall_rest_du(LMConfig(**lm), bool(cc.get("correction", True)))
+            if lm["stall_rest_du"] > 0:
+                lines.append(
+                    f"controller.init: a stall at rest keeps the fitted weights (controller.lm.stall_rest_du"
+                    f" = {lm['stall_rest_du']:g}, a warm start's default; 0 restarts the network there with "
+                    "W = 0, as a cold start does: docs/pretraining.md, 'A restart at rest')"
+                )
+        elif lm["stall_rest_du"] == 0 and cc.get("correction", True) and lm.get("stall_patience", 1) > 0:
             lines.append(
                 "controller.init: a stall at rest restarts the network with W = 0, which gives the "
-                "fitted weights up; controller.lm.stall_rest_du=1e-6 keeps them there "
-                "(docs/pretraining.md, 'A restart at rest')"
+                "fitted weights up (controller.lm.stall_rest_du = 0; null keeps them: "
+                "docs/pretraining.md, 'A restart at rest')"
             )
     return lines
 

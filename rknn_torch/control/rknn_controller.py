@@ -34,7 +34,7 @@ import torch
 
 from .._checks import check_shape
 from ..clock import clock
-from ..config import RKNNConfig, prediction_margin
+from ..config import RKNNConfig, prediction_margin, warm_stall_rest_du
 from ..estimation.observer import load_attrs
 from ..noise import counter_normal
 from ..plants import Plant
@@ -50,6 +50,19 @@ GRID_KEYS = ("lam", "T_c", "sigma0", "center_scale", "weight_scale", "mu0", "bou
 ``(B,)`` tensor in ``RKNNController(per_env=…)``; ``lam`` applies to every input."""
 
 _LM_STATE = ("mu", "nu", "rejected", "nonfinite", "stall_run", "resets")
+
+
+def _cold_rest_rule(config: RKNNConfig) -> RKNNConfig:
+    """``config`` with a null ``lm.stall_rest_du`` set to 0, every stall restarting the network:
+    the rule of a cold start (a fitted checkpoint's null is resolved before, by
+    :meth:`RKNNController.from_checkpoint` and ``controller.init``)."""
+    import dataclasses
+
+    cc = config.controller
+    if cc.lm.stall_rest_du is not None:
+        return config
+    lm = dataclasses.replace(cc.lm, stall_rest_du=0.0)
+    return dataclasses.replace(config, controller=dataclasses.replace(cc, lm=lm))
 
 
 class RKNNController(ControllerBase):
@@ -96,7 +109,7 @@ class RKNNController(ControllerBase):
     ) -> None:
         super().__init__(
             plant,
-            config,
+            _cold_rest_rule(config if config is not None else RKNNConfig()),
             batch=batch,
             x0=x0,
             u0=u0,
@@ -185,15 +198,21 @@ class RKNNController(ControllerBase):
         pretraining may have chosen (docs/pretraining.md) — and its weights as Θ0. ``plant``
         defaults to the checkpoint's (by name); every other setting comes from ``config`` (default
         :class:`RKNNConfig`) and ``kwargs`` (``batch``, ``x0``, …, as for the constructor). A plant
-        other than the checkpoint's is refused (``ValueError``)."""
+        other than the checkpoint's is refused (``ValueError``). Where ``lm.stall_rest_du`` is
+        None and the checkpoint holds fitted weights (not a pretraining's "warm start = cold
+        start"), a stall at rest keeps them (:func:`~rknn_torch.config.warm_stall_rest_du`)."""
         import dataclasses
 
         from ..checkpoint import read_controller
 
         ck = read_controller(path)
         config = config if config is not None else RKNNConfig()
+        cc = config.controller
         network = {"neurons": int(ck["neurons"]), "features": list(ck["features"])}
-        config = dataclasses.replace(config, controller=dataclasses.replace(config.controller, **network))
+        summary = (ck.get("config") or {}).get("pretrain_summary") or {}
+        if not summary.get("warm_equals_cold"):  # fitted weights: kept through a stall at rest
+            network["lm"] = dataclasses.replace(cc.lm, stall_rest_du=warm_stall_rest_du(cc.lm, cc.correction))
+        config = dataclasses.replace(config, controller=dataclasses.replace(cc, **network))
         ctrl = cls(plant if plant is not None else ck["plant"], config, **kwargs)
         ctrl.load_weights(path)
         return ctrl
@@ -387,7 +406,8 @@ class RKNNController(ControllerBase):
           moved so that their mean is today's features C[n], and W = 0 (:meth:`_restart_where`: the
           restarted network holds u[n−1], so the control stays continuous), μ = μ0, ν = 2; counted as
           ``lm_resets``.
-        - **Stall at rest** (``lm.stall_rest_du`` > 0; off by default): a loop at rest stalls too —
+        - **Stall at rest** (``lm.stall_rest_du`` > 0: by default for a warm start from fitted
+          weights, not for a cold start): a loop at rest stalls too —
           with nothing left to improve every LM step is rejected — and there the network is not
           broken: it is what holds the input. Where max |δu| over the whole stall run stayed
           ≤ ``lm.stall_rest_du`` (δu did no control, so the network did), Θ is kept and only μ = μ0,
