@@ -52,13 +52,13 @@ WARM_STALL_REST_DU = 1e-6
 network the LM cannot move (4.9e-6, the three tanks; docs/pretraining.md, "A restart at rest")."""
 
 
-def warm_stall_rest_du(lm: LMConfig, correction: bool) -> float:
+def warm_stall_rest_du(stall_rest_du: float | None, stall_patience: int, correction: bool) -> float:
     """``lm.stall_rest_du`` in force for a controller that starts from a fitted checkpoint: the
     setting where given, else :data:`WARM_STALL_REST_DU` — or 0 where the rule cannot apply (δu
-    off, or no stall restart)."""
-    if lm.stall_rest_du is not None:
-        return lm.stall_rest_du
-    return WARM_STALL_REST_DU if correction and lm.stall_patience > 0 else 0.0
+    off, or no stall restart: ``stall_patience`` 0)."""
+    if stall_rest_du is not None:
+        return stall_rest_du
+    return WARM_STALL_REST_DU if correction and stall_patience > 0 else 0.0
 
 
 @dataclass

@@ -140,6 +140,11 @@ def _network(plain: dict) -> tuple[int, list[str] | None]:
     return int(cc["neurons"]), (list(cc["features"]) if cc["features"] else None)
 
 
+def _rest_rule(plain: dict) -> float:
+    """``lm.stall_rest_du`` in force (null: 0, a cold start's)."""
+    return float(plain["controller"]["lm"].get("stall_rest_du") or 0.0)
+
+
 def _simulation(plant, plain, case, reference, theta0, ids, x0=None, u0=None) -> Simulation:
     kw = {} if x0 is None else {"x0": x0, "u0": u0}
     ctrl = RKNNController(
@@ -178,12 +183,13 @@ def side_by_side(
     ids 0…B−1 in both). The cold start is what a plain run of ``cold_plain`` (the configured
     network, no ``controller.init``) draws — with ``cold_seed``, what a run of that seed draws,
     while the noise stays the one of ``warm_plain``'s seed; the warm start runs the checkpoint's
-    network (``warm_plain``, adopted). One loop of 2B environments when the networks agree, else
-    two."""
+    network (``warm_plain``, adopted). One loop of 2B environments when the networks and the rule
+    at a stall at rest (``lm.stall_rest_du``: a warm start's default is not a cold one's) agree,
+    else two."""
     cold = cold_theta(cold_plain, B, int(cold_plain["seed"] if cold_seed is None else cold_seed))
     steps = run_steps(warm_plain)
     per_env = isinstance(reference, torch.Tensor) and reference.dim() == 3  # per-environment references
-    if _network(cold_plain) == _network(warm_plain):
+    if _network(cold_plain) == _network(warm_plain) and _rest_rule(cold_plain) == _rest_rule(warm_plain):
         ids = torch.arange(B).repeat(2)
         two = (x0.repeat(2, 1), u0.repeat(2, 1)) if x0 is not None else (None, None)
         ref = reference.repeat(2, 1, 1) if per_env else reference
@@ -282,7 +288,10 @@ def restart_note(label: str, cold: Trajectory, warm: Trajectory) -> str | None:
         "environments"
     )
     if by.get("stall") and "lm_rest_stalls" not in warm.counters:
-        note += "; `controller.lm.stall_rest_du=1e-6` keeps the weights where a stall is one at rest"
+        note += (
+            "; `controller.lm.stall_rest_du=1e-6` (a warm start's default, 0 in this run) keeps the weights "
+            "where a stall is one at rest"
+        )
     return note
 
 

@@ -107,10 +107,19 @@ def test_the_k_step_optimums_rest_gain_is_the_implicit_function_theorems(plant_n
     assert float(rho(u_ss[0], u_ss[0]).abs().max()) < 1e-5, "the residual vanishes at rest"
     J, P = torch.func.jacrev(rho, argnums=(0, 1))(u_ss[0], u_ss[0])
     want = -torch.linalg.solve(J.T @ J, J.T @ P) - torch.eye(plant.n_u, dtype=DT)
-    batched = RKNNController(plant, batch=2)
-    for got in (optimum_rest_gain(one), optimum_rest_gain(batched, env=1)):
-        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-8)
+    got = optimum_rest_gain(one)
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-8)
     assert float((got + torch.eye(plant.n_u, dtype=DT)).abs().max()) < 0.06, got
+    # environment 1 of a sweep over λ is the controller of its λ alone
+    lam = one.config.controller.lam_values(plant.n_u)[0]
+    swept = RKNNController(plant, batch=2, per_env={"lam": torch.tensor([lam, 30.0 * lam], dtype=DT)})
+    cc = dataclasses.replace(ControllerConfig(), lam=30.0 * lam)
+    alone = RKNNController(plant, RKNNConfig(controller=cc), batch=1)
+    torch.testing.assert_close(optimum_rest_gain(swept, env=0), got, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(
+        optimum_rest_gain(swept, env=1), optimum_rest_gain(alone), rtol=1e-9, atol=1e-12
+    )
+    assert float((optimum_rest_gain(alone) - got).abs().max()) > 1e-3, "λ must matter"
 
 
 def test_each_environment_keeps_its_own_step_size():

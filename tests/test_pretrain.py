@@ -219,6 +219,10 @@ def test_a_warm_start_keeps_its_weights_through_a_stall_at_rest_unless_told_not_
 
     assert RKNNController.from_checkpoint(path).config.controller.lm.stall_rest_du == 1e-6
     assert RKNNController("three_tank", theta0=theta).config.controller.lm.stall_rest_du == 0.0
+    # a pretraining from the checkpoint adopts its network, not the warm start's rule
+    pre = plain(compose_cfg("pretrain", ["logger=none", f"controller.init={path}", "controller.neurons=3"]))
+    pt.validate_pretrain(pre)
+    assert pre["controller"]["neurons"] == 2 and pre["controller"]["lm"]["stall_rest_du"] is None
 
 
 def test_the_default_stays_the_cold_start():

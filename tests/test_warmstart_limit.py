@@ -282,6 +282,39 @@ def test_another_cold_seed_draws_that_runs_centres_and_keeps_the_noise(exp, monk
             torch.testing.assert_close(getattr(c3, key), getattr(run, key), rtol=1e-9, atol=1e-12)
 
 
+def test_a_warm_half_of_the_same_network_keeps_its_own_stall_rule_and_the_cold_half_a_cold_starts(
+    monkeypatch,
+):
+    """Same network both halves (a fit_start=cold checkpoint): with the warm half's stall rule a
+    warm start's (1e-6) and the cold half's a cold start's (0), they run as two loops, so that the
+    cold half is what a plain run does; with the same rule, one loop of 2B."""
+    from rknn_torch.app.compose import compose_config
+    from rknn_torch.app.runner import build_case
+
+    plant = wc.make_plant("three_tank")
+    cold_plain = compose_config(["experiment=tts_nominal_staircase", "logger=none", "steps=3"])
+    warm_plain = compose_config(["experiment=tts_nominal_staircase", "logger=none", "steps=3"])
+    warm_plain["controller"]["lm"]["stall_rest_du"] = 1e-6  # what controller.init of a fit resolves
+    ref = build_simulation({**cold_plain, "batch": 1})[2]
+    warm = build_simulation({**cold_plain, "batch": 1, "seed": 7})[0].controller.theta.clone()
+    case = build_case(cold_plain["case"])
+    rules = []
+    real = wc._simulation
+    monkeypatch.setattr(
+        wc,
+        "_simulation",
+        lambda *a, **k: (
+            rules.append((a[4].shape[0], a[1]["controller"]["lm"]["stall_rest_du"])) or real(*a, **k)
+        ),
+    )
+    cold, warm_t = wc.side_by_side(plant, cold_plain, warm_plain, case, ref, warm, 2)
+    assert rules == [(2, None), (2, 1e-6)], rules
+    assert "lm_rest_stalls" in warm_t.counters and "lm_rest_stalls" not in cold.counters
+    rules.clear()
+    wc.side_by_side(plant, cold_plain, cold_plain, case, ref, warm, 2)
+    assert rules == [(4, None)], "one rule, one network: one loop of 2B"
+
+
 def test_the_script_gives_a_row_per_cold_seed_and_runs_only_the_heldout_staircase_when_told(tmp_path):
     """``--experiments`` with no names and ``--cold-seeds 0 2``: two held-out rows, labelled with
     their seed, the first the default comparison's (seed 0 is the run's own draw); a repeated seed

@@ -977,7 +977,12 @@ def validate_pretrain(plain: dict) -> None:
     except (KeyError, ValueError):  # an unknown plant: validate() names it
         y0 = []
     run_like["reference"] = {**base["reference"], "kind": "constant", "value": y0}
+    rule = plain["controller"]["lm"].get("stall_rest_du")
     validate(run_like)
+    # validate() adopts a controller.init checkpoint's network into ``plain`` (shared), which the
+    # pretraining then loads; not a warm start's stall rule: every pretraining loop — the
+    # selection's cold-start reference row among them — keeps a cold start's (null: 0)
+    plain["controller"]["lm"]["stall_rest_du"] = rule
     raw = plain["pretrain"]
     st = resolve_run_lengths(raw, plain["plant"])  # the lengths the run will use
 

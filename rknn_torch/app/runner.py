@@ -290,7 +290,9 @@ def adopt_init_network(cfg: dict) -> list[str]:
     elif ck["plant"] == plant:
         lm = cc["lm"]
         if lm.get("stall_rest_du") is None:
-            lm["stall_rest_du"] = warm_stall_rest_du(LMConfig(**lm), bool(cc.get("correction", True)))
+            lm["stall_rest_du"] = warm_stall_rest_du(
+                None, int(lm.get("stall_patience", 1)), bool(cc.get("correction", True))
+            )
             if lm["stall_rest_du"] > 0:
                 lines.append(
                     f"controller.init: a stall at rest keeps the fitted weights (controller.lm.stall_rest_du"

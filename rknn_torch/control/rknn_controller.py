@@ -211,7 +211,8 @@ class RKNNController(ControllerBase):
         network = {"neurons": int(ck["neurons"]), "features": list(ck["features"])}
         summary = (ck.get("config") or {}).get("pretrain_summary") or {}
         if not summary.get("warm_equals_cold"):  # fitted weights: kept through a stall at rest
-            network["lm"] = dataclasses.replace(cc.lm, stall_rest_du=warm_stall_rest_du(cc.lm, cc.correction))
+            rule = warm_stall_rest_du(cc.lm.stall_rest_du, cc.lm.stall_patience, cc.correction)
+            network["lm"] = dataclasses.replace(cc.lm, stall_rest_du=rule)
         config = dataclasses.replace(config, controller=dataclasses.replace(cc, **network))
         ctrl = cls(plant if plant is not None else ck["plant"], config, **kwargs)
         ctrl.load_weights(path)
