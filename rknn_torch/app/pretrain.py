@@ -784,9 +784,12 @@ class RestHold:
     show the network a rest with another input, and a fit extrapolates there — it learns to step
     u toward the nominal model's u_ss (rest gain about −1.6 on the CSTR). A plant whose
     parameters are not the model's rests at another input, and δu then pushes against the
-    network on every step (docs/pretraining.md, "The nominal model in the weights"). The rows
-    cost nothing where the data are: at a nominal rest, u[n−1] = u_ss and holding it is the
-    K-step optimum too. The paper is silent; it has no pretraining.
+    network on every step (docs/pretraining.md, "The nominal model in the weights"). The rows do
+    not contradict a nominal rest (there u[n−1] = u_ss, and holding it is the K-step optimum
+    too), but they do contradict the optimum next to it, which steps any other input back to
+    u_ss (:func:`~rknn_torch.control.diagnostics.optimum_rest_gain`, −1): measured on the CSTR,
+    the term trades the fit's transients for the uncertain case, and it is off by default. The
+    paper is silent; it has no pretraining.
     """
 
     c: torch.Tensor
