@@ -91,3 +91,10 @@ def load_controller(
             )
     ck["theta"] = theta
     return ck
+
+
+def warm_equals_cold(ck: dict[str, Any]) -> bool:
+    """Whether a checkpoint (:func:`read_controller`) holds a pretraining's "warm start = cold
+    start" — the cold start's own weights, not a fit."""
+    summary = (ck.get("config") or {}).get("pretrain_summary") or {}
+    return bool(summary.get("warm_equals_cold"))

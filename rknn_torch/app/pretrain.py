@@ -805,11 +805,7 @@ def rest_features(features, plant: Plant, c: torch.Tensor, r: torch.Tensor, p: t
     """``C° (M, N)``: the features of each sample ``c (M, N)`` at rest at its reference — u[n−1]
     its own (the first R features), y = r = the horizon's first reference ``r[:, 0] (M, Q)``
     (scaled), e[n] = e[n−1] = e[n−2] = 0, r[n+1..n+K] = r, θ̂ its own ``p (M, n_p)``."""
-    R = plant.n_u
-    r0 = r[:, 0]
-    e_hist = torch.zeros(r0.shape[0], 3, r0.shape[1], dtype=r0.dtype, device=r0.device)
-    ahead = r0[:, None].expand(-1, max(features.preview_steps, 1), -1)
-    return features.build(c[:, :R], r0, r0, e_hist, ahead, relative_params(plant, p))
+    return features.at_rest(c[:, : plant.n_u], r[:, 0], relative_params(plant, p))
 
 
 def pooled_loss(

@@ -267,7 +267,7 @@ def adopt_init_network(cfg: dict) -> list[str]:
     init = cfg["controller"].get("init")
     if not init:
         return []
-    from ..checkpoint import read_controller
+    from ..checkpoint import read_controller, warm_equals_cold
 
     ck = read_controller(init)
     cc = cfg["controller"]
@@ -281,8 +281,7 @@ def adopt_init_network(cfg: dict) -> list[str]:
                 f"{cc['neurons']} → {ck['neurons']}, features {own} → {list(ck['features'])}"
             )
             cc["neurons"], cc["features"] = int(ck["neurons"]), list(ck["features"])
-    summary = (ck.get("config") or {}).get("pretrain_summary") or {}
-    if summary.get("warm_equals_cold"):
+    if warm_equals_cold(ck):
         lines.append(
             f"controller.init: warm start = cold start ({init}: its pretraining found no weights "
             "better than the cold start's)"

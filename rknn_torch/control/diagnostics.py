@@ -32,24 +32,30 @@ def rest_gain(ctrl: RKNNController, env: int = 0) -> torch.Tensor:
     network resets u to u_ss in one step. In scaled units, so the inputs compare.
     """
     plant = ctrl.plant
-    dt = ctrl.theta.dtype
-    x, u = plant.steady_state(1, dt)
-    u_s = plant.scale_u(u).to(ctrl.theta)
-    y_s = plant.scale_y(plant.g(x, u)).to(ctrl.theta)
+    _, u_s, y_s = _rest_point(ctrl)
     B = ctrl.theta.shape[0]
     y_b = y_s.expand(B, -1)
-    e_hist = torch.zeros(B, 3, plant.n_y, dtype=dt, device=ctrl.theta.device)
-    r_ahead = y_b[:, None].expand(B, max(ctrl.features.preview_steps, 1), plant.n_y)
+    p_rel = torch.zeros(
+        B, len(plant.param_names), dtype=ctrl.theta.dtype, device=ctrl.theta.device
+    )  # θ̂ nominal
 
     def step(u_prev: torch.Tensor) -> torch.Tensor:
         # every environment at the same point: the network's per-environment T_c (a sweep) stays
         # paired with its own weights; row ``env`` is the answer
         u_b = u_prev[None].expand(B, -1)
-        p_rel = torch.zeros(B, len(plant.param_names), dtype=dt, device=ctrl.theta.device)  # θ̂ nominal
-        c = ctrl.features.build(u_b, y_b, y_b, e_hist, r_ahead, p_rel)
+        c = ctrl.features.at_rest(u_b, y_b, p_rel)
         return (ctrl.network.control(ctrl.theta, c) - u_b)[env]
 
     return torch.autograd.functional.jacobian(step, u_s[0])
+
+
+def _rest_point(ctrl: RKNNController) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The plant's documented steady state on the controller's dtype and device: x_ss
+    ``(1, n_x)`` (physical), u_ss and y_ss = g(x_ss, u_ss) ``(1, ·)`` (scaled)."""
+    plant = ctrl.plant
+    x, u = plant.steady_state(1, ctrl.theta.dtype)
+    x, u = x.to(ctrl.theta), u.to(ctrl.theta)
+    return x, plant.scale_u(u), plant.scale_y(plant.g(x, u))
 
 
 def optimum_rest_gain(ctrl: RKNNController, env: int = 0, iterations: int = 5) -> torch.Tensor:
@@ -68,13 +74,9 @@ def optimum_rest_gain(ctrl: RKNNController, env: int = 0, iterations: int = 5) -
     40 steps give the same gain to 1e-16).
     """
     plant = ctrl.plant
-    dt = ctrl.theta.dtype
-    x, u = plant.steady_state(1, dt)
-    x, u = x.to(ctrl.theta), u.to(ctrl.theta)
-    u_s = plant.scale_u(u)
+    x, u_s, y_s = _rest_point(ctrl)
     B = ctrl.theta.shape[0]
-    y_s = plant.scale_y(plant.g(x, u)).expand(B, -1)
-    r_ahead = y_s[:, None].expand(B, ctrl.config.controller.horizon, plant.n_y)
+    r_ahead = y_s.expand(B, -1)[:, None].expand(B, ctrl.config.controller.horizon, plant.n_y)
     x_b = x.expand(B, -1)
 
     def step(u_prev: torch.Tensor) -> torch.Tensor:

@@ -177,6 +177,17 @@ class FeatureSpec:
                 cols.append(table[kind][:, q - 1 : q])
         return torch.cat(cols, dim=1)
 
+    def at_rest(
+        self, u_prev: torch.Tensor, r: torch.Tensor, p_rel: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``C (B, N)`` of a loop at rest at ``r (B, n_y)`` (scaled) with input ``u_prev (B, n_u)``:
+        y = r now and over the whole horizon, every error, difference and preview error zero —
+        the point of :func:`~rknn_torch.control.diagnostics.rest_gain` and of the pretraining's
+        rest-hold rows."""
+        e_hist = torch.zeros(r.shape[0], 3, r.shape[1], dtype=r.dtype, device=r.device)
+        ahead = r[:, None].expand(-1, max(self.preview_steps, 1), -1)
+        return self.build(u_prev, r, r, e_hist, ahead, p_rel)
+
 
 def relative_params(plant, p_hat: torch.Tensor) -> torch.Tensor:
     """``th_<name>`` features of θ̂ ``(B, n_p)``: (θ̂ − θ_nominal) / |θ_nominal| per parameter,

@@ -203,14 +203,13 @@ class RKNNController(ControllerBase):
         start"), a stall at rest keeps them (:func:`~rknn_torch.config.warm_stall_rest_du`)."""
         import dataclasses
 
-        from ..checkpoint import read_controller
+        from ..checkpoint import read_controller, warm_equals_cold
 
         ck = read_controller(path)
         config = config if config is not None else RKNNConfig()
         cc = config.controller
         network = {"neurons": int(ck["neurons"]), "features": list(ck["features"])}
-        summary = (ck.get("config") or {}).get("pretrain_summary") or {}
-        if not summary.get("warm_equals_cold"):  # fitted weights: kept through a stall at rest
+        if not warm_equals_cold(ck):  # fitted weights: kept through a stall at rest
             rule = warm_stall_rest_du(cc.lm.stall_rest_du, cc.lm.stall_patience, cc.correction)
             network["lm"] = dataclasses.replace(cc.lm, stall_rest_du=rule)
         config = dataclasses.replace(config, controller=dataclasses.replace(cc, **network))
