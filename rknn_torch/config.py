@@ -195,6 +195,10 @@ class ControllerConfig:
     # (the model's; Newton, warm-started), which the K-step horizon alone does not see (0 = the paper's eq. 2)
     terminal_weight: float = 0.0
     init: str | None = None  # checkpoint to warm-start Θ from (None = cold start)
+    # checkpoint of a frozen offset-free prior law added to the network's step, the network itself
+    # starting cold (rknn_torch/control/prior.py; a pretraining with pretrain.prior=true writes one,
+    # and controller.init of it sets this). None: no prior
+    prior: str | None = None
     lm: LMConfig = field(default_factory=LMConfig)
     retarget: RetargetConfig = field(default_factory=RetargetConfig)
 

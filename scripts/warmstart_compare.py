@@ -76,7 +76,7 @@ from rknn_torch.app.compose import compose_config, run_steps  # noqa: E402
 from rknn_torch.app.runner import adopt_init_network, build_case, build_simulation, rknn_config  # noqa: E402
 from rknn_torch.baselines import baseline_metrics  # noqa: E402
 from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
-from rknn_torch.checkpoint import read_controller  # noqa: E402
+from rknn_torch.checkpoint import is_prior, read_controller  # noqa: E402
 from rknn_torch.config import prediction_margin  # noqa: E402
 from rknn_torch.control import RKNNController  # noqa: E402
 from rknn_torch.control.diagnostics import format_gain, optimum_rest_gain, rest_gain  # noqa: E402
@@ -135,9 +135,9 @@ def ratio(c: float, w: float) -> float | None:
     return w / c
 
 
-def _network(plain: dict) -> tuple[int, list[str] | None]:
+def _network(plain: dict) -> tuple[int, list[str] | None, str | None]:
     cc = plain["controller"]
-    return int(cc["neurons"]), (list(cc["features"]) if cc["features"] else None)
+    return int(cc["neurons"]), (list(cc["features"]) if cc["features"] else None), cc.get("prior")
 
 
 def _rest_rule(plain: dict) -> float:
@@ -173,7 +173,7 @@ def side_by_side(
     warm_plain: dict,
     case,
     reference,
-    warm: torch.Tensor,
+    warm: torch.Tensor | None,
     B: int,
     x0=None,
     u0=None,
@@ -183,22 +183,24 @@ def side_by_side(
     ids 0…B−1 in both). The cold start is what a plain run of ``cold_plain`` (the configured
     network, no ``controller.init``) draws — with ``cold_seed``, what a run of that seed draws,
     while the noise stays the one of ``warm_plain``'s seed; the warm start runs the checkpoint's
-    network (``warm_plain``, adopted). One loop of 2B environments when the networks and the rule
+    network (``warm_plain``, adopted) from ``warm``, or — ``warm`` None, a prior law's checkpoint
+    (``controller.prior``) — from the same cold draw, with the prior added. One loop of 2B environments when the networks and the rule
     at a stall at rest (``lm.stall_rest_du``: a warm start's default is not a cold one's) agree,
     else two."""
     cold = cold_theta(cold_plain, B, int(cold_plain["seed"] if cold_seed is None else cold_seed))
+    warm = cold if warm is None else warm.expand(B, -1).to(cold)
     steps = run_steps(warm_plain)
     per_env = isinstance(reference, torch.Tensor) and reference.dim() == 3  # per-environment references
     if _network(cold_plain) == _network(warm_plain) and _rest_rule(cold_plain) == _rest_rule(warm_plain):
         ids = torch.arange(B).repeat(2)
         two = (x0.repeat(2, 1), u0.repeat(2, 1)) if x0 is not None else (None, None)
         ref = reference.repeat(2, 1, 1) if per_env else reference
-        theta0 = torch.cat([cold, warm.expand(B, -1).to(cold)])
+        theta0 = torch.cat([cold, warm])
         traj = _simulation(plant, warm_plain, case, ref, theta0, ids, *two).run(steps)
         return slice_trajectory(traj, 0, B), slice_trajectory(traj, B, 2 * B)
     ids = torch.arange(B)
     c = _simulation(plant, cold_plain, case, reference, cold, ids, x0, u0).run(steps)
-    w = _simulation(plant, warm_plain, case, reference, warm.expand(B, -1).to(cold).clone(), ids, x0, u0)
+    w = _simulation(plant, warm_plain, case, reference, warm.clone(), ids, x0, u0)
     return c, w.run(steps)
 
 
@@ -384,7 +386,7 @@ def cold_departure(plant, cold_plain: dict) -> tuple[float, float, int]:
     return float(r.median()), float(r.max()), int(keep.sum())
 
 
-def frozen(plant, network: dict, warm: torch.Tensor, steps: int | None = None) -> tuple[float, bool]:
+def frozen(plant, network: dict, warm: torch.Tensor | None, steps: int | None = None) -> tuple[float, bool]:
     """The network alone (online LM, δu and the retarget off) on the plant's nominal staircase:
     worst steady-state error over the outputs, and whether everything stayed finite."""
     cfg = compose_config([f"plant={plant.name}", "case=nominal", "reference=staircase", "logger=none"])
@@ -408,7 +410,7 @@ def heldout(
     plant,
     cold_plain: dict,
     plain: dict,
-    warm: torch.Tensor,
+    warm: torch.Tensor | None,
     seed: int = 99,
     batch: int = HELDOUT_BATCH,
     steps: int | None = None,
@@ -548,7 +550,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = (ck.get("config") or {}).get("pretrain_summary") or {}
         if summary.get("verdict"):
             notes.append(f"{name}: {summary['verdict']}")
-        warm = ck["theta"][:1]
+        warm = None if is_prior(ck) else ck["theta"][:1]  # a prior's warm half: the cold draw + the prior
         exps = EXPERIMENTS.get(name, []) if args.experiments is None else args.experiments
         for exp, cold_seed in ((e, s) for e in exps for s in seeds):
             cold_plain = compose_config([f"experiment={exp}", "logger=none", *args.overrides])

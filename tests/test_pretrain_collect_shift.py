@@ -51,8 +51,8 @@ def _spy_loops(monkeypatch) -> list:
     calls = []
     make_loop = pt.make_loop
 
-    def spy(plain_cfg, plant, scen, ids, theta0, params=None, known=False):
-        loop = make_loop(plain_cfg, plant, scen, ids, theta0, params, known)
+    def spy(plain_cfg, plant, scen, ids, theta0, params=None, known=False, prior=None):
+        loop = make_loop(plain_cfg, plant, scen, ids, theta0, params, known, prior)
         calls.append((ids.clone(), params, known, loop))
         return loop
 

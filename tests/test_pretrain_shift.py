@@ -49,8 +49,8 @@ def test_the_shifted_validation_runs_the_candidates_on_the_shifted_truth_with_th
     calls = []
     make_loop = pt.make_loop
 
-    def spy(plain, plant, scen, ids, theta0, params=None, known=False):
-        loop = make_loop(plain, plant, scen, ids, theta0, params, known)
+    def spy(plain, plant, scen, ids, theta0, params=None, known=False, prior=None):
+        loop = make_loop(plain, plant, scen, ids, theta0, params, known, prior)
         calls.append((ids.clone(), params, list(plain["case"]["estimate"]), loop, theta0))
         return loop
 
@@ -88,9 +88,9 @@ def test_without_the_setting_no_loop_is_shifted(tmp_path, monkeypatch):
     seen = []
     make_loop = pt.make_loop
 
-    def spy(plain, plant, scen, ids, theta0, params=None, known=False):
+    def spy(plain, plant, scen, ids, theta0, params=None, known=False, prior=None):
         seen.append(params)
-        return make_loop(plain, plant, scen, ids, theta0, params, known)
+        return make_loop(plain, plant, scen, ids, theta0, params, known, prior)
 
     monkeypatch.setattr(pt, "make_loop", spy)
     pt.pretrain(compose_cfg("pretrain", TINY), tmp_path, quiet=True)

@@ -156,6 +156,7 @@ from ..control import RKNNController, RKNNNetwork
 from ..control.diagnostics import format_gain, rest_gain
 from ..control.features import relative_params
 from ..control.objective import PredictionProblem, objective, stationary_point
+from ..control.prior import PriorLaw
 from ..jacobians import batched_jacobian
 from ..noise import counter_normal
 from ..plants import Plant, make_plant
@@ -207,6 +208,13 @@ class PretrainSettings:
     # (``pretrain_preview`` in conf/plant/<plant>.yaml: true for the CSTR and the Van de Vusse
     # reactor, docs/pretraining.md)
     preview_features: bool | None = None
+    # with fit_start=pi: fit a frozen offset-free prior law instead of the network's weights
+    # (rknn_torch/control/prior.py): the PI start's network with every slope relative to the rest
+    # features, added to the configured network's cold start, which the online LM adapts as without
+    # it. At rest the prior holds u whatever its weights, so it cannot learn the nominal model's pull
+    # toward its steady input (docs/pretraining.md, "A prior that holds at rest"). The selection's
+    # candidates are the cold start plus each fit with W·α; the checkpoint holds the prior
+    prior: bool = False
     # β of the fit's imitation term β·mean ‖u⁻ − u_box‖² (scaled inputs, u_box each sample's K-step
     # optimum over the input box), added to the pooled K-step loss; 0: the K-step loss alone. With
     # β > 0 the fit's losses (summary, TensorBoard fit/loss) include the term.
@@ -645,9 +653,11 @@ def make_loop(
     theta0: torch.Tensor | None,
     params: torch.Tensor | None = None,
     known: bool = False,
+    prior: PriorLaw | None = None,
 ) -> Simulation:
     """A closed loop over the scenario's environments with the nominal model as the truth (with
-    ``params``, the model with those parameters; ``known``: the controller's θ̂[0] is them too)."""
+    ``params``, the model with those parameters; ``known``: the controller's θ̂[0] is them too;
+    ``prior``: a prior law added to the network's step, :mod:`rknn_torch.control.prior`)."""
     from .runner import build_case, rknn_config
 
     case = build_case(plain["case"])
@@ -658,6 +668,7 @@ def make_loop(
         noise_std=tuple(case.noise_std),
         estimate=tuple(case.estimate),
         theta0=theta0,
+        prior=prior,
         seed=int(plain["seed"]),
         env_ids=env_ids,
         dtype=plain["dtype"],
@@ -1018,6 +1029,22 @@ def validate_pretrain(plain: dict) -> None:
     need(st["fit_iterations"] >= 0, "fit_iterations", "≥ 0")
     need(st["fit_mu0"] > 0, "fit_mu0", "> 0")
     need(st["fit_start"] in ("cold", "best", "pi"), "fit_start", "'cold', 'best' or 'pi'")
+    if st["prior"]:
+        need(
+            st["fit_start"] == "pi",
+            "fit_start",
+            "pi with pretrain.prior (the prior is the PI start's network)",
+        )
+        need(
+            st["rounds"] == 1, "rounds", "1 with pretrain.prior (a round collects with the network's weights)"
+        )
+        if plain["controller"].get("init"):
+            raise ConfigError("pretrain.prior: fits a prior for the cold start; leave controller.init null")
+    if plain["controller"].get("prior"):
+        raise ConfigError(
+            "controller.prior: pretraining collects and selects without a prior "
+            "(pretrain.prior=true fits one); leave it null"
+        )
     need(st["fit_samples"] >= 0, "fit_samples", "≥ 0 (0 = all)")
     need(
         st["fit_imitation"] is None or (math.isfinite(st["fit_imitation"]) and st["fit_imitation"] >= 0),
@@ -1191,6 +1218,10 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         if S != cc["neurons"] or feats != list(cc["features"] or plant.controller_features()):
             network_note = f"network for the PI start: S = {S} neurons, features {feats}"
             base_plain = plain
+        if st.prior:  # the candidates run the configured network with the prior added
+            base_plain = plain
+            note = f"a frozen offset-free prior law of S = {S} neurons, features {feats}, added to the cold start"
+            network_note = f"{network_note}; {note}" if network_note else note
         plain = {**plain, "controller": {**cc, "neurons": S, "features": feats}}
         pi_theta = embed_pi(plant, feats, S, T_c=float(cc["T_c"]), sigma=float(cc["sigma0"]))
         if not plain["controller"]["init"]:
@@ -1226,6 +1257,12 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         )
         loop = make_loop(plain, plant, scen, env_ids, theta0, params, known=True)
         ctrl = loop.controller
+        fit_net = ctrl.network  # what the fit fits: the network's weights, or the prior's
+        if st.prior:
+            T_c = float(plain["controller"]["T_c"])
+            fit_net = PriorLaw.build(
+                plant, ctrl.features.names, ctrl.network.layout.S, ctrl.theta[:1], T_c
+            ).network
         if cold_theta is None:  # what a run with this network draws without a warm start
             own = theta_start is None or pi_theta is not None
             cold_theta = run_cold_start(ctrl) if own else theta_start[:1].clone()
@@ -1253,7 +1290,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         extra = [t.to(ctrl.theta) for t in (pi_theta, theta) if t is not None]
         cands = torch.cat([*finals, cold_theta.to(ctrl.theta), *extra])
         n_fin = finals[0].shape[0] if finals else 0
-        scores = pooled_loss(ctrl.network, prob, c, cands, imitation, rest)
+        scores = pooled_loss(fit_net, prob, c, cands, imitation, rest)
         scores = torch.where(torch.isfinite(scores), scores, torch.full_like(scores, math.inf))
         best = int(scores.argmin())
         starts = [best]
@@ -1270,7 +1307,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         fits = []  # (start name, Θ, start loss, final loss, iterations)
         for k in starts:
             fit = pooled_lm(
-                ctrl.network,
+                fit_net,
                 prob,
                 c,
                 cands[k : k + 1],
@@ -1318,8 +1355,12 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     if st.validate_batch:
         if bar is not None:
             bar.set_description(f"pretrain {plant.name}: validate")
+        prior_net = None
+        if st.prior:  # the candidates are priors of the enlarged network, added to the configured one
+            cc = plain["controller"]
+            prior_net = (tuple(ctrl.features.names), int(cc["neurons"]), float(cc["T_c"]))
         theta, summary["validation"] = _validate(
-            plain,
+            base_plain if st.prior else plain,
             plant,
             lo,
             hi,
@@ -1331,7 +1372,8 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
             writer,
             tick,
             pi_theta,
-            base_plain,
+            None if st.prior else base_plain,
+            prior_net,
         )
         chosen = summary["validation"]["chosen"]
         if chosen == "cold" and base_plain is not None:  # the configured network's own cold start
@@ -1340,6 +1382,10 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
                 "neurons": plain["controller"]["neurons"],
                 "features": plain["controller"]["features"],
             }
+            if st.prior:  # row 0 was the prior 0 added to it: its Θ is the cold start a run draws
+                from .runner import rknn_config
+
+                theta = run_cold_start(RKNNController(plant, rknn_config(plain), batch=1))
         summary["warm_equals_cold"] = chosen == "cold"
         summary["verdict"] = (
             "no candidate beat the cold start: the checkpoint holds the cold start's weights "
@@ -1355,12 +1401,20 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
     summary["wall_s"] = wall
     from .runner import rknn_config
 
-    # how hard the saved network pulls u toward the nominal model's steady input at rest
-    # (docs/pretraining.md, "The nominal model in the weights"): 0 for the cold start
-    summary["rest_gain"] = rest_gain(
-        RKNNController(plant, rknn_config(plain), batch=1, theta0=theta)
-    ).tolist()
     feats = tuple(plain["controller"]["features"] or plant.controller_features())
+    saved_prior = st.prior and not summary.get("warm_equals_cold", False)
+    if saved_prior:  # the checkpoint holds the prior law, added to the configured network's cold start
+        summary["prior"] = True
+        summary["network"]["prior"] = True
+        prior = PriorLaw.build(
+            plant, feats, int(plain["controller"]["neurons"]), theta, float(plain["controller"]["T_c"])
+        )
+        at_rest = RKNNController(plant, rknn_config(base_plain), batch=1, prior=prior)
+    else:
+        at_rest = RKNNController(plant, rknn_config(plain), batch=1, theta0=theta)
+    # how hard the saved network pulls u toward the nominal model's steady input at rest
+    # (docs/pretraining.md, "The nominal model in the weights"): 0 for the cold start and a prior
+    summary["rest_gain"] = rest_gain(at_rest).tolist()
     path = save_controller(
         out_dir / "controller.pt",
         theta,
@@ -1370,6 +1424,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         plain["controller"]["neurons"],
         plain["controller"]["T_c"],
         config={**plain, "pretrain_summary": summary},
+        prior=saved_prior,
     )
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
     if writer is not None:
@@ -1481,19 +1536,27 @@ def _estimating(plain: dict, estimate: list[str]) -> dict:
 
 
 def _run_candidates(
-    plain, plant, scen, ids, cands, st, tick, base_plain=None, params=None, base_cold=None
+    plain, plant, scen, ids, cands, st, tick, base_plain=None, params=None, base_cold=None, prior_net=None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Every candidate Θ of ``cands`` in one closed loop on the validation scenario (environment
     ids ``ids`` (n,)), with ``params (n, n_p)`` the truth's parameters (None: nominal). Returns the
     early ISE ``(C, n, Q)``, early δu share ``(C, n, R)`` and whole-run ISE ``(C, n, Q)`` — with
     ``base_plain``, a row 0 more: the configured network's cold start in a loop of its own on the
     same references and environment ids — and that row's Θ (None without ``base_plain``; given as
-    ``base_cold``, not drawn again)."""
+    ``base_cold``, not drawn again). With ``prior_net`` = (features, S, T_c) the candidates are
+    prior laws of that network (Θ_p), each added to ``plain``'s network's cold start (the one
+    :func:`run_cold_start` draws, as for ``base_plain``'s row; returned as that Θ)."""
     n, C = ids.shape[0], len(cands)
     rep = Scenario(reference=scen.reference.repeat(C, 1, 1), x0=scen.x0.repeat(C, 1), u0=scen.u0.repeat(C, 1))
     theta0 = torch.cat([c.expand(n, -1) for c in cands]).to(torch.float64)
     rep_params = None if params is None else params.repeat(C, 1)
-    traj = make_loop(plain, plant, rep, ids.repeat(C), theta0, rep_params).run(
+    prior = None
+    if prior_net is not None:  # Θ_p per environment, added to the cold start the reference row runs
+        prior = PriorLaw.build(plant, prior_net[0], prior_net[1], theta0, prior_net[2])
+        if base_cold is None:
+            base_cold = run_cold_start(make_loop(plain, plant, scen, ids, None).controller)
+        theta0 = base_cold.expand(n * C, -1).clone()
+    traj = make_loop(plain, plant, rep, ids.repeat(C), theta0, rep_params, prior=prior).run(
         st.validate_steps, progress=tick
     )
     em = early_metrics(traj, plant.T_s)
@@ -1501,7 +1564,7 @@ def _run_candidates(
     share = em["du_share"].reshape(C, n, -1)
     full = early_metrics(traj, plant.T_s, ise_steps=st.validate_steps)["ise"].reshape(C, n, -1)  # whole run
     if base_plain is None:
-        return ise, share, full, None
+        return ise, share, full, (base_cold if prior_net is not None else None)
     if base_cold is None:
         base_cold = run_cold_start(make_loop(base_plain, plant, scen, ids, None).controller)
     base = make_loop(base_plain, plant, scen, ids, base_cold.expand(n, -1).clone(), params)
@@ -1514,7 +1577,20 @@ def _run_candidates(
 
 
 def _validate(
-    plain, plant, lo, hi, st, seed, cold_theta, fits, layout, writer, tick, pi_theta=None, base_plain=None
+    plain,
+    plant,
+    lo,
+    hi,
+    st,
+    seed,
+    cold_theta,
+    fits,
+    layout,
+    writer,
+    tick,
+    pi_theta=None,
+    base_plain=None,
+    prior_net=None,
 ) -> tuple[torch.Tensor, dict]:
     """Pick the checkpoint by closed loop on fresh random staircases (nominal-model truth; with
     ``validate_param_shift`` > 0 also with the uncertain parameters shifted, as a veto).
@@ -1527,13 +1603,16 @@ def _validate(
     the *configured* network's cold start — what a run without ``controller.init`` does — run as a
     loop of its own on the same references and environment ids; the enlarged network's cold start
     is one more candidate. With ``validate_held`` > 0 the candidates also run on staircases that
-    each hold one output, as a veto (:func:`held_excess`).
+    each hold one output, as a veto (:func:`held_excess`). With ``prior_net`` = (features, S, T_c)
+    every candidate is a prior law's Θ_p of that network (``pretrain.prior``), added to the cold
+    start of ``plain``'s network: the first, the cold start's W = 0, is the cold start itself.
     """
     n = st.validate_batch
     scales = list(st.select_scales)
     ids = torch.arange(n) + _VALIDATION_ENV_OFFSET
     scen = random_scenario(plant, lo, hi, st.validate_steps, seed, ids, st)
     theta = fits[0][1]
+    kw = {} if prior_net is None else {"prior_net": prior_net}
     names = ["cold" if base_plain is None else "cold, enlarged network"]
     names += ["pi (unfitted)"] if pi_theta is not None else []
     cands = [cold_theta.to(theta)] + ([pi_theta.to(theta)] if pi_theta is not None else [])
@@ -1545,7 +1624,7 @@ def _validate(
             cands.append(scale_output_weights(th, layout, a))
             alphas.append(a)
     ise, share, full, base_cold = _run_candidates(
-        plain, plant, scen, ids, cands, st, tick, base_plain=base_plain
+        plain, plant, scen, ids, cands, st, tick, base_plain=base_plain, **kw
     )
     shift = st.validate_param_shift
     shifted = None
@@ -1562,6 +1641,7 @@ def _validate(
             base_plain=None if base_plain is None else _estimating(base_plain, est),
             params=shifted_params(plant, plain["plant"]["uncertain"], shift, ids),
             base_cold=base_cold,
+            **kw,
         )
     h_excess = None
     if st.validate_held > 0:  # the same candidates on staircases that each hold one output
@@ -1569,11 +1649,11 @@ def _validate(
         held = torch.arange(st.validate_held) % plant.n_y
         h_scen = random_scenario(plant, lo, hi, st.validate_steps, seed, h_ids, st, held)
         h_full = _run_candidates(
-            plain, plant, h_scen, h_ids, cands, st, tick, base_plain=base_plain, base_cold=base_cold
+            plain, plant, h_scen, h_ids, cands, st, tick, base_plain=base_plain, base_cold=base_cold, **kw
         )[2]
         h_excess = held_excess(h_full, held)
     C = len(names)
-    if base_cold is not None:  # row 0: the configured network's cold start
+    if base_cold is not None and prior_net is None:  # row 0: the configured network's cold start
         names.insert(0, "cold")
         cands.insert(0, base_cold)
         alphas.insert(0, None)

@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..checkpoint import load_controller, save_controller
+from ..checkpoint import load_controller, read_controller, save_controller
 from ..config import (
     ConfigError,
     ControllerConfig,
@@ -261,17 +261,26 @@ def adopt_init_network(cfg: dict) -> list[str]:
     features Ω (a pretraining may choose them per plant) — in place of ``controller.neurons`` and
     ``controller.features`` (``cfg`` is changed). Returns the lines that say so, and
     "warm start = cold start" when the checkpoint's pretraining kept the cold start's weights.
+    A checkpoint of a prior law (:mod:`rknn_torch.control.prior`) is not a network: it becomes
+    ``controller.prior``, ``controller.init`` null, the configured network (a line says so).
     Otherwise the weights are a fit, and a null ``lm.stall_rest_du`` becomes
     :func:`~rknn_torch.config.warm_stall_rest_du`'s value, so that a stall at rest keeps them
     (said in a line); with the option set to 0, a line says that a stall at rest gives them up."""
     init = cfg["controller"].get("init")
     if not init:
         return []
-    from ..checkpoint import read_controller, warm_equals_cold
+    from ..checkpoint import is_prior, warm_equals_cold
 
     ck = read_controller(init)
     cc = cfg["controller"]
     lines = []
+    if is_prior(ck):  # a frozen prior law: added to the configured network, which starts cold
+        cc["prior"], cc["init"] = init, None
+        return [
+            f"controller.init: {init} holds a frozen offset-free prior law (neurons {ck['neurons']}, "
+            f"features {list(ck['features'])}): the configured network starts cold and the prior's "
+            "step is added to it (controller.prior; docs/pretraining.md, 'A prior that holds at rest')"
+        ]
     plant = cfg["plant"]["name"]
     if ck["plant"] == plant and plant in PLANTS:  # another plant's checkpoint: load_controller names it
         own = list(cc["features"] or make_plant(plant).controller_features())
@@ -374,6 +383,10 @@ def validate(cfg: dict) -> None:
     if init:  # the warm start exists and fits (load_controller names what differs)
         feats = tuple(cfg["controller"]["features"] or plant.controller_features())
         load_controller(init, plant.name, feats, cfg["controller"]["neurons"])
+    prior = cfg["controller"].get("prior")
+    if prior:  # the prior law's checkpoint exists, is one, and is of this plant
+        ck = read_controller(prior, "controller.prior")
+        load_controller(prior, plant.name, tuple(ck["features"]), int(ck["neurons"]), prior=True)
 
 
 def check_before_run(cfg: dict) -> None:

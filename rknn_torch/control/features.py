@@ -188,6 +188,32 @@ class FeatureSpec:
         ahead = r[:, None].expand(-1, max(self.preview_steps, 1), -1)
         return self.build(u_prev, r, r, e_hist, ahead, p_rel)
 
+    def rest_map(self) -> torch.Tensor:
+        """``P (L, L)`` (L = ``len(names)``, float64) with Ω° = Ω Pᵀ the features of the loop at
+        rest at the reference Ω reads: ``y<q>`` becomes r_q (from ``r<q>`` in the list, else as
+        ``y<q>`` + ``e<q>``), every error, difference and preview error 0, ``r<q>`` and
+        ``th_<name>`` unchanged — :meth:`at_rest` as a linear map of Ω alone, which the
+        offset-free network (:class:`~rknn_torch.control.network.RKNNNetwork`, ``rest_map``)
+        evaluates inside every step. ``ValueError`` when a ``y<q>`` has neither ``r<q>`` nor
+        ``e<q>`` beside it (then Ω does not say where the reference is)."""
+        index = {name: j for j, name in enumerate(self.names)}
+        P = torch.zeros(len(self.names), len(self.names), dtype=torch.float64)
+        for j, (kind, q, _) in enumerate(self._parsed):
+            if kind in ("r", "th"):
+                P[j, j] = 1.0
+            elif kind == "y":
+                if f"r{q}" in index:
+                    P[j, index[f"r{q}"]] = 1.0
+                elif f"e{q}" in index:
+                    P[j, j] = 1.0
+                    P[j, index[f"e{q}"]] = 1.0
+                else:
+                    raise ValueError(
+                        f"feature y{q} needs r{q} or e{q} beside it for an offset-free network "
+                        f"(its rest point y{q} = r{q}); features: {list(self.names)}"
+                    )
+        return P
+
 
 def relative_params(plant, p_hat: torch.Tensor) -> torch.Tensor:
     """``th_<name>`` features of θ̂ ``(B, n_p)``: (θ̂ − θ_nominal) / |θ_nominal| per parameter,

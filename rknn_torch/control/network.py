@@ -31,6 +31,15 @@ class RKNNNetwork(nn.Module):
         T_c: the controller's RK step size (dimensionless: u is scaled); a float, or a
             per-environment ``(B, 1)`` tensor (the vectorised sweep).
         tableau: RK scheme of the controller (RK4 in the paper).
+        rest_map: ``P (N − R, N − R)`` or None (the paper's network). With P, the network is
+            *offset-free*: every slope is N_u([u; Ω]) − N_u([u; Ω°]) with Ω° = Ω Pᵀ the features
+            of the loop at rest at its reference (:meth:`FeatureSpec.rest_map
+            <rknn_torch.control.features.FeatureSpec.rest_map>`), so at rest (Ω = Ω°) the network
+            holds u[n−1] whatever Θ is — as the cold start and the embedded PI law do — and its
+            rest gain (:func:`~rknn_torch.control.diagnostics.rest_gain`) is 0. Not in the paper:
+            a network fitted to the nominal model's K-step optimum learns to pull u toward that
+            model's steady input at rest, which a plant off its model does not share
+            (docs/pretraining.md, "An offset-free network").
     """
 
     def __init__(
@@ -40,6 +49,7 @@ class RKNNNetwork(nn.Module):
         neurons: int = 2,
         T_c: float | torch.Tensor = 1.0,
         tableau: ButcherTableau | str = RK4,
+        rest_map: torch.Tensor | None = None,
     ) -> None:
         super().__init__()
         if n_features <= n_u:
@@ -49,6 +59,21 @@ class RKNNNetwork(nn.Module):
         self.layout = RBFLayout(S=neurons, R=n_u, N=n_features)
         self.T_c = T_c if isinstance(T_c, torch.Tensor) else float(T_c)
         self.tableau = get_tableau(tableau) if isinstance(tableau, str) else tableau
+        if rest_map is not None:
+            check_shape("rest_map", rest_map, (n_features - n_u, n_features - n_u))
+        self.rest_map = rest_map
+
+    @property
+    def offset_free(self) -> bool:
+        """Whether every slope is taken relative to the rest features (``rest_map``)."""
+        return self.rest_map is not None
+
+    def _fixed(self, wts: RBFWeights, omega: torch.Tensor) -> tuple[FixedFeatures, FixedFeatures | None]:
+        """Ω[n]'s part of the distances, and the rest features' (None for the paper's network)."""
+        fixed = FixedFeatures.of(wts, omega)
+        if self.rest_map is None:
+            return fixed, None
+        return fixed, FixedFeatures.of(wts, omega @ self.rest_map.to(omega).T)
 
     @property
     def Z(self) -> int:
@@ -58,8 +83,12 @@ class RKNNNetwork(nn.Module):
         """Eq. (62)–(63) without checks (the hot path): ``u[n] (B, R)``."""
         R = self.layout.R
         wts = RBFWeights.from_theta(self.layout, theta)  # split Θ once for all stages
-        fixed = FixedFeatures.of(wts, c[:, R:])  # Ω[n]: the same at every stage
-        return rk_advance(lambda u: rbf_eval(wts, u, fixed), c[:, :R], self.T_c, self.tableau)
+        fixed, rest = self._fixed(wts, c[:, R:])  # Ω[n]: the same at every stage
+        if rest is None:
+            return rk_advance(lambda u: rbf_eval(wts, u, fixed), c[:, :R], self.T_c, self.tableau)
+        return rk_advance(
+            lambda u: rbf_eval(wts, u, fixed) - rbf_eval(wts, u, rest), c[:, :R], self.T_c, self.tableau
+        )
 
     def control_jacobian(
         self, theta: torch.Tensor, c: torch.Tensor, method: str = "analytic"
@@ -80,6 +109,10 @@ class RKNNNetwork(nn.Module):
         from the RBF factors (:func:`~rknn_torch.control.rbf.theta_gradient`) — no (R × Z)
         tensor per stage. ``tests/test_rbf_controller.py`` compares G with ``torch.func`` and
         with finite differences.
+
+        Offset-free (``rest_map``): N = N(·; Ω) − N(·; Ω°) with Ω° independent of Θ, so ∂N/∂u and
+        ∂N/∂Θ are the two evaluations' differences, and G is the same sum assembled twice — at Ω
+        and at Ω° with the same C_l — and subtracted.
         """
         check_method(method)
         if method == "autograd":
@@ -89,14 +122,22 @@ class RKNNNetwork(nn.Module):
         tab = self.tableau
         wts = RBFWeights.from_theta(self.layout, theta)
         u0 = c[:, :R]
-        fixed = FixedFeatures.of(wts, c[:, R:])
+        fixed, rest = self._fixed(wts, c[:, R:])
         tc = self.T_c.unsqueeze(-1) if isinstance(self.T_c, torch.Tensor) else self.T_c  # (B, 1, 1)
         eye = torch.eye(R, dtype=c.dtype, device=c.device).expand(c.shape[0], R, R)
-        parts = []
+        parts, rest_parts, slopes = [], [], []  # slopes[i]: K_i (B, R), as control() forms it
         L: list[list[torch.Tensor | None]] = []  # L[i][l] (B, R, R); None = 0
         for i in range(tab.stages):
-            ui = rk_combine(u0, [qj.k for qj in parts], tab.a[i], self.T_c)  # control()'s stage input
+            ui = rk_combine(u0, slopes, tab.a[i], self.T_c)  # control()'s stage input
             q = rbf_partials(wts, ui, fixed)
+            d_in = q.d_in
+            if rest is None:
+                slopes.append(q.k)
+            else:
+                q0 = rbf_partials(wts, ui, rest)
+                slopes.append(q.k - q0.k)
+                d_in = d_in - q0.d_in
+                rest_parts.append(q0)
             row: list[torch.Tensor | None] = []
             for l in range(i):  # L_il = ∂N/∂u(u_i) · T_c Σ_j a_ij L_jl
                 p_il = None
@@ -104,7 +145,7 @@ class RKNNNetwork(nn.Module):
                     if aij != 0.0 and l <= j and L[j][l] is not None:
                         term = (tc * aij) * L[j][l]
                         p_il = term if p_il is None else p_il + term
-                row.append(None if p_il is None else q.d_in @ p_il)
+                row.append(None if p_il is None else d_in @ p_il)
             row.append(eye)
             L.append(row)
             parts.append(q)
@@ -116,8 +157,11 @@ class RKNNNetwork(nn.Module):
                     term = tab.b[i] * L[i][l]
                     c_l = term if c_l is None else c_l + term
             coef.append(tc * c_l if c_l is not None else torch.zeros_like(eye))
-        u = rk_combine(u0, [qi.k for qi in parts], tab.b, self.T_c)  # bit-identical to control()
-        return u, theta_gradient(self.layout, coef, parts, wts, fixed)
+        u = rk_combine(u0, slopes, tab.b, self.T_c)  # bit-identical to control()
+        g = theta_gradient(self.layout, coef, parts, wts, fixed)
+        if rest is not None:
+            g = g - theta_gradient(self.layout, coef, rest_parts, wts, rest)
+        return u, g
 
     def forward(self, theta: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """``u[n] (B, R)`` from weights ``Θ (B, Z)`` and features ``C[n] (B, N)``."""

@@ -28,6 +28,7 @@ the EKF predict only and freezes the LM for that step (counted in ``measurement_
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import torch
@@ -43,6 +44,7 @@ from .features import FeatureSpec, relative_params
 from .lm import LMState, lm_update
 from .network import RKNNNetwork
 from .objective import PredictionProblem, bounded_correction, correction, objective
+from .prior import PriorLaw, Shifted
 from .retarget import Retarget
 
 GRID_KEYS = ("lam", "T_c", "sigma0", "center_scale", "weight_scale", "mu0", "bound_penalty")
@@ -56,8 +58,6 @@ def _cold_rest_rule(config: RKNNConfig) -> RKNNConfig:
     """``config`` with a null ``lm.stall_rest_du`` set to 0, every stall restarting the network:
     the rule of a cold start (a fitted checkpoint's null is resolved before, by
     :meth:`RKNNController.from_checkpoint` and ``controller.init``)."""
-    import dataclasses
-
     cc = config.controller
     if cc.lm.stall_rest_du is not None:
         return config
@@ -101,6 +101,7 @@ class RKNNController(ControllerBase):
         noise_std: Sequence[float] | None = None,
         estimate: Sequence[str] = (),
         theta0: torch.Tensor | None = None,
+        prior: PriorLaw | None = None,
         seed: int = 0,
         env_ids: torch.Tensor | None = None,
         per_env: dict[str, torch.Tensor] | None = None,
@@ -165,6 +166,17 @@ class RKNNController(ControllerBase):
             theta0 = theta0.expand(B, -1)
         check_shape("theta0", theta0, (B, self.network.Z))
         self.theta0 = theta0.clone()
+        # a frozen offset-free prior law added to the network's step (.prior): given, or the
+        # checkpoint of controller.prior
+        if prior is None and cc.prior:
+            prior = PriorLaw.from_checkpoint(cc.prior, pl, B, dt, dev)
+        if prior is not None:
+            theta_p = prior.theta.to(dtype=dt, device=dev)
+            if theta_p.shape[0] == 1 and B > 1:
+                theta_p = theta_p.expand(B, -1)
+            check_shape("prior theta", theta_p, (B, prior.network.Z))
+            prior = dataclasses.replace(prior, theta=theta_p)
+        self.prior = prior
         self.reset()
 
     _STATE = (
@@ -200,14 +212,17 @@ class RKNNController(ControllerBase):
         :class:`RKNNConfig`) and ``kwargs`` (``batch``, ``x0``, …, as for the constructor). A plant
         other than the checkpoint's is refused (``ValueError``). Where ``lm.stall_rest_du`` is
         None and the checkpoint holds fitted weights (not a pretraining's "warm start = cold
-        start"), a stall at rest keeps them (:func:`~rknn_torch.config.warm_stall_rest_du`)."""
-        import dataclasses
-
-        from ..checkpoint import read_controller, warm_equals_cold
+        start"), a stall at rest keeps them (:func:`~rknn_torch.config.warm_stall_rest_du`). A
+        checkpoint of a prior law (:mod:`.prior`) gives the configured network's cold start with the
+        prior added (``controller.prior``)."""
+        from ..checkpoint import is_prior, read_controller, warm_equals_cold
 
         ck = read_controller(path)
         config = config if config is not None else RKNNConfig()
         cc = config.controller
+        if is_prior(ck):  # a frozen prior law: the configured network starts cold, the prior is added
+            config = dataclasses.replace(config, controller=dataclasses.replace(cc, prior=str(path)))
+            return cls(plant if plant is not None else ck["plant"], config, **kwargs)
         network = {"neurons": int(ck["neurons"]), "features": list(ck["features"])}
         if not warm_equals_cold(ck):  # fitted weights: kept through a stall at rest
             rule = warm_stall_rest_du(cc.lm.stall_rest_du, cc.lm.stall_patience, cc.correction)
@@ -299,14 +314,20 @@ class RKNNController(ControllerBase):
             self.e_hist = e_now.unsqueeze(1).expand(-1, 3, -1).clone()
         u_base = self.u_net if cc.u_prev_source == "network" else self.u_prev
         p_rel = None
-        if self.features.reads_params:  # th_<name>: θ̂ relative to the nominal value
-            p_rel = relative_params(pl, self.observer.p_hat)
+        prior = self.prior
+        if self.features.reads_params or (prior is not None and prior.features.reads_params):
+            p_rel = relative_params(pl, self.observer.p_hat)  # th_<name>: θ̂ relative to the nominal value
         c = self.features.build(u_base, y_feat_s, r_s[:, 0], self.e_hist, r_s[:, 1:], p_rel)
         g = None
         if cc.lm.jacobian == "structured":  # u⁻ and G = ∂u⁻/∂Θ in one pass (the LM's first step needs G)
             u_minus, g = self.network.control_jacobian(self.theta, c, self.config.model.derivatives)
         else:
             u_minus = self.network.control(self.theta, c)
+        network = self.network
+        if prior is not None:  # u⁻ = f_NN(Θ, C) + Δ_p, Δ_p frozen: the LM sees the shifted network
+            d_p = prior.step(u_base, y_feat_s, r_s[:, 0], self.e_hist, r_s[:, 1:], p_rel)
+            u_minus = u_minus + d_p
+            network = Shifted(self.network, d_p)
         t4 = clock()
         rt, u_target, sqrt_target = self.retarget, None, 0.0
         if rt is not None:  # u_ss(r[n]): one Newton step (with an output disturbance: of r − d̂)
@@ -328,7 +349,7 @@ class RKNNController(ControllerBase):
         t5 = clock()
         # 6–8: LM and u⁺
         res = lm_update(
-            self.network,
+            network,
             problem,
             self.theta,
             c,
