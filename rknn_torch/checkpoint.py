@@ -4,7 +4,9 @@ Format (``torch.save`` of a dict, version :data:`FORMAT_VERSION`): ``format_vers
 ``plant``, ``features`` (Ω names), ``n_u``, ``neurons`` S, ``Z``, ``T_c``, ``theta (B, Z)``,
 ``config`` (plain dict, for the record), and ``prior``: True for the weights Θ_p of a frozen
 offset-free prior law (:mod:`rknn_torch.control.prior`, loaded by ``controller.prior``) rather
-than the network's Θ0 (absent in a checkpoint written before the key: a network's weights).
+than the network's Θ0 (absent in a checkpoint written before the key: a network's weights), and
+``with_prior``: for a network's weights adapted with a prior law added (a run with
+``controller.prior``), that prior's checkpoint path ("" for a prior given in Python), else None.
 Loading checks plant, feature layout, neuron count and kind against the run and refuses a
 mismatch with a message that says what differs.
 """
@@ -31,6 +33,7 @@ def save_controller(
     T_c: float,
     config: dict[str, Any] | None = None,
     prior: bool = False,
+    with_prior: str | None = None,
 ) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -46,6 +49,7 @@ def save_controller(
             "theta": theta.detach().cpu(),
             "config": config or {},
             "prior": bool(prior),
+            "with_prior": with_prior,
         },
         path,
     )

@@ -23,6 +23,7 @@ from rknn_torch.app.compose import compose_config
 from rknn_torch.app.runner import ConfigError, adopt_init_network, build_simulation
 from rknn_torch.checkpoint import read_controller, save_controller
 from rknn_torch.control import RKNNController
+from rknn_torch.control.diagnostics import rest_gain
 from rknn_torch.control.features import FeatureSpec, preview_features
 from rknn_torch.control.network import RKNNNetwork
 from rknn_torch.control.prior import PriorLaw
@@ -106,6 +107,9 @@ def test_the_offset_free_jacobian_matches_torch_func_and_finite_differences(T_c)
     torch.testing.assert_close(u, u_ref, rtol=0, atol=0)
     torch.testing.assert_close(g, g_ref, rtol=1e-12, atol=1e-13)
     assert torch.autograd.gradcheck(lambda th: net.control(th, c), (theta.clone().requires_grad_(),))
+
+
+NAMES_CSTR = (*make_plant("cstr").controller_features(), *preview_features(2, 5))
 
 
 # ---- the prior law in the loop ---------------------------------------------------------------
@@ -209,6 +213,52 @@ def test_a_run_with_controller_init_of_a_prior_logs_it_and_records_it(tmp_path):
     assert cfg["controller"]["prior"] == str(path) and cfg["controller"]["init"] is None
 
 
+def test_weights_adapted_with_a_prior_bring_it_back(tmp_path):
+    """A run's checkpoint of a controller with a prior records it; controller.init and
+    from_checkpoint add it again (and say so), load_weights without it refuses."""
+    prior = save_prior(tmp_path, cstr_prior(1.0))
+    cfg = compose_config(["plant=cstr", "logger=none", f"controller.prior={prior}"])
+    sim = build_simulation(cfg)[0]
+    sim.run(3)
+    path = sim.controller.save_weights(tmp_path / "adapted.pt")
+    assert read_controller(path)["with_prior"] == str(prior)
+    cfg = compose_config(["plant=cstr", "logger=none", f"controller.init={path}"])
+    lines = adopt_init_network(cfg)
+    assert cfg["controller"]["prior"] == str(prior) and any(
+        "adapted with the prior law" in ln for ln in lines
+    )
+    again = build_simulation(cfg)[0].controller
+    assert again.prior is not None and torch.equal(again.theta, sim.controller.theta)
+    assert RKNNController.from_checkpoint(path).prior is not None
+    with pytest.raises(ValueError, match=r"holds weights adapted with a prior law added"):
+        RKNNController("cstr").load_weights(path)
+
+
+def test_a_prior_previewing_past_the_horizon_is_refused_before_work(tmp_path):
+    from rknn_torch.app.runner import validate
+
+    path = save_prior(tmp_path, cstr_prior(1.0))  # pe<q>_5
+    cfg = compose_config(["plant=cstr", "logger=none", f"controller.prior={path}", "controller.horizon=3"])
+    with pytest.raises(
+        ConfigError, match=r"controller\.prior: the prior's features .* preview 5 steps, beyond"
+    ):
+        validate(cfg)
+
+
+def test_controller_init_of_a_prior_refuses_another_plant_and_a_second_prior(tmp_path):
+    path = save_prior(tmp_path, cstr_prior(1.0))
+    cfg = compose_config(["plant=three_tank", "logger=none", f"controller.init={path}"])
+    with pytest.raises(ConfigError, match=r"controller\.init: checkpoint .* plant 'cstr' ≠ 'three_tank'"):
+        adopt_init_network(cfg)
+    theta = cstr_prior(1.0, seed=4).theta
+    other = save_controller(tmp_path / "b.pt", theta, "cstr", NAMES_CSTR, 2, 4, 1.0, prior=True)
+    cfg = compose_config(
+        ["plant=cstr", "logger=none", f"controller.init={path}", f"controller.prior={other}"]
+    )
+    with pytest.raises(ConfigError, match=r"holds a prior law, and controller\.prior = .* names another"):
+        adopt_init_network(cfg)
+
+
 def test_a_prior_is_not_loaded_as_weights_nor_weights_as_a_prior(tmp_path):
     path = save_prior(tmp_path, cstr_prior(1.0))
     with pytest.raises(
@@ -229,33 +279,45 @@ def test_a_prior_is_not_loaded_as_weights_nor_weights_as_a_prior(tmp_path):
         build_simulation(cfg)
 
 
-# ---- pretraining ------------------------------------------------------------------------------
-def test_pretraining_a_prior_saves_it_and_its_w_zero_candidate_is_the_cold_start(tmp_path):
-    """``pretrain.prior``: the fit is an offset-free prior (its rest gain 0), saved as one, and in
-    the selection the candidate with W·0 equals the cold start in every metric (it is that loop)."""
-    over = ["plant=cstr", "pretrain.prior=true", *TINY]
-    over = [o for o in over if not o.startswith("pretrain.validate_batch")]
+@pytest.mark.parametrize("weight_scale", [0.0, 0.3])
+def test_pretraining_a_prior_selects_against_the_same_cold_start_as_without_it(tmp_path, weight_scale):
+    """``pretrain.prior``: the selection's reference row is the cold start a pretraining without
+    the prior runs (the same metrics, to the bit), and so is every candidate with W·0 — also when
+    the cold start's own W is not 0 (``controller.weight_scale``)."""
+    over = ["plant=cstr", *[o for o in TINY if not o.startswith("pretrain.validate_batch")]]
     over += ["pretrain.validate_batch=2", "pretrain.validate_steps=20", "pretrain.validate_held=2"]
-    pt.pretrain(compose_cfg("pretrain", over), tmp_path, quiet=True)
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    over += [f"controller.weight_scale={weight_scale}"]
+    pt.pretrain(compose_cfg("pretrain", [*over, "pretrain.prior=true"]), tmp_path / "p", quiet=True)
+    pt.pretrain(compose_cfg("pretrain", over), tmp_path / "n", quiet=True)
+    summary = json.loads((tmp_path / "p" / "summary.json").read_text())
     rows = {r["candidate"]: r for r in summary["validation"]["candidates"]}
-    zero = [r for name, r in rows.items() if name.endswith("W x 0")]
-    assert zero and all(r["ise_ratio"] == [1.0, 1.0] and r["worst_excess"] == 0.0 for r in zero), zero
-    assert all(r["fitness"] == 1.0 and r.get("held_excess") == 0.0 for r in zero), zero
-    ck = read_controller(tmp_path / "controller.pt")
-    if summary["warm_equals_cold"]:
-        assert not ck["prior"] and ck["neurons"] == 2
-    else:
-        assert ck["prior"] and summary["prior"] and summary["network"]["prior"]
-        assert all(v == 0 for row in summary["rest_gain"] for v in row), summary["rest_gain"]
+    plain_rows = json.loads((tmp_path / "n" / "summary.json").read_text())["validation"]["candidates"]
+    cold = next(r for r in plain_rows if r["candidate"] == "cold")
+    for name in ("cold", *[n for n in rows if n.endswith("W x 0")]):
+        assert rows[name]["ise"] == cold["ise"] and rows[name]["du_share"] == cold["du_share"], name
+        assert rows[name]["held_excess"] == 0.0 and rows[name]["worst_excess"] == 0.0, name
+    ck = read_controller(tmp_path / "p" / "controller.pt")
+    assert ck["prior"] is (not summary["warm_equals_cold"])
 
 
 def test_a_prior_kept_without_selection_is_the_fit(tmp_path):
     pt.pretrain(compose_cfg("pretrain", ["plant=cstr", "pretrain.prior=true", *TINY]), tmp_path, quiet=True)
     ck = read_controller(tmp_path / "controller.pt")
-    assert ck["prior"] and float(ck["theta"][0, : 2 * ck["neurons"]].abs().max()) > 0, "a fit, not W = 0"
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert ck["prior"] and summary["prior"] and summary["network"]["prior"]
+    assert float(ck["theta"][0, : 2 * ck["neurons"]].abs().max()) > 0, "a fit, not W = 0"
+    assert all(v == 0 for row in summary["rest_gain"] for v in row), summary["rest_gain"]
     ctrl = RKNNController.from_checkpoint(tmp_path / "controller.pt")
     assert ctrl.prior is not None and ctrl.network.layout.S == 2
+
+
+def test_the_rest_gain_counts_the_prior():
+    """An offset-free prior adds nothing to the rest gain; the same prior with its rest map taken
+    away (so that it pulls) does: ``rest_gain`` reads the prior, not the network alone."""
+    ctrl = RKNNController("cstr", prior=cstr_prior(1.0))
+    assert torch.equal(rest_gain(ctrl), torch.zeros(2, 2, dtype=DT))
+    ctrl.prior.network.rest_map = None  # the same weights, no longer offset-free
+    assert rest_gain(ctrl).abs().max() > 1e-3
 
 
 @pytest.mark.parametrize(
@@ -281,14 +343,11 @@ def test_pretrain_prior_refuses_a_warm_start_to_collect_from(tmp_path):
     assert not (tmp_path / "o" / "controller.pt").exists()
 
 
-def test_pretraining_refuses_a_configured_prior(tmp_path):
+@pytest.mark.parametrize("key", ["controller.prior", "controller.init"])
+def test_pretraining_refuses_a_configured_prior(tmp_path, key):
     path = save_prior(tmp_path, cstr_prior(1.0))
-    with pytest.raises(
-        ConfigError, match=r"controller\.prior: pretraining collects and selects without a prior"
-    ):
-        pt.pretrain(
-            compose_cfg("pretrain", ["plant=cstr", f"controller.prior={path}", *TINY]), tmp_path / "o"
-        )
+    with pytest.raises(ConfigError, match=rf"{key}: .* holds a prior law; pretraining collects and selects"):
+        pt.pretrain(compose_cfg("pretrain", ["plant=cstr", f"{key}={path}", *TINY]), tmp_path / "o")
     assert not (tmp_path / "o" / "controller.pt").exists()
 
 

@@ -988,6 +988,9 @@ def validate_pretrain(plain: dict) -> None:
         y0 = []
     run_like["reference"] = {**base["reference"], "kind": "constant", "value": y0}
     rule = plain["controller"]["lm"].get("stall_rest_du")
+    init = plain["controller"].get("init")  # before validate(), which adopts a prior's into controller.prior
+    if init and plain["pretrain"].get("prior"):
+        raise ConfigError("pretrain.prior: fits a prior for the cold start; leave controller.init null")
     validate(run_like)
     # validate() adopts a controller.init checkpoint's network into ``plain`` (shared), which the
     # pretraining then loads; not a warm start's stall rule: every pretraining loop — the
@@ -1038,12 +1041,11 @@ def validate_pretrain(plain: dict) -> None:
         need(
             st["rounds"] == 1, "rounds", "1 with pretrain.prior (a round collects with the network's weights)"
         )
-        if plain["controller"].get("init"):
-            raise ConfigError("pretrain.prior: fits a prior for the cold start; leave controller.init null")
     if plain["controller"].get("prior"):
+        key = "controller.init" if init and plain["controller"]["prior"] == init else "controller.prior"
         raise ConfigError(
-            "controller.prior: pretraining collects and selects without a prior "
-            "(pretrain.prior=true fits one); leave it null"
+            f"{key}: {plain['controller']['prior']} holds a prior law; pretraining collects and selects "
+            "without one (pretrain.prior=true fits one): leave it null"
         )
     need(st["fit_samples"] >= 0, "fit_samples", "≥ 0 (0 = all)")
     need(
@@ -1615,7 +1617,10 @@ def _validate(
     kw = {} if prior_net is None else {"prior_net": prior_net}
     names = ["cold" if base_plain is None else "cold, enlarged network"]
     names += ["pi (unfitted)"] if pi_theta is not None else []
-    cands = [cold_theta.to(theta)] + ([pi_theta.to(theta)] if pi_theta is not None else [])
+    cold = cold_theta.to(theta)
+    if prior_net is not None:  # as a prior, W = 0 (Δ_p = 0): the cold start itself, whatever weight_scale
+        cold = scale_output_weights(cold, layout, 0.0)
+    cands = [cold] + ([pi_theta.to(theta)] if pi_theta is not None else [])
     alphas: list[float | None] = [None] * len(cands)
     for start, th in fits:  # the fit from each start, its output weights scaled by each α
         tag = f"fit from {start}" if len(fits) > 1 else "fit"

@@ -275,8 +275,18 @@ def adopt_init_network(cfg: dict) -> list[str]:
     cc = cfg["controller"]
     lines = []
     if is_prior(ck):  # a frozen prior law: added to the configured network, which starts cold
+        if ck["plant"] != cfg["plant"]["name"]:
+            raise ConfigError(
+                f"controller.init: checkpoint {init} does not fit this run: plant {ck['plant']!r} ≠ "
+                f"{cfg['plant']['name']!r}"
+            )
+        if cc.get("prior") and cc["prior"] != init:
+            raise ConfigError(
+                f"controller.init: {init} holds a prior law, and controller.prior = {cc['prior']} names "
+                "another: set one of them"
+            )
         cc["prior"], cc["init"] = init, None
-        return [
+        return [  # one line; the prior's network is its own, the configured one stays
             f"controller.init: {init} holds a frozen offset-free prior law (neurons {ck['neurons']}, "
             f"features {list(ck['features'])}): the configured network starts cold and the prior's "
             "step is added to it (controller.prior; docs/pretraining.md, 'A prior that holds at rest')"
@@ -290,6 +300,18 @@ def adopt_init_network(cfg: dict) -> list[str]:
                 f"{cc['neurons']} → {ck['neurons']}, features {own} → {list(ck['features'])}"
             )
             cc["neurons"], cc["features"] = int(ck["neurons"]), list(ck["features"])
+    if ck.get("with_prior") is not None and ck["plant"] == plant:  # weights adapted with a prior
+        if not ck["with_prior"]:
+            raise ConfigError(
+                f"controller.init: {init} holds weights adapted with a prior law given in Python, which "
+                "the checkpoint does not hold: save the prior and set controller.prior"
+            )
+        if not cc.get("prior"):
+            cc["prior"] = ck["with_prior"]
+            lines.append(
+                f"controller.init: {init}'s weights were adapted with the prior law {ck['with_prior']} "
+                "added, and so is it here (controller.prior)"
+            )
     if warm_equals_cold(ck):
         lines.append(
             f"controller.init: warm start = cold start ({init}: its pretraining found no weights "
@@ -384,9 +406,16 @@ def validate(cfg: dict) -> None:
         feats = tuple(cfg["controller"]["features"] or plant.controller_features())
         load_controller(init, plant.name, feats, cfg["controller"]["neurons"])
     prior = cfg["controller"].get("prior")
-    if prior:  # the prior law's checkpoint exists, is one, and is of this plant
+    if prior:  # the prior law's checkpoint exists, is one, is of this plant, and fits the horizon
+        from ..control.prior import PriorLaw
+
         ck = read_controller(prior, "controller.prior")
-        load_controller(prior, plant.name, tuple(ck["features"]), int(ck["neurons"]), prior=True)
+        ck = load_controller(prior, plant.name, tuple(ck["features"]), int(ck["neurons"]), prior=True)
+        law = PriorLaw.build(plant, tuple(ck["features"]), int(ck["neurons"]), ck["theta"].double())
+        try:
+            law.check_horizon(int(cfg["controller"]["horizon"]))
+        except ValueError as err:
+            raise ConfigError(f"controller.prior: {err}") from None
 
 
 def check_before_run(cfg: dict) -> None:
@@ -702,6 +731,7 @@ def run(
         ctrl.config.controller.neurons,
         ctrl.config.controller.T_c,
         config=plain,
+        with_prior=ctrl.with_prior,
     )
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=True))
     (out_dir / "config.json").write_text(json.dumps(plain, indent=2))

@@ -27,9 +27,10 @@ def rest_gain(ctrl: RKNNController, env: int = 0) -> torch.Tensor:
 
     At the plant's documented steady state (x_ss, u_ss) — the outputs at the reference,
     y = r = g(x_ss, u_ss) over the whole horizon, every error and its differences zero — the
-    network's step u⁻ − u[n−1] (eqs. 62–63, weights Θ of environment ``env``) as a function of
-    u[n−1] alone; returned is its Jacobian at u[n−1] = u_ss. 0: offset-free at rest; −I: the
-    network resets u to u_ss in one step. In scaled units, so the inputs compare.
+    network's step u⁻ − u[n−1] (eqs. 62–63, weights Θ of environment ``env``; with a prior law,
+    :mod:`.prior`, its step Δ_p at the same point added) as a function of u[n−1] alone; returned
+    is its Jacobian at u[n−1] = u_ss. 0: offset-free at rest; −I: the network resets u to u_ss in
+    one step. In scaled units, so the inputs compare.
     """
     plant = ctrl.plant
     _, u_s, y_s = _rest_point(ctrl)
@@ -44,7 +45,12 @@ def rest_gain(ctrl: RKNNController, env: int = 0) -> torch.Tensor:
         # paired with its own weights; row ``env`` is the answer
         u_b = u_prev[None].expand(B, -1)
         c = ctrl.features.at_rest(u_b, y_b, p_rel)
-        return (ctrl.network.control(ctrl.theta, c) - u_b)[env]
+        step = ctrl.network.control(ctrl.theta, c) - u_b
+        prior = ctrl.prior
+        if prior is not None:
+            c_p = prior.features.at_rest(u_b, y_b, p_rel)
+            step = step + prior.network.control(prior.theta, c_p) - u_b
+        return step[env]
 
     return torch.autograd.functional.jacobian(step, u_s[0])
 

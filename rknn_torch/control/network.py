@@ -39,7 +39,8 @@ class RKNNNetwork(nn.Module):
             rest gain (:func:`~rknn_torch.control.diagnostics.rest_gain`) is 0. Not in the paper:
             a network fitted to the nominal model's K-step optimum learns to pull u toward that
             model's steady input at rest, which a plant off its model does not share
-            (docs/pretraining.md, "An offset-free network").
+            (a frozen prior law, :mod:`~rknn_torch.control.prior`; docs/pretraining.md, "A prior that
+            holds at rest").
     """
 
     def __init__(

@@ -74,6 +74,27 @@ class PriorLaw:
         theta = ck["theta"].to(dtype=dtype, device=device)
         return cls.build(plant, tuple(ck["features"]), int(ck["neurons"]), theta, float(ck["T_c"]))
 
+    def to(self, batch: int, dtype: torch.dtype, device: torch.device | str) -> PriorLaw:
+        """The same law for a controller of ``batch`` environments on ``dtype``/``device``: Θ_p
+        ``(1, Z_p)`` broadcast (or ``(batch, Z_p)`` kept), the rest map moved with it."""
+        theta = self.theta.to(dtype=dtype, device=device)
+        if theta.shape[0] == 1 and batch > 1:
+            theta = theta.expand(batch, -1)
+        check_shape("prior theta", theta, (batch, self.network.Z))
+        net = self.network
+        rest = net.rest_map.to(dtype=dtype, device=device)
+        moved = RKNNNetwork(net.layout.R, net.layout.N, net.layout.S, net.T_c, net.tableau, rest_map=rest)
+        return PriorLaw(self.features, moved, theta)
+
+    def check_horizon(self, horizon: int) -> None:
+        """``ValueError`` when the prior's preview errors read beyond the run's horizon K."""
+        k = self.features.preview_steps
+        if k > horizon:
+            raise ValueError(
+                f"the prior's features {list(self.features.names)} preview {k} steps, beyond "
+                f"controller.horizon = {horizon} (a prior is pretrained with its horizon: set it to ≥ {k})"
+            )
+
     def step(
         self,
         u_prev: torch.Tensor,

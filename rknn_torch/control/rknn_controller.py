@@ -171,11 +171,8 @@ class RKNNController(ControllerBase):
         if prior is None and cc.prior:
             prior = PriorLaw.from_checkpoint(cc.prior, pl, B, dt, dev)
         if prior is not None:
-            theta_p = prior.theta.to(dtype=dt, device=dev)
-            if theta_p.shape[0] == 1 and B > 1:
-                theta_p = theta_p.expand(B, -1)
-            check_shape("prior theta", theta_p, (B, prior.network.Z))
-            prior = dataclasses.replace(prior, theta=theta_p)
+            prior.check_horizon(cc.horizon)
+            prior = prior.to(B, dt, dev)
         self.prior = prior
         self.reset()
 
@@ -199,6 +196,12 @@ class RKNNController(ControllerBase):
         from ..checkpoint import load_controller
 
         ck = load_controller(path, self.plant.name, self.features.names, self.network.layout.S, self.batch)
+        if ck.get("with_prior") is not None and self.prior is None:
+            raise ValueError(
+                f"controller.init: checkpoint {path} holds weights adapted with a prior law added "
+                f"({ck['with_prior'] or 'given in Python'}); without it they are another law: build "
+                "the controller with the prior (controller.prior, or RKNNController.from_checkpoint)"
+            )
         self.theta0 = ck["theta"].to(dtype=self.dtype, device=self.device).clone()
         self.reset()
 
@@ -214,7 +217,8 @@ class RKNNController(ControllerBase):
         None and the checkpoint holds fitted weights (not a pretraining's "warm start = cold
         start"), a stall at rest keeps them (:func:`~rknn_torch.config.warm_stall_rest_du`). A
         checkpoint of a prior law (:mod:`.prior`) gives the configured network's cold start with the
-        prior added (``controller.prior``)."""
+        prior added (``controller.prior``); weights that were adapted with a prior (``with_prior``)
+        get it back unless ``config`` names one."""
         from ..checkpoint import is_prior, read_controller, warm_equals_cold
 
         ck = read_controller(path)
@@ -224,6 +228,8 @@ class RKNNController(ControllerBase):
             config = dataclasses.replace(config, controller=dataclasses.replace(cc, prior=str(path)))
             return cls(plant if plant is not None else ck["plant"], config, **kwargs)
         network = {"neurons": int(ck["neurons"]), "features": list(ck["features"])}
+        if ck.get("with_prior") and not cc.prior:  # weights adapted with a prior law: it comes along
+            network["prior"] = ck["with_prior"]
         if not warm_equals_cold(ck):  # fitted weights: kept through a stall at rest
             rule = warm_stall_rest_du(cc.lm.stall_rest_du, cc.lm.stall_patience, cc.correction)
             network["lm"] = dataclasses.replace(cc.lm, stall_rest_du=rule)
@@ -234,13 +240,29 @@ class RKNNController(ControllerBase):
 
     def save_weights(self, path, config: dict | None = None):
         """Write the current Θ as a checkpoint that :meth:`load_weights` and ``controller.init``
-        read; returns the path."""
+        read; returns the path. With a prior law, the checkpoint records it (``with_prior``: its
+        path, "" for one given in Python), so that loading adds it again."""
         from ..checkpoint import save_controller
 
         cc = self.config.controller
         return save_controller(
-            path, self.theta, self.plant.name, self.features.names, self.plant.n_u, cc.neurons, cc.T_c, config
+            path,
+            self.theta,
+            self.plant.name,
+            self.features.names,
+            self.plant.n_u,
+            cc.neurons,
+            cc.T_c,
+            config,
+            with_prior=self.with_prior,
         )
+
+    @property
+    def with_prior(self) -> str | None:
+        """The prior law's checkpoint path ("" for one given in Python), None without a prior."""
+        if self.prior is None:
+            return None
+        return str(self.config.controller.prior or "")
 
     def _reset_law(self) -> None:
         """Θ = Θ0, u⁺[n−1] = u[n−1], μ = μ0, an empty error history."""
