@@ -409,9 +409,7 @@ def validate(cfg: dict) -> None:
     if prior:  # the prior law's checkpoint exists, is one, is of this plant, and fits the horizon
         from ..control.prior import PriorLaw
 
-        ck = read_controller(prior, "controller.prior")
-        ck = load_controller(prior, plant.name, tuple(ck["features"]), int(ck["neurons"]), prior=True)
-        law = PriorLaw.build(plant, tuple(ck["features"]), int(ck["neurons"]), ck["theta"].double())
+        law = PriorLaw.from_checkpoint(prior, plant, 1, torch.float64, "cpu")
         try:
             law.check_horizon(int(cfg["controller"]["horizon"]))
         except ValueError as err:
