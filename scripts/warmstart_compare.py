@@ -28,6 +28,9 @@ pretraining with the defaults, ≤ 100 s a plant):
   cause and, after a stall with ``controller.lm.stall_rest_du`` = 0, names the option, which keeps
   Θ at a stall at rest; with it on (a warm start's default), a second note counts the stalls at
   rest that kept the weights;
+- **one input's fitted law at a time** (``--hold-inputs NAME …``): the checkpoint's output
+  weights of those inputs set to 0 (:func:`hold_inputs`), so the warm network holds them at
+  u[n−1] as a cold start does and fits the others — which input's fitted slope costs what;
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
 - **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
@@ -73,7 +76,13 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
 import rknn_torch.app.pretrain as pt  # noqa: E402
 from rknn_torch.app.cli import emit_markdown  # noqa: E402
 from rknn_torch.app.compose import compose_config, run_steps  # noqa: E402
-from rknn_torch.app.runner import adopt_init_network, build_case, build_simulation, rknn_config  # noqa: E402
+from rknn_torch.app.runner import (  # noqa: E402
+    ConfigError,
+    adopt_init_network,
+    build_case,
+    build_simulation,
+    rknn_config,
+)
 from rknn_torch.baselines import baseline_metrics  # noqa: E402
 from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
 from rknn_torch.checkpoint import is_prior, read_controller  # noqa: E402
@@ -81,6 +90,7 @@ from rknn_torch.config import prediction_margin  # noqa: E402
 from rknn_torch.control import RKNNController  # noqa: E402
 from rknn_torch.control.diagnostics import format_gain, optimum_rest_gain, rest_gain  # noqa: E402
 from rknn_torch.control.objective import bounded_correction, stationary_point  # noqa: E402
+from rknn_torch.control.rbf import RBFLayout  # noqa: E402
 from rknn_torch.control.retarget import Retarget  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
 from rknn_torch.sim import Simulation, Trajectory  # noqa: E402
@@ -165,6 +175,35 @@ def cold_theta(plain: dict, batch: int, seed: int) -> torch.Tensor:
     """The ``(batch, Z)`` cold start a plain run of ``plain`` with ``seed`` draws."""
     cfg = {**plain, "batch": batch, "seed": seed, "controller": {**plain["controller"], "init": None}}
     return build_simulation(cfg)[0].controller.theta.clone()
+
+
+def hold_inputs(plant, ck: dict, theta: torch.Tensor, names: list[str]) -> torch.Tensor:
+    """``theta (1, Z)``, the network weights of checkpoint ``ck``, with the output weights of the
+    inputs ``names`` set to 0 (centres, widths and the other inputs' weights kept): those inputs'
+    slopes are then 0 for any features, so the network holds them at u[n−1] from the first step,
+    as a cold start does (W = 0), and the online LM adapts them from there. Raises
+    :class:`ConfigError` for an unknown input, naming the plant's."""
+    idx = input_indices(plant, names)
+    S, R = int(ck["neurons"]), plant.n_u
+    N = theta.shape[-1] // S - R - 1
+    layout = RBFLayout(S, R, N)
+    if layout.Z != theta.shape[-1]:
+        raise ConfigError(f"--hold-inputs: Θ has {theta.shape[-1]} weights, not S(R + N + 1) for S = {S}")
+    out = theta.clone()
+    w = layout.blocks(out)[0].view(-1, R, S)  # a view into out
+    w[:, idx, :] = 0.0
+    return out
+
+
+def input_indices(plant, names: list[str]) -> list[int]:
+    """The indices of the inputs ``names`` of ``plant``; :class:`ConfigError` for an unknown one."""
+    inputs = [sig.name for sig in plant.inputs]
+    unknown = [n for n in names if n not in inputs]
+    if unknown:
+        raise ConfigError(
+            f"--hold-inputs: plant {plant.name!r} has no input {unknown[0]!r}; inputs: {inputs}"
+        )
+    return [inputs.index(n) for n in names]
 
 
 def side_by_side(
@@ -516,11 +555,21 @@ def main(argv: list[str] | None = None) -> int:
         help="compare with the cold start each seed draws (its centres; the noise stays the run's): "
         "a row per seed (default: the run's own cold start)",
     )
+    ap.add_argument(
+        "--hold-inputs",
+        nargs="+",
+        default=[],
+        metavar="INPUT",
+        help="the checkpoint's output weights of these inputs set to 0: the warm network holds them "
+        "as a cold start does and fits the others (which input's fitted law costs what)",
+    )
     args = ap.parse_args(argv)
     if args.cold_seeds is not None and len(set(args.cold_seeds)) < len(args.cold_seeds):
         ap.error(f"--cold-seeds: distinct seeds, got {args.cold_seeds}")
     if args.steps is not None:
         args.overrides = [*args.overrides, f"steps={args.steps}"]
+    for name in args.plants if args.hold_inputs else ():  # before any pretraining
+        input_indices(make_plant(name), args.hold_inputs)
     torch.set_num_threads(args.threads)
     ckpts = dict(kv.split("=", 1) for kv in args.checkpoint)
     lines = [
@@ -551,6 +600,15 @@ def main(argv: list[str] | None = None) -> int:
         if summary.get("verdict"):
             notes.append(f"{name}: {summary['verdict']}")
         warm = None if is_prior(ck) else ck["theta"][:1]  # a prior's warm half: the cold draw + the prior
+        if args.hold_inputs:
+            if warm is None:
+                raise ConfigError(
+                    f"--hold-inputs: {ckpts[name]} holds a prior law, not the network's weights"
+                )
+            warm = hold_inputs(plant, ck, warm, args.hold_inputs)
+            notes.append(
+                f"{name}: the warm network holds {', '.join(args.hold_inputs)} at u[n−1] (output weights 0)"
+            )
         exps = EXPERIMENTS.get(name, []) if args.experiments is None else args.experiments
         for exp, cold_seed in ((e, s) for e in exps for s in seeds):
             cold_plain = compose_config([f"experiment={exp}", "logger=none", *args.overrides])

@@ -376,3 +376,37 @@ def test_the_restart_note_counts_the_environments_whose_network_went_back_to_w_z
         f"{int(rests.sum())} times in {int((rests > 0).sum())} of 4 cold ones"
     )
     assert wc.rest_stall_note("x", kept, tr) is None, "option off in the warm half: no note"
+
+
+def test_a_held_input_of_the_warm_network_holds_u_and_the_rest_of_its_weights_is_kept(tmp_path):
+    """``--hold-inputs u2``: u2's output weights 0, so f_NN leaves u2 at u[n−1] exactly for any
+    features (every RK stage's slope of u2 is 0); centres, widths and u1's weights are the
+    checkpoint's. An unknown input and a prior's checkpoint are refused, naming the problem."""
+    from rknn_torch.app.runner import ConfigError
+    from rknn_torch.control import RKNNController
+    from rknn_torch.plants import make_plant
+
+    plant = make_plant("three_tank")
+    ctrl = RKNNController(plant, batch=1)
+    lay = ctrl.network.layout
+    gen = torch.Generator().manual_seed(3)
+    theta = torch.randn(1, lay.Z, generator=gen, dtype=torch.float64)
+    held = wc.hold_inputs(plant, {"neurons": lay.S}, theta, ["u2"])
+    w, w_held = lay.blocks(theta)[0].view(lay.R, lay.S), lay.blocks(held)[0].view(lay.R, lay.S)
+    assert bool((w_held[1] == 0).all()) and torch.equal(w_held[0], w[0]) and bool((w[1] != 0).all())
+    assert torch.equal(held[:, lay.R * lay.S :], theta[:, lay.R * lay.S :])
+    rho = lay.split(theta)[1][0]  # the centres (S, N): features near them, where the RBFs are not 0
+    c = rho + 0.01 * torch.randn(rho.shape, generator=gen, dtype=torch.float64)  # [u[n−1]; Ω[n]]
+    n = c.shape[0]
+    u_held, u_fit = ctrl.network.control(held.expand(n, -1), c), ctrl.network.control(theta.expand(n, -1), c)
+    assert torch.equal(u_held[:, 1], c[:, 1]), "u2 held at u[n−1]"
+    assert bool(((u_fit[:, 1] - c[:, 1]).abs() > 1e-6).all()), "the fitted u2 moves: the check can fail"
+    with pytest.raises(
+        ConfigError, match=r"--hold-inputs: plant 'three_tank' has no input 'Q'; inputs: \['u1', 'u2'\]"
+    ):
+        wc.main(["--plants", "three_tank", "--hold-inputs", "Q"])
+    from test_prior import cstr_prior, save_prior
+
+    path = save_prior(tmp_path, cstr_prior(1.0))
+    with pytest.raises(ConfigError, match=r"--hold-inputs: .* holds a prior law, not the network's weights"):
+        wc.main(["--plants", "cstr", "--checkpoint", f"cstr={path}", "--steps", "5", "--hold-inputs", "F"])
