@@ -29,8 +29,9 @@ pretraining with the defaults, ≤ 100 s a plant):
   Θ at a stall at rest; with it on (a warm start's default), a second note counts the stalls at
   rest that kept the weights;
 - **one input's fitted law at a time** (``--hold-inputs NAME …``): the checkpoint's output
-  weights of those inputs set to 0 (:func:`hold_inputs`), so the warm network holds them at
+  weights of those inputs set to 0 (:func:`scale_inputs`), so the warm network holds them at
   u[n−1] as a cold start does and fits the others — which input's fitted slope costs what;
+  ``--scale-inputs NAME=FACTOR …`` multiplies them instead (an input's fitted law weakened);
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
 - **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
@@ -177,22 +178,50 @@ def cold_theta(plain: dict, batch: int, seed: int) -> torch.Tensor:
     return build_simulation(cfg)[0].controller.theta.clone()
 
 
-def hold_inputs(plant, ck: dict, theta: torch.Tensor, names: list[str]) -> torch.Tensor:
-    """``theta (1, Z)``, the network weights of checkpoint ``ck``, with the output weights of the
-    inputs ``names`` set to 0 (centres, widths and the other inputs' weights kept): those inputs'
-    slopes are then 0 for any features, so the network holds them at u[n−1] from the first step,
-    as a cold start does (W = 0), and the online LM adapts them from there. Raises
-    :class:`ConfigError` for an unknown input, naming the plant's."""
-    idx = input_indices(plant, names)
+def scale_inputs(plant, ck: dict, theta: torch.Tensor, factors: dict[str, float]) -> torch.Tensor:
+    """``theta (1, Z)``, the network weights of checkpoint ``ck``, with the output weights of each
+    input ``name`` of ``factors`` multiplied by ``factors[name]`` (centres, widths and the other
+    inputs' weights kept). Each slope of an input is linear in its output weights, so its fitted
+    law is scaled by the factor; at 0 (set, not multiplied: exact zeros) its slopes are 0 for any
+    features and the network holds it at u[n−1] from the first step, as a cold start does
+    (W = 0). The online LM adapts every weight from there. Raises :class:`ConfigError` for an
+    unknown input, naming the plant's."""
+    idx = input_indices(plant, list(factors))
     S, R = int(ck["neurons"]), plant.n_u
     N = theta.shape[-1] // S - R - 1
     layout = RBFLayout(S, R, N)
     if layout.Z != theta.shape[-1]:
-        raise ConfigError(f"--hold-inputs: Θ has {theta.shape[-1]} weights, not S(R + N + 1) for S = {S}")
+        raise ConfigError(
+            f"--hold-inputs/--scale-inputs: Θ has {theta.shape[-1]} weights, not S(R + N + 1) for S = {S}"
+        )
     out = theta.clone()
     w = layout.blocks(out)[0].view(-1, R, S)  # a view into out
-    w[:, idx, :] = 0.0
+    for i, f in zip(idx, factors.values(), strict=True):
+        if f == 0:
+            w[:, i, :] = 0.0
+        else:
+            w[:, i, :] *= f
     return out
+
+
+def input_factors(hold: list[str], scale: list[str]) -> dict[str, float]:
+    """``--hold-inputs NAME …`` and ``--scale-inputs NAME=FACTOR …`` as one map input → factor
+    (0 for a held input). :class:`ConfigError` for a malformed ``NAME=FACTOR``, a factor that is
+    not a finite number ≥ 0, or an input named twice."""
+    factors: dict[str, float] = {}
+    for name, spec in [*((n, "0") for n in hold), *(kv.partition("=")[::2] for kv in scale)]:
+        try:
+            f = float(spec)
+        except ValueError:
+            f = math.nan
+        if not name or not math.isfinite(f) or f < 0:
+            raise ConfigError(
+                f"--scale-inputs: expected INPUT=FACTOR with a finite FACTOR ≥ 0, got {name}={spec!r}"
+            )
+        if name in factors:
+            raise ConfigError(f"--hold-inputs/--scale-inputs: input {name!r} named twice")
+        factors[name] = f
+    return factors
 
 
 def input_indices(plant, names: list[str]) -> list[int]:
@@ -201,7 +230,7 @@ def input_indices(plant, names: list[str]) -> list[int]:
     unknown = [n for n in names if n not in inputs]
     if unknown:
         raise ConfigError(
-            f"--hold-inputs: plant {plant.name!r} has no input {unknown[0]!r}; inputs: {inputs}"
+            f"--hold-inputs/--scale-inputs: plant {plant.name!r} has no input {unknown[0]!r}; inputs: {inputs}"
         )
     return [inputs.index(n) for n in names]
 
@@ -563,13 +592,21 @@ def main(argv: list[str] | None = None) -> int:
         help="the checkpoint's output weights of these inputs set to 0: the warm network holds them "
         "as a cold start does and fits the others (which input's fitted law costs what)",
     )
+    ap.add_argument(
+        "--scale-inputs",
+        nargs="+",
+        default=[],
+        metavar="INPUT=FACTOR",
+        help="the checkpoint's output weights of these inputs multiplied by FACTOR (≥ 0; 0 holds it)",
+    )
     args = ap.parse_args(argv)
     if args.cold_seeds is not None and len(set(args.cold_seeds)) < len(args.cold_seeds):
         ap.error(f"--cold-seeds: distinct seeds, got {args.cold_seeds}")
     if args.steps is not None:
         args.overrides = [*args.overrides, f"steps={args.steps}"]
-    for name in args.plants if args.hold_inputs else ():  # before any pretraining
-        input_indices(make_plant(name), args.hold_inputs)
+    factors = input_factors(args.hold_inputs, args.scale_inputs)
+    for name in args.plants if factors else ():  # before any pretraining
+        input_indices(make_plant(name), list(factors))
     torch.set_num_threads(args.threads)
     ckpts = dict(kv.split("=", 1) for kv in args.checkpoint)
     lines = [
@@ -600,15 +637,18 @@ def main(argv: list[str] | None = None) -> int:
         if summary.get("verdict"):
             notes.append(f"{name}: {summary['verdict']}")
         warm = None if is_prior(ck) else ck["theta"][:1]  # a prior's warm half: the cold draw + the prior
-        if args.hold_inputs:
+        if factors:
             if warm is None:
                 raise ConfigError(
-                    f"--hold-inputs: {ckpts[name]} holds a prior law, not the network's weights"
+                    f"--hold-inputs/--scale-inputs: {ckpts[name]} holds a prior law, not the network's weights"
                 )
-            warm = hold_inputs(plant, ck, warm, args.hold_inputs)
-            notes.append(
-                f"{name}: the warm network holds {', '.join(args.hold_inputs)} at u[n−1] (output weights 0)"
-            )
+            warm = scale_inputs(plant, ck, warm, factors)
+            held = [n for n, f in factors.items() if f == 0]
+            if held:
+                notes.append(f"{name}: the warm network holds {', '.join(held)} at u[n−1] (output weights 0)")
+            scaled = [f"{n} × {f:g}" for n, f in factors.items() if f != 0]
+            if scaled:
+                notes.append(f"{name}: the warm network's output weights of {', '.join(scaled)}")
         exps = EXPERIMENTS.get(name, []) if args.experiments is None else args.experiments
         for exp, cold_seed in ((e, s) for e in exps for s in seeds):
             cold_plain = compose_config([f"experiment={exp}", "logger=none", *args.overrides])

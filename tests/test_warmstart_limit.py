@@ -381,7 +381,9 @@ def test_the_restart_note_counts_the_environments_whose_network_went_back_to_w_z
 def test_a_held_input_of_the_warm_network_holds_u_and_the_rest_of_its_weights_is_kept(tmp_path):
     """``--hold-inputs u2``: u2's output weights 0, so f_NN leaves u2 at u[n−1] exactly for any
     features (every RK stage's slope of u2 is 0); centres, widths and u1's weights are the
-    checkpoint's. An unknown input and a prior's checkpoint are refused, naming the problem."""
+    checkpoint's. ``--scale-inputs u2=0.5`` halves u2's output weights and keeps the rest. An
+    unknown input, a malformed or negative factor, an input named twice and a prior's checkpoint
+    are refused, naming the problem."""
     from rknn_torch.app.runner import ConfigError
     from rknn_torch.control import RKNNController
     from rknn_torch.plants import make_plant
@@ -391,10 +393,14 @@ def test_a_held_input_of_the_warm_network_holds_u_and_the_rest_of_its_weights_is
     lay = ctrl.network.layout
     gen = torch.Generator().manual_seed(3)
     theta = torch.randn(1, lay.Z, generator=gen, dtype=torch.float64)
-    held = wc.hold_inputs(plant, {"neurons": lay.S}, theta, ["u2"])
-    w, w_held = lay.blocks(theta)[0].view(lay.R, lay.S), lay.blocks(held)[0].view(lay.R, lay.S)
+    ck = {"neurons": lay.S}
+    held = wc.scale_inputs(plant, ck, theta, wc.input_factors(["u2"], []))
+    half = wc.scale_inputs(plant, ck, theta, wc.input_factors([], ["u2=0.5"]))
+    w, w_held, w_half = (lay.blocks(t)[0].view(lay.R, lay.S) for t in (theta, held, half))
     assert bool((w_held[1] == 0).all()) and torch.equal(w_held[0], w[0]) and bool((w[1] != 0).all())
-    assert torch.equal(held[:, lay.R * lay.S :], theta[:, lay.R * lay.S :])
+    assert torch.equal(w_half[1], w[1] / 2) and torch.equal(w_half[0], w[0])
+    for t in (held, half):
+        assert torch.equal(t[:, lay.R * lay.S :], theta[:, lay.R * lay.S :])
     rho = lay.split(theta)[1][0]  # the centres (S, N): features near them, where the RBFs are not 0
     c = rho + 0.01 * torch.randn(rho.shape, generator=gen, dtype=torch.float64)  # [u[n−1]; Ω[n]]
     n = c.shape[0]
@@ -402,11 +408,23 @@ def test_a_held_input_of_the_warm_network_holds_u_and_the_rest_of_its_weights_is
     assert torch.equal(u_held[:, 1], c[:, 1]), "u2 held at u[n−1]"
     assert bool(((u_fit[:, 1] - c[:, 1]).abs() > 1e-6).all()), "the fitted u2 moves: the check can fail"
     with pytest.raises(
-        ConfigError, match=r"--hold-inputs: plant 'three_tank' has no input 'Q'; inputs: \['u1', 'u2'\]"
+        ConfigError,
+        match=r"--hold-inputs/--scale-inputs: plant 'three_tank' has no input 'Q'; inputs: \['u1', 'u2'\]",
     ):
         wc.main(["--plants", "three_tank", "--hold-inputs", "Q"])
+    for bad in ("u2", "u2=-1", "u2=x", "u2=inf", "=0.5"):
+        with pytest.raises(
+            ConfigError, match=r"--scale-inputs: expected INPUT=FACTOR with a finite FACTOR ≥ 0"
+        ):
+            wc.main(["--plants", "three_tank", "--scale-inputs", bad])
+    with pytest.raises(ConfigError, match=r"input 'u2' named twice"):
+        wc.main(["--plants", "three_tank", "--hold-inputs", "u2", "--scale-inputs", "u2=0.5"])
     from test_prior import cstr_prior, save_prior
 
     path = save_prior(tmp_path, cstr_prior(1.0))
-    with pytest.raises(ConfigError, match=r"--hold-inputs: .* holds a prior law, not the network's weights"):
-        wc.main(["--plants", "cstr", "--checkpoint", f"cstr={path}", "--steps", "5", "--hold-inputs", "F"])
+    with pytest.raises(
+        ConfigError, match=r"--hold-inputs/--scale-inputs: .* holds a prior law, not the network's weights"
+    ):
+        wc.main(
+            ["--plants", "cstr", "--checkpoint", f"cstr={path}", "--steps", "5", "--scale-inputs", "F=0.5"]
+        )
