@@ -181,11 +181,12 @@ def cold_theta(plain: dict, batch: int, seed: int) -> torch.Tensor:
 def scale_inputs(plant, ck: dict, theta: torch.Tensor, factors: dict[str, float]) -> torch.Tensor:
     """``theta (1, Z)``, the network weights of checkpoint ``ck``, with the output weights of each
     input ``name`` of ``factors`` multiplied by ``factors[name]`` (centres, widths and the other
-    inputs' weights kept). Each slope of an input is linear in its output weights, so its fitted
-    law is scaled by the factor; at 0 (set, not multiplied: exact zeros) its slopes are 0 for any
-    features and the network holds it at u[n−1] from the first step, as a cold start does
-    (W = 0). The online LM adapts every weight from there. Raises :class:`ConfigError` for an
-    unknown input, naming the plant's."""
+    inputs' weights kept). Each RK stage's slope of an input is a sum of the RBFs weighted by its
+    output weights, so a factor below 1 weakens its fitted law (not an exact scaling of the
+    step: the later stages see the changed u); at 0 (set, not multiplied: exact zeros) its slopes
+    are 0 for any features and the network holds it at u[n−1] from the first step, as a cold
+    start does (W = 0). The online LM adapts every weight from there. Raises
+    :class:`ConfigError` for an unknown input, naming the plant's."""
     idx = input_indices(plant, list(factors))
     S, R = int(ck["neurons"]), plant.n_u
     N = theta.shape[-1] // S - R - 1
