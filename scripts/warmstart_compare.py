@@ -210,7 +210,11 @@ def input_factors(hold: list[str], scale: list[str]) -> dict[str, float]:
     (0 for a held input). :class:`ConfigError` for a malformed ``NAME=FACTOR``, a factor that is
     not a finite number ≥ 0, or an input named twice."""
     factors: dict[str, float] = {}
-    for name, spec in [*((n, "0") for n in hold), *(kv.partition("=")[::2] for kv in scale)]:
+    for name, spec in [*((n, None) for n in hold), *(kv.partition("=")[::2] for kv in scale)]:
+        if spec is None:  # --hold-inputs NAME
+            if not name:
+                raise ConfigError("--hold-inputs: expected input names, got ''")
+            spec = "0"
         try:
             f = float(spec)
         except ValueError:
@@ -223,6 +227,25 @@ def input_factors(hold: list[str], scale: list[str]) -> dict[str, float]:
             raise ConfigError(f"--hold-inputs/--scale-inputs: input {name!r} named twice")
         factors[name] = f
     return factors
+
+
+def check_scalable(name: str, checkpoint: str | None, pretrain: list[str], inputs: list[str]) -> None:
+    """Before any work: plant ``name`` has the ``inputs`` to hold or scale, and its warm half is
+    a network's weights — not a prior law (``checkpoint``, or the pretraining the comparison would
+    run with the overrides ``pretrain``), whose weights are the cold draw's. :class:`ConfigError`
+    otherwise, naming the checkpoint or the option."""
+    input_indices(make_plant(name), inputs)
+    if checkpoint is not None:
+        if is_prior(read_controller(checkpoint)):
+            raise ConfigError(
+                f"--hold-inputs/--scale-inputs: {checkpoint} holds a prior law, not the network's weights"
+            )
+    elif compose_config([f"plant={name}", "logger=none", *pretrain], config_name="pretrain")["pretrain"].get(
+        "prior"
+    ):
+        raise ConfigError(
+            "--hold-inputs/--scale-inputs: pretrain.prior=true pretrains a prior law, not the network's weights"
+        )
 
 
 def input_indices(plant, names: list[str]) -> list[int]:
@@ -606,10 +629,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps is not None:
         args.overrides = [*args.overrides, f"steps={args.steps}"]
     factors = input_factors(args.hold_inputs, args.scale_inputs)
-    for name in args.plants if factors else ():  # before any pretraining
-        input_indices(make_plant(name), list(factors))
     torch.set_num_threads(args.threads)
     ckpts = dict(kv.split("=", 1) for kv in args.checkpoint)
+    for name in args.plants if factors else ():  # before any pretraining or comparison
+        check_scalable(name, ckpts.get(name), args.pretrain, list(factors))
     lines = [
         "| plant | run | early δu share, warm ÷ cold (unsaturated steps, per input) | worst set-point change ISE per output, warm ÷ cold | worst set-point change ISE of all outputs (scaled), warm ÷ cold | worst final tracking metric, warm ÷ cold | worst late δu share or parameter error, warm ÷ cold |",
         "|---|---|---|---|---|---|---|",
@@ -639,17 +662,19 @@ def main(argv: list[str] | None = None) -> int:
             notes.append(f"{name}: {summary['verdict']}")
         warm = None if is_prior(ck) else ck["theta"][:1]  # a prior's warm half: the cold draw + the prior
         if factors:
-            if warm is None:
-                raise ConfigError(
-                    f"--hold-inputs/--scale-inputs: {ckpts[name]} holds a prior law, not the network's weights"
-                )
-            warm = scale_inputs(plant, ck, warm, factors)
+            scaled = scale_inputs(plant, ck, warm, factors)
             held = [n for n, f in factors.items() if f == 0]
             if held:
                 notes.append(f"{name}: the warm network holds {', '.join(held)} at u[n−1] (output weights 0)")
-            scaled = [f"{n} × {f:g}" for n, f in factors.items() if f != 0]
-            if scaled:
-                notes.append(f"{name}: the warm network's output weights of {', '.join(scaled)}")
+            times = [f"{n} multiplied by {f:g}" for n, f in factors.items() if f != 0]
+            if times:
+                notes.append(f"{name}: the warm network's output weights of {', '.join(times)}")
+            if torch.equal(scaled, warm):
+                notes.append(
+                    f"{name}: --hold-inputs/--scale-inputs changed no weight (the checkpoint's output "
+                    f"weights of {', '.join(factors)} are 0, or the factors 1): the warm half is the checkpoint's"
+                )
+            warm = scaled
         exps = EXPERIMENTS.get(name, []) if args.experiments is None else args.experiments
         for exp, cold_seed in ((e, s) for e in exps for s in seeds):
             cold_plain = compose_config([f"experiment={exp}", "logger=none", *args.overrides])

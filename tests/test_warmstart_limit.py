@@ -428,3 +428,24 @@ def test_a_held_input_of_the_warm_network_holds_u_and_the_rest_of_its_weights_is
         wc.main(
             ["--plants", "cstr", "--checkpoint", f"cstr={path}", "--steps", "5", "--scale-inputs", "F=0.5"]
         )
+
+
+def test_a_prior_is_refused_before_any_work_and_a_change_of_no_weight_is_said(tmp_path, monkeypatch):
+    """``--hold-inputs`` with ``--pretrain pretrain.prior=true``: refused before the pretraining
+    (which would fit a prior law, no network weights to hold). On a checkpoint whose output
+    weights are 0 (a cold network's), holding u2 changes nothing, and the summary says so."""
+    from rknn_torch.app.runner import ConfigError
+    from rknn_torch.control import RKNNController
+
+    monkeypatch.setattr(wc.pt, "pretrain", lambda *a, **k: pytest.fail("pretrained before the refusal"))
+    with pytest.raises(
+        ConfigError, match=r"pretrain.prior=true pretrains a prior law, not the network's weights"
+    ):
+        wc.main(["--plants", "cstr", "--pretrain", "pretrain.prior=true", "--hold-inputs", "F"])
+    ckpt = tmp_path / "w.pt"
+    RKNNController("three_tank", seed=5).save_weights(ckpt)  # a cold network: output weights 0
+    common = ["--plants", "three_tank", "--checkpoint", f"three_tank={ckpt}", "--steps", "20", "--no-limit"]
+    wc.main([*common, "--experiments", "--hold-inputs", "u2", "--out", str(tmp_path / "h.md")])
+    notes = (tmp_path / "h.md").read_text()
+    assert "three_tank: the warm network holds u2 at u[n−1] (output weights 0)" in notes
+    assert "changed no weight" in notes
