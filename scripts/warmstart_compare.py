@@ -186,14 +186,15 @@ def scale_inputs(plant, ck: dict, theta: torch.Tensor, factors: dict[str, float]
     step: the later stages see the changed u); at 0 (set, not multiplied: exact zeros) its slopes
     are 0 for any features and the network holds it at u[n−1] from the first step, as a cold
     start does (W = 0). The online LM adapts every weight from there. Raises
-    :class:`ConfigError` for an unknown input, naming the plant's."""
+    :class:`ConfigError` for an unknown input, naming the plant's, and for a Θ whose size is not
+    the checkpoint's network's (its ``neurons`` and ``features``)."""
     idx = input_indices(plant, list(factors))
     S, R = int(ck["neurons"]), plant.n_u
-    N = theta.shape[-1] // S - R - 1
-    layout = RBFLayout(S, R, N)
+    layout = RBFLayout(S, R, R + len(ck["features"]))  # N = n_u + |Ω|: C[n] = [u[n−1]; Ω[n]]
     if layout.Z != theta.shape[-1]:
         raise ConfigError(
-            f"--hold-inputs/--scale-inputs: Θ has {theta.shape[-1]} weights, not S(R + N + 1) for S = {S}"
+            f"--hold-inputs/--scale-inputs: Θ has {theta.shape[-1]} weights, not the {layout.Z} = S(R + N + 1) "
+            f"of the checkpoint's network (S = {S}, R = {R}, N = {layout.N})"
         )
     out = theta.clone()
     w = layout.blocks(out)[0].view(-1, R, S)  # a view into out
@@ -250,13 +251,10 @@ def check_scalable(name: str, checkpoint: str | None, pretrain: list[str], input
 
 def input_indices(plant, names: list[str]) -> list[int]:
     """The indices of the inputs ``names`` of ``plant``; :class:`ConfigError` for an unknown one."""
-    inputs = [sig.name for sig in plant.inputs]
-    unknown = [n for n in names if n not in inputs]
-    if unknown:
-        raise ConfigError(
-            f"--hold-inputs/--scale-inputs: plant {plant.name!r} has no input {unknown[0]!r}; inputs: {inputs}"
-        )
-    return [inputs.index(n) for n in names]
+    try:
+        return plant.input_index(names)
+    except ValueError as err:
+        raise ConfigError(f"--hold-inputs/--scale-inputs: {err}") from None
 
 
 def side_by_side(

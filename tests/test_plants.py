@@ -207,6 +207,14 @@ def test_param_index_finds_names_and_rejects_unknown(plant):
         plant.param_index(["no_such_param"])
 
 
+def test_input_index_finds_names_and_rejects_unknown(plant):
+    names = [sig.name for sig in plant.inputs]
+    assert plant.input_index(names[-1]) == [len(names) - 1]
+    assert plant.input_index(names[::-1]) == list(range(len(names)))[::-1]
+    with pytest.raises(ValueError, match=rf"no input 'no_such_input'; inputs: \[{names[0]!r}"):
+        plant.input_index(["no_such_input"])
+
+
 def test_make_plant_with_unknown_name_raises_naming_it():
     with pytest.raises(ValueError, match="not_a_plant"):
         make_plant("not_a_plant")

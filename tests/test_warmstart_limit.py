@@ -382,8 +382,8 @@ def test_a_held_input_of_the_warm_network_holds_u_and_the_rest_of_its_weights_is
     """``--hold-inputs u2``: u2's output weights 0, so f_NN leaves u2 at u[n−1] exactly for any
     features (every RK stage's slope of u2 is 0); centres, widths and u1's weights are the
     checkpoint's. ``--scale-inputs u2=0.5`` halves u2's output weights and keeps the rest. An
-    unknown input, a malformed or negative factor, an input named twice and a prior's checkpoint
-    are refused, naming the problem."""
+    unknown input, a malformed or negative factor, an input named twice, a prior's checkpoint and
+    a Θ of another size than the checkpoint's declared network are refused, naming the problem."""
     from rknn_torch.app.runner import ConfigError
     from rknn_torch.control import RKNNController
     from rknn_torch.plants import make_plant
@@ -393,7 +393,11 @@ def test_a_held_input_of_the_warm_network_holds_u_and_the_rest_of_its_weights_is
     lay = ctrl.network.layout
     gen = torch.Generator().manual_seed(3)
     theta = torch.randn(1, lay.Z, generator=gen, dtype=torch.float64)
-    ck = {"neurons": lay.S}
+    ck = {"neurons": lay.S, "features": list(ctrl.features.names)}
+    with pytest.raises(
+        ConfigError, match=rf"Θ has {lay.Z} weights, not the {lay.Z - lay.S} = S\(R \+ N \+ 1\)"
+    ):
+        wc.scale_inputs(plant, {**ck, "features": ck["features"][1:]}, theta, {"u2": 0.0})  # a feature fewer
     held = wc.scale_inputs(plant, ck, theta, wc.input_factors(["u2"], []))
     half = wc.scale_inputs(plant, ck, theta, wc.input_factors([], ["u2=0.5"]))
     w, w_held, w_half = (lay.blocks(t)[0].view(lay.R, lay.S) for t in (theta, held, half))

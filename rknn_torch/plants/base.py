@@ -299,6 +299,16 @@ class Plant(nn.Module):
             idx.append(self.param_names.index(n))
         return idx
 
+    def input_index(self, names: str | tuple[str, ...] | list[str]) -> list[int]:
+        """Indices of the named inputs in ``u``; raises on an unknown name."""
+        if isinstance(names, str):
+            names = [names]
+        inputs = [sig.name for sig in self.inputs]
+        for n in names:
+            if n not in inputs:
+                raise ValueError(f"plant {self.name!r} has no input {n!r}; inputs: {inputs}")
+        return [inputs.index(n) for n in names]
+
     def check_estimable(self, names: tuple[str, ...] | list[str]) -> None:
         """Raise unless every name is one of the plant's estimable parameters."""
         for n in names:
