@@ -8,6 +8,8 @@ operating point, and the contract is checked against the class metadata.
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import quadruple_tank  # noqa: F401  (registers docs/examples' plant: the contract covers it too)
@@ -211,7 +213,7 @@ def test_input_index_finds_names_and_rejects_unknown(plant):
     names = [sig.name for sig in plant.inputs]
     assert plant.input_index(names[-1]) == [len(names) - 1]
     assert plant.input_index(names[::-1]) == list(range(len(names)))[::-1]
-    with pytest.raises(ValueError, match=rf"no input 'no_such_input'; inputs: \[{names[0]!r}"):
+    with pytest.raises(ValueError, match=r"no input 'no_such_input'; inputs: \[" + re.escape(repr(names[0]))):
         plant.input_index(["no_such_input"])
 
 
