@@ -99,3 +99,13 @@ def settled_three_tank(rest_du: float = 0.0) -> tuple[Simulation, Trajectory]:
     cfg = RKNNConfig(controller=ControllerConfig(lm=lm, weight_scale=0.05))
     loop = closed_loop("three_tank", Case(), Constant((0.2, 0.15)), cfg, batch=4)
     return loop, loop.run(600)
+
+
+def spy_pretrain_loops(monkeypatch, spy) -> None:
+    """Replace :func:`rknn_torch.app.pretrain.collecting.make_loop` with ``spy`` wherever pretraining
+    builds a loop: the collecting loop (:mod:`~rknn_torch.app.pretrain.run`) and the selection's
+    (:mod:`~rknn_torch.app.pretrain.select`)."""
+    from rknn_torch.app.pretrain import run, select
+
+    for module in (run, select):
+        monkeypatch.setattr(module, "make_loop", spy)

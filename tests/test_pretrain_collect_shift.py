@@ -14,11 +14,13 @@ import json
 
 import pytest
 import torch
+from helpers import spy_pretrain_loops
 from scipy import stats
 from test_pretrain import compose_cfg, plain
 from test_pretrain_shift import TINY  # the CSTR at toy sizes
 
 import rknn_torch.app.pretrain as pt
+from rknn_torch.app.pretrain import collecting, select
 from rknn_torch.app.runner import ConfigError
 from rknn_torch.checkpoint import read_controller
 from rknn_torch.control.features import FeatureSpec, relative_params
@@ -56,7 +58,7 @@ def _spy_loops(monkeypatch) -> list:
         calls.append((ids.clone(), params, known, loop))
         return loop
 
-    monkeypatch.setattr(pt, "make_loop", spy)
+    spy_pretrain_loops(monkeypatch, spy)
     return calls
 
 
@@ -65,7 +67,7 @@ def test_the_collecting_loop_runs_the_drawn_parameters_and_its_model_knows_them(
     pt.pretrain(compose_cfg("pretrain", [*TINY, "pretrain.collect_param_shift=1"]), tmp_path, quiet=True)
     plant = make_plant("cstr")
     j = plant.param_names.index("beta")
-    collecting = [c for c in calls if bool((c[0] < pt._VALIDATION_ENV_OFFSET).all())]
+    collecting = [c for c in calls if bool((c[0] < select._VALIDATION_ENV_OFFSET).all())]
     assert len(collecting) == 1
     ids, params, known, loop = collecting[0]
     expect = pt.collected_params(plant, BETA, 1.0, 1, ids)  # seed 1, round 0
@@ -75,7 +77,7 @@ def test_the_collecting_loop_runs_the_drawn_parameters_and_its_model_knows_them(
     assert loop.controller.estimated == ()
     assert float(expect[:, j].min()) < 0.97 and float(expect[:, j].max()) > 1.03  # spread over the range
     for v_ids, v_params, _, v_loop in calls:  # the validation: the nominal model
-        if bool((v_ids >= pt._VALIDATION_ENV_OFFSET).all()):
+        if bool((v_ids >= select._VALIDATION_ENV_OFFSET).all()):
             assert v_params is None and bool((v_loop.sim.params[:, j] == 1.0).all())
     summary = json.loads((tmp_path / "summary.json").read_text())
     # the PI start's network reads the drawn parameter (its fits are the candidates)
@@ -164,7 +166,7 @@ def test_without_a_shift_nothing_is_drawn_and_the_network_reads_no_parameter(tmp
 def test_the_section_overrides_the_plants_shift(tmp_path, monkeypatch, overrides, shift):
     calls = _spy_loops(monkeypatch)
     pt.pretrain(compose_cfg("pretrain", [*TINY, *overrides]), tmp_path, quiet=True)
-    _, params, _, _ = next(c for c in calls if bool((c[0] < pt._VALIDATION_ENV_OFFSET).all()))
+    _, params, _, _ = next(c for c in calls if bool((c[0] < select._VALIDATION_ENV_OFFSET).all()))
     plant = make_plant("cstr")
     if shift == 0:
         assert params is None
@@ -278,7 +280,7 @@ def test_in_a_run_the_network_reads_the_estimators_theta_hat():
         )
     )
     loop, _, _ = build_simulation(cfg)
-    rec = pt._FeatureRecorder(loop.controller.features)
+    rec = collecting._FeatureRecorder(loop.controller.features)
     loop.controller.features = rec
     traj = loop.run(30)
     seen = torch.stack(rec.log, dim=1)[:, :, -1]  # (B, T) the th_beta column

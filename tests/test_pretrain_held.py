@@ -18,6 +18,7 @@ from test_pretrain import compose_cfg, plain
 from test_pretrain_shift import TINY  # the CSTR at toy sizes
 
 import rknn_torch.app.pretrain as pt
+from rknn_torch.app.pretrain import select
 from rknn_torch.app.runner import ConfigError
 from rknn_torch.plants import make_plant
 
@@ -27,7 +28,7 @@ def _held_scenario(plant_name: str, n: int = 6, steps: int = 400):
     st = pt.settings_of({**cfg, "pretrain": {**cfg["pretrain"], "hold_min": 20, "hold_max": 60}})
     plant = make_plant(plant_name)
     lo, hi = pt.operating_range(plant, cfg["plant"], st.range_margin)
-    ids = torch.arange(n) + pt._HELD_ENV_OFFSET
+    ids = torch.arange(n) + select._HELD_ENV_OFFSET
     held = torch.arange(n) % plant.n_y
     return plant, st, pt.random_scenario(plant, lo, hi, steps, 1, ids, st, held), held
 
@@ -74,7 +75,7 @@ def test_without_held_outputs_the_staircases_are_unchanged():
     st = pt.settings_of(cfg)
     plant = make_plant("cstr")
     lo, hi = pt.operating_range(plant, cfg["plant"], st.range_margin)
-    ids = torch.arange(5) + pt._VALIDATION_ENV_OFFSET
+    ids = torch.arange(5) + select._VALIDATION_ENV_OFFSET
     a = pt.random_scenario(plant, lo, hi, 200, 1, ids, st)
     b = pt.random_scenario(plant, lo, hi, 200, 1, ids, st, torch.full((5,), -1))
     assert torch.equal(a.reference, b.reference) and torch.equal(a.x0, b.x0) and torch.equal(a.u0, b.u0)
@@ -111,7 +112,7 @@ def test_the_veto_refuses_a_candidate_that_holds_an_output_worse(tmp_path, monke
         out[0] = 0.0
         return out
 
-    monkeypatch.setattr(pt, "held_excess", worse)
+    monkeypatch.setattr(select, "held_excess", worse)
     pt.pretrain(
         compose_cfg("pretrain", [*TINY, "pretrain.validate_held=3", "pretrain.select_min_gain=0"]),
         tmp_path,
@@ -130,7 +131,7 @@ def test_with_no_held_staircases_the_veto_does_not_run(tmp_path, monkeypatch):
     def boom(*_):
         raise AssertionError("held_excess ran with validate_held=0")
 
-    monkeypatch.setattr(pt, "held_excess", boom)
+    monkeypatch.setattr(select, "held_excess", boom)
     pt.pretrain(compose_cfg("pretrain", [*TINY, "pretrain.validate_held=0"]), tmp_path, quiet=True)
     rows = json.loads((tmp_path / "summary.json").read_text())["validation"]["candidates"]
     assert all("held_excess" not in r for r in rows)

@@ -19,6 +19,7 @@ from scipy.optimize import least_squares
 from test_pretrain import compose_cfg
 
 import rknn_torch.app.pretrain as pt
+from rknn_torch.app.pretrain import run
 from rknn_torch.app.runner import ConfigError, build_simulation
 from rknn_torch.control.objective import objective, stationary_point
 
@@ -173,7 +174,7 @@ def pretrain_spying_on_fits(tmp_path, monkeypatch, overrides, term: str, check):
             check(seen[-1], problem, c)
         return fit(controller, problem, c, theta, *args, **kwargs)
 
-    monkeypatch.setattr(pt, "pooled_lm", spy)
+    monkeypatch.setattr(run, "pooled_lm", spy)
     pt.pretrain(compose_cfg("pretrain", [*overrides, *TINY]), tmp_path, quiet=True)
     assert seen, "no fit ran"
     summary = json.loads((tmp_path / "summary.json").read_text())

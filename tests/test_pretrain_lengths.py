@@ -13,6 +13,7 @@ import torch
 from test_pretrain import compose_cfg, plain
 
 import rknn_torch.app.pretrain as pt
+from rknn_torch.app.pretrain import run
 from rknn_torch.app.runner import ConfigError
 from rknn_torch.plants import make_plant
 from rknn_torch.plants.steady import slowest_time_constant
@@ -144,8 +145,8 @@ def test_the_summary_says_when_every_hold_is_shorter_than_the_slowest_time_const
     # the CSTR's slowest time constant, 0.063 h = 12.6 steps of 0.005 h, is shorter than its
     # 100-step holds, longer than 10-step ones: the note counts in steps, not in hours
     cstr = make_plant("cstr")
-    assert pt._hold_note(cstr, pt.settings_of(plain(compose_cfg("pretrain", ["plant=cstr"])))) is None
-    short = pt._hold_note(
+    assert run._hold_note(cstr, pt.settings_of(plain(compose_cfg("pretrain", ["plant=cstr"])))) is None
+    short = run._hold_note(
         cstr, pt.settings_of(plain(compose_cfg("pretrain", ["plant=cstr", "pretrain.hold_max=10"])))
     )
     assert short is not None and "(13 steps at its documented steady state)" in short

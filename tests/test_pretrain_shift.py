@@ -13,9 +13,11 @@ import json
 
 import pytest
 import torch
+from helpers import spy_pretrain_loops
 from test_pretrain import compose_cfg
 
 import rknn_torch.app.pretrain as pt
+from rknn_torch.app.pretrain import select
 from rknn_torch.app.runner import ConfigError
 from rknn_torch.checkpoint import read_controller
 from rknn_torch.plants import make_plant
@@ -54,7 +56,7 @@ def test_the_shifted_validation_runs_the_candidates_on_the_shifted_truth_with_th
         calls.append((ids.clone(), params, list(plain["case"]["estimate"]), loop, theta0))
         return loop
 
-    monkeypatch.setattr(pt, "make_loop", spy)
+    spy_pretrain_loops(monkeypatch, spy)
     pt.pretrain(compose_cfg("pretrain", [*TINY, "pretrain.validate_param_shift=0.5"]), tmp_path, quiet=True)
     j = make_plant("cstr").param_names.index("beta")
     shifted = [c for c in calls if c[1] is not None]
@@ -66,7 +68,7 @@ def test_the_shifted_validation_runs_the_candidates_on_the_shifted_truth_with_th
         c
         for c in plain
         if c[4] is not None
-        and bool(((c[0] >= pt._VALIDATION_ENV_OFFSET) & (c[0] < pt._HELD_ENV_OFFSET)).all())
+        and bool(((c[0] >= select._VALIDATION_ENV_OFFSET) & (c[0] < select._HELD_ENV_OFFSET)).all())
     ]
     assert len(nominal_val) == 2
     for (ids_s, _, _, _, th_s), (ids_n, _, _, _, th_n) in zip(shifted, nominal_val, strict=True):
@@ -92,7 +94,7 @@ def test_without_the_setting_no_loop_is_shifted(tmp_path, monkeypatch):
         seen.append(params)
         return make_loop(plain, plant, scen, ids, theta0, params, known, prior)
 
-    monkeypatch.setattr(pt, "make_loop", spy)
+    spy_pretrain_loops(monkeypatch, spy)
     pt.pretrain(compose_cfg("pretrain", TINY), tmp_path, quiet=True)
     assert seen and all(p is None for p in seen)
     rows = json.loads((tmp_path / "summary.json").read_text())["validation"]["candidates"]
@@ -103,7 +105,7 @@ def test_without_the_setting_no_loop_is_shifted(tmp_path, monkeypatch):
 def test_the_veto_refuses_a_candidate_that_is_worse_with_the_parameters_shifted(tmp_path, monkeypatch, worse):
     """Every candidate ties with the cold start but the last halves the δu share: it wins, unless
     its ISE doubles with the parameters shifted."""
-    run = pt._run_candidates
+    run = select._run_candidates
 
     def fake(plain, plant, scen, ids, cands, st, tick, base_plain=None, params=None, base_cold=None):
         ise, share, full, base = run(plain, plant, scen, ids, cands, st, tick, base_plain, params, base_cold)
@@ -118,7 +120,7 @@ def test_the_veto_refuses_a_candidate_that_is_worse_with_the_parameters_shifted(
             full[-1] *= 2.0
         return ise, share, full, base
 
-    monkeypatch.setattr(pt, "_run_candidates", fake)
+    monkeypatch.setattr(select, "_run_candidates", fake)
     pt.pretrain(compose_cfg("pretrain", [*TINY, "pretrain.validate_param_shift=1"]), tmp_path, quiet=True)
     v = json.loads((tmp_path / "summary.json").read_text())["validation"]
     last = v["candidates"][-1]
@@ -209,7 +211,7 @@ def test_a_shift_on_a_plant_without_uncertain_parameters_is_refused():
 def test_the_veto_leaves_the_nominal_selection_as_it_was(tmp_path, monkeypatch):
     """With a shifted pass that every candidate passes, the nominal rows and the checkpoint are
     those of a pretraining without the setting, to the bit."""
-    run = pt._run_candidates
+    run = select._run_candidates
 
     def passing(*args, params=None, **kwargs):
         ise, share, full, base = run(*args, **kwargs)  # the nominal loops again: every ratio 1 or better …
@@ -217,7 +219,7 @@ def test_the_veto_leaves_the_nominal_selection_as_it_was(tmp_path, monkeypatch):
             ise, share, full = (t[:1].expand_as(t).clone() for t in (ise, share, full))
         return ise, share, full, base
 
-    monkeypatch.setattr(pt, "_run_candidates", passing)
+    monkeypatch.setattr(select, "_run_candidates", passing)
     out = {}
     for shift in (0.0, 0.5):
         d = tmp_path / f"s{shift}"
