@@ -147,3 +147,22 @@ def test_a_bad_held_count_is_refused_before_work(tmp_path, overrides, message):
     with pytest.raises(ConfigError, match=message):
         pt.pretrain(compose_cfg("pretrain", [*TINY, *overrides]), tmp_path)
     assert not (tmp_path / "controller.pt").exists()
+
+
+def test_the_printed_summary_writes_a_huge_held_excess_with_an_exponent(tmp_path):
+    # a cold start that holds the output exactly (ISE 0 in every environment holding it): the
+    # excess is divided by the smallest float, and a fixed-point percentage would run to 300 digits
+    row = {"fitness": 0.5, "ise_ratio": [1.0], "eligible": False, "ise": [1e-3], "du_share": [0.1]}
+    rows = [
+        {**row, "candidate": "cold", "eligible": True, "worst_excess": 0.0, "held_excess": 0.0},
+        {**row, "candidate": "fit, W x 1", "worst_excess": 0.104, "held_excess": 1.95e300, "why": "held"},
+    ]
+    summary = {
+        "plant": "cstr",
+        "wall_s": 1.0,
+        "rounds": [],
+        "validation": {"candidates": rows, "chosen": "cold"},
+    }
+    text = pt.format_summary(summary, tmp_path / "controller.pt")
+    assert "held output +1.95e+302 %" in text and "worst environment +10 %" in text
+    assert "held output +0 %" in text and max(len(line) for line in text.splitlines()) < 300

@@ -8,6 +8,14 @@ from pathlib import Path
 from ...control.diagnostics import format_gain
 
 
+def _percent(excess: float) -> str:
+    """A relative excess as a signed percentage: whole percents, or three digits with an exponent
+    beyond ±10⁵ % (an excess over a cold start whose error is exactly 0, divided by the smallest
+    float, would otherwise print hundreds of digits)."""
+    pct = 100.0 * excess
+    return f"{pct:+.0f} %" if abs(pct) < 1e5 else f"{pct:+.3g} %"
+
+
 def format_summary(summary: dict, path: Path) -> str:
     lines = [f"pretrain {summary['plant']}: {summary['wall_s']:.1f} s"]
     if summary.get("network_note"):
@@ -42,16 +50,16 @@ def format_summary(summary: dict, path: Path) -> str:
             ok = "" if row["eligible"] else f"  ({row.get('why', 'not better')}: not eligible)"
             shifted = ""
             if "held_excess" in row:
-                shifted += f"; held output {100 * row['held_excess']:+.0f} %"
+                shifted += f"; held output {_percent(row['held_excess'])}"
             if "shifted_ise_ratio" in row:
                 s_rat = ", ".join(f"{x:.3f}" for x in row["shifted_ise_ratio"])
                 shifted += (
                     f"; parameters shifted: ISE ÷ cold [{s_rat}], worst environment "
-                    f"{100 * row['shifted_worst_excess']:+.0f} %"
+                    f"{_percent(row['shifted_worst_excess'])}"
                 )
             lines.append(
                 f"   {mark} {row['candidate']:<14} δu share ÷ cold {row['fitness']:.3f}, ISE ÷ cold [{rat}], "
-                f"worst environment {100 * worst:+.0f} %; ISE [{ise}], δu share [{du}]{shifted}{ok}"
+                f"worst environment {_percent(worst)}; ISE [{ise}], δu share [{du}]{shifted}{ok}"
             )
     if summary.get("verdict"):
         lines.append(f"  {summary['verdict']}")
