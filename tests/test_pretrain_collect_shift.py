@@ -67,9 +67,9 @@ def test_the_collecting_loop_runs_the_drawn_parameters_and_its_model_knows_them(
     pt.pretrain(compose_cfg("pretrain", [*TINY, "pretrain.collect_param_shift=1"]), tmp_path, quiet=True)
     plant = make_plant("cstr")
     j = plant.param_names.index("beta")
-    collecting = [c for c in calls if bool((c[0] < select._VALIDATION_ENV_OFFSET).all())]
-    assert len(collecting) == 1
-    ids, params, known, loop = collecting[0]
+    collected = [c for c in calls if bool((c[0] < select.VALIDATION_ENV_OFFSET).all())]
+    assert len(collected) == 1
+    ids, params, known, loop = collected[0]
     expect = pt.collected_params(plant, BETA, 1.0, 1, ids)  # seed 1, round 0
     assert known and torch.equal(params, expect)
     assert torch.equal(loop.sim.params, expect)  # the truth …
@@ -77,7 +77,7 @@ def test_the_collecting_loop_runs_the_drawn_parameters_and_its_model_knows_them(
     assert loop.controller.estimated == ()
     assert float(expect[:, j].min()) < 0.97 and float(expect[:, j].max()) > 1.03  # spread over the range
     for v_ids, v_params, _, v_loop in calls:  # the validation: the nominal model
-        if bool((v_ids >= select._VALIDATION_ENV_OFFSET).all()):
+        if bool((v_ids >= select.VALIDATION_ENV_OFFSET).all()):
             assert v_params is None and bool((v_loop.sim.params[:, j] == 1.0).all())
     summary = json.loads((tmp_path / "summary.json").read_text())
     # the PI start's network reads the drawn parameter (its fits are the candidates)
@@ -166,7 +166,7 @@ def test_without_a_shift_nothing_is_drawn_and_the_network_reads_no_parameter(tmp
 def test_the_section_overrides_the_plants_shift(tmp_path, monkeypatch, overrides, shift):
     calls = _spy_loops(monkeypatch)
     pt.pretrain(compose_cfg("pretrain", [*TINY, *overrides]), tmp_path, quiet=True)
-    _, params, _, _ = next(c for c in calls if bool((c[0] < select._VALIDATION_ENV_OFFSET).all()))
+    _, params, _, _ = next(c for c in calls if bool((c[0] < select.VALIDATION_ENV_OFFSET).all()))
     plant = make_plant("cstr")
     if shift == 0:
         assert params is None

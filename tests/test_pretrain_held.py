@@ -28,7 +28,7 @@ def _held_scenario(plant_name: str, n: int = 6, steps: int = 400):
     st = pt.settings_of({**cfg, "pretrain": {**cfg["pretrain"], "hold_min": 20, "hold_max": 60}})
     plant = make_plant(plant_name)
     lo, hi = pt.operating_range(plant, cfg["plant"], st.range_margin)
-    ids = torch.arange(n) + select._HELD_ENV_OFFSET
+    ids = torch.arange(n) + select.HELD_ENV_OFFSET
     held = torch.arange(n) % plant.n_y
     return plant, st, pt.random_scenario(plant, lo, hi, steps, 1, ids, st, held), held
 
@@ -75,7 +75,7 @@ def test_without_held_outputs_the_staircases_are_unchanged():
     st = pt.settings_of(cfg)
     plant = make_plant("cstr")
     lo, hi = pt.operating_range(plant, cfg["plant"], st.range_margin)
-    ids = torch.arange(5) + select._VALIDATION_ENV_OFFSET
+    ids = torch.arange(5) + select.VALIDATION_ENV_OFFSET
     a = pt.random_scenario(plant, lo, hi, 200, 1, ids, st)
     b = pt.random_scenario(plant, lo, hi, 200, 1, ids, st, torch.full((5,), -1))
     assert torch.equal(a.reference, b.reference) and torch.equal(a.x0, b.x0) and torch.equal(a.u0, b.u0)

@@ -68,7 +68,7 @@ def test_the_shifted_validation_runs_the_candidates_on_the_shifted_truth_with_th
         c
         for c in plain
         if c[4] is not None
-        and bool(((c[0] >= select._VALIDATION_ENV_OFFSET) & (c[0] < select._HELD_ENV_OFFSET)).all())
+        and bool(((c[0] >= select.VALIDATION_ENV_OFFSET) & (c[0] < select.HELD_ENV_OFFSET)).all())
     ]
     assert len(nominal_val) == 2
     for (ids_s, _, _, _, th_s), (ids_n, _, _, _, th_n) in zip(shifted, nominal_val, strict=True):

@@ -133,7 +133,7 @@ accepted; ``validate/fitness`` per candidate; the summary as text). ``threads: 1
 one intra-op thread is faster at these tensor sizes, and far faster on a shared machine
 (measured: a 3200-sample rollout 10 ms with one thread, 240 ms with two on a busy 2-core box).
 
-Layout, one module a phase: :mod:`.settings` (the ``pretrain:`` section, its run lengths, the
+Layout, split by phase: :mod:`.settings` (the ``pretrain:`` section, its run lengths, the
 Hydra schema), :mod:`.references` (operating range, steady states, random staircases),
 :mod:`.params` (the uncertain parameters' range: shifted and drawn parameters), :mod:`.collecting`
 (the collecting loop, its samples, the early metrics), :mod:`.fit` (the pooled LM and its terms),

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 
 from ...plants import Plant
-from .references import _STREAM_PARAMS, _uniform
+from .references import STREAM_PARAMS, counter_uniform
 from .settings import PretrainSettings
 
 
@@ -51,7 +51,7 @@ def collected_params(
     (:func:`law_range`), U uniform in (0, 1), one draw per environment and parameter
     (counter-based: environment i's draw does not depend on B). The collecting loop's truth and
     model with ``collect_param_shift`` = shift."""
-    v = _uniform(seed, env_ids, 0, len(laws), _STREAM_PARAMS)
+    v = counter_uniform(seed, env_ids, 0, len(laws), STREAM_PARAMS)
     return _params_in_range(plant, laws, shift, 2.0 * v - 1.0)
 
 
@@ -61,7 +61,7 @@ def param_features(laws: dict) -> list[str]:
     return [f"th_{name}" for name in laws]
 
 
-def _param_note(plant: Plant, plain: dict, shift: float) -> str:
+def param_note(plant: Plant, plain: dict, shift: float) -> str:
     """The summary's line on a collecting parameter shift: what was drawn, and whether the saved
     network (``plain``'s controller) reads the draws."""
     laws = plain["plant"]["uncertain"]

@@ -14,11 +14,11 @@ from ...plants import Plant
 from .settings import PretrainSettings
 
 # noise streams of the pretraining draws (the loop uses 1: measurement noise, 2: initial Θ)
-_STREAM_LEVEL = 11
-_STREAM_HOLD = 12
-_STREAM_MIX = 13
-_STREAM_START = 14
-_STREAM_PARAMS = 15
+STREAM_LEVEL = 11
+STREAM_HOLD = 12
+STREAM_MIX = 13
+STREAM_START = 14
+STREAM_PARAMS = 15
 
 
 def operating_range(plant: Plant, plant_cfg: dict, margin: float) -> tuple[list[float], list[float]]:
@@ -81,7 +81,7 @@ def steady_states(
     return z[:, :nx] * xs, z[:, nx:], res
 
 
-def _uniform(seed: int, env_ids: torch.Tensor, step: int, dim: int, stream: int) -> torch.Tensor:
+def counter_uniform(seed: int, env_ids: torch.Tensor, step: int, dim: int, stream: int) -> torch.Tensor:
     """Counter-based uniforms in (0, 1), ``(B, dim)``: environment i's draw does not depend on B."""
     z = counter_normal(seed, env_ids, step, dim, stream=stream)
     return 0.5 * (1.0 + torch.erf(z / math.sqrt(2.0)))
@@ -121,8 +121,8 @@ class _LevelSampler:
             idx = todo.nonzero().flatten()
             if idx.numel() == 0:
                 break
-            cand = lo[idx] + (hi[idx] - lo[idx]) * _uniform(
-                self.seed, self.env_ids[idx], k * 64 + t, Q, _STREAM_LEVEL
+            cand = lo[idx] + (hi[idx] - lo[idx]) * counter_uniform(
+                self.seed, self.env_ids[idx], k * 64 + t, Q, STREAM_LEVEL
             )
             ok, xc, uc = self.feasible(cand)
             if t == tries - 1:  # last try: fall back to the documented steady state
@@ -165,7 +165,7 @@ def random_scenario(
     B, Q = env_ids.shape[0], plant.n_y
     T = steps + 64  # covers the horizon (K ≤ 63)
     sampler = _LevelSampler(plant, lo, hi, seed, env_ids, st)
-    start = _uniform(seed, env_ids, 0, 2, _STREAM_START)
+    start = counter_uniform(seed, env_ids, 0, 2, STREAM_START)
     # initial state: a random feasible level's steady state, or the documented one
     y_init, x_init, u_init = sampler.draw(0)
     nominal = start[:, 0] < st.nominal_start
@@ -179,7 +179,7 @@ def random_scenario(
     at_rest = start[:, 1] < st.start_at_rest
     while bool((n_at < T).any()):
         new, _, _ = sampler.draw(k, around=level)
-        mix = _uniform(seed, env_ids, k, 2, _STREAM_MIX)
+        mix = counter_uniform(seed, env_ids, k, 2, STREAM_MIX)
         if k == 1:
             new = torch.where(at_rest.unsqueeze(-1), level, new)
         single = mix[:, 0] < st.single_change
@@ -196,7 +196,7 @@ def random_scenario(
             ok, _, _ = sampler.feasible(cand)
             new = torch.where(keep.unsqueeze(-1), torch.where(ok.unsqueeze(-1), cand, level), new)
         hold = st.hold_min + (
-            _uniform(seed, env_ids, k, 1, _STREAM_HOLD)[:, 0] * (st.hold_max - st.hold_min + 1)
+            counter_uniform(seed, env_ids, k, 1, STREAM_HOLD)[:, 0] * (st.hold_max - st.hold_min + 1)
         ).long().clamp(max=st.hold_max - st.hold_min)
         for b in range(B):
             a = int(n_at[b])

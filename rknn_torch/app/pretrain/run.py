@@ -22,9 +22,9 @@ from ...sim import Trajectory
 from .checks import validate_pretrain
 from .collecting import collect, early_metrics, make_loop, run_cold_start
 from .fit import Imitation, RestHold, imitation_beta, imitation_targets, pooled_lm, pooled_loss, rest_features
-from .params import _param_note, collect_shift, collected_params, param_features
+from .params import collect_shift, collected_params, param_features, param_note
 from .references import operating_range, random_scenario
-from .select import _validate
+from .select import select_checkpoint
 from .settings import PretrainSettings, resolve_run_lengths, settings_of
 from .summary import format_summary
 
@@ -269,7 +269,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
         if st.prior:  # the candidates are priors of the enlarged network, added to the configured one
             cc = plain["controller"]
             prior_net = (tuple(ctrl.features.names), int(cc["neurons"]), float(cc["T_c"]))
-        theta, summary["validation"] = _validate(
+        theta, summary["validation"] = select_checkpoint(
             base_plain if st.prior else plain,
             plant,
             lo,
@@ -304,7 +304,7 @@ def _pretrain(plain: dict, out_dir: Path, quiet: bool) -> Path:
             else f"kept: {chosen}"
         )
     if shift > 0:  # after the selection: the saved network's features
-        summary["param_note"] = _param_note(plant, plain, shift)
+        summary["param_note"] = param_note(plant, plain, shift)
     wall = time.perf_counter() - wall
     if bar is not None:
         bar.close()

@@ -14,8 +14,8 @@ from .params import shifted_params
 from .references import Scenario, random_scenario
 from .settings import PretrainSettings
 
-_VALIDATION_ENV_OFFSET = 1_000_000
-_HELD_ENV_OFFSET = 2_000_000  # the held-output validation loop's environments (validate_held)
+VALIDATION_ENV_OFFSET = 1_000_000
+HELD_ENV_OFFSET = 2_000_000  # the held-output validation loop's environments (validate_held)
 
 
 def scale_output_weights(theta: torch.Tensor, layout, alpha: float) -> torch.Tensor:
@@ -138,7 +138,7 @@ def _run_candidates(
     return ise, share, full, base_cold
 
 
-def _validate(
+def select_checkpoint(
     plain,
     plant,
     lo,
@@ -171,7 +171,7 @@ def _validate(
     """
     n = st.validate_batch
     scales = list(st.select_scales)
-    ids = torch.arange(n) + _VALIDATION_ENV_OFFSET
+    ids = torch.arange(n) + VALIDATION_ENV_OFFSET
     scen = random_scenario(plant, lo, hi, st.validate_steps, seed, ids, st)
     theta = fits[0][1]
     kw = {} if prior_net is None else {"prior_net": prior_net}
@@ -210,7 +210,7 @@ def _validate(
         )
     h_excess = None
     if st.validate_held > 0:  # the same candidates on staircases that each hold one output
-        h_ids = torch.arange(st.validate_held) + _HELD_ENV_OFFSET
+        h_ids = torch.arange(st.validate_held) + HELD_ENV_OFFSET
         held = torch.arange(st.validate_held) % plant.n_y
         h_scen = random_scenario(plant, lo, hi, st.validate_steps, seed, h_ids, st, held)
         h_full = _run_candidates(
