@@ -311,6 +311,7 @@ def test_tracks_time_varying_az13_of_the_three_tanks():
     assert rms < 0.05 * 0.28, f"RMS tracking error {rms:.4g} ≥ 5 % of the amplitude"
 
 
+@pytest.mark.slow  # ~11 s, the default run's longest test; CI runs it with the slow closed-loop tests
 def test_tracks_time_varying_C_A0_of_van_de_vusse():
     """Section 5.2.3: C_A0(t) = 5 + 0.5 sin(2πt/10), t in h.
 
