@@ -46,9 +46,9 @@ def close(a, b, what: str, rtol: float = 1e-12) -> None:
     [
         pytest.param("cstr", marks=pytest.mark.slow),
         pytest.param("van_de_vusse", marks=pytest.mark.slow),
-        "three_tank",
+        pytest.param("three_tank", marks=pytest.mark.slow),
     ],
-)  # 7–12 s each: the three tanks by default, all three in CI
+)  # 7–12 s each, all three in CI's slow stage (by default the closed-loop test below compares the same)
 def test_the_compiled_default_equals_the_hand_partials(name):
     hand = make_plant(name)
     pl = generic(type(hand))

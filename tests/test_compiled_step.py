@@ -2,10 +2,10 @@
 law and guard, against the eager step of the same scenario — the eager step is the reference,
 itself checked against the paper's recursions, finite differences and scipy elsewhere.
 
-Compiling with inductor takes up to a minute on a CPU, so the default run checks the controller's
-graph with ``aot_eager`` (the same graph, no code generation) and compiles only the small plant
-simulation with inductor; the inductor runs of the controller's step are marked slow (CI runs
-them: ``.ci/run``)."""
+Compiling with inductor takes up to a minute on a CPU and even ``aot_eager`` (the same graph, no
+code generation) 6–11 s, so every compiled run of a step is marked slow and CI runs them
+(``.ci/run``); the default run keeps the traced Jacobian, the eager fallback of a step whose backend
+refuses it (dynamo traces the step first) and the ``compile`` run key."""
 
 from __future__ import annotations
 
@@ -62,7 +62,9 @@ def test_the_traced_branch_of_theta_gradient_equals_the_in_place_one(monkeypatch
 @pytest.mark.parametrize(
     "backend",
     [
-        "aot_eager",  # one graph, functionalised, without inductor's code generation: seconds
+        # one graph, functionalised, without inductor's code generation: 11 s, slow too (the default
+        # run's 10-minute budget)
+        pytest.param("aot_eager", marks=pytest.mark.slow),
         pytest.param("inductor", marks=pytest.mark.slow),  # the kernels users run: ~1 min cold
     ],
 )
