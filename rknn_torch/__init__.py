@@ -25,7 +25,7 @@ from __future__ import annotations
 from importlib.metadata import PackageNotFoundError, version
 
 from .baselines import NMPCConfig, NMPCController, PIDConfig, PIDController
-from .checkpoint import load_controller, save_controller
+from .checkpoint import load_controller, save_controller, scale_checkpoint
 from .config import (
     ConfigError,
     ControllerConfig,
@@ -87,6 +87,7 @@ __all__ = [
     "paper",
     "register_plant",
     "save_controller",
+    "scale_checkpoint",
     "solve_steady_state",
     "steady_state_gain",
 ]

@@ -8,17 +8,24 @@ than the network's Θ0 (absent in a checkpoint written before the key: a network
 ``with_prior``: for a network's weights adapted with a prior law added (a run with
 ``controller.prior``), that prior's checkpoint path ("" for a prior given in Python), else None.
 Loading checks plant, feature layout, neuron count and kind against the run and refuses a
-mismatch with a message that says what differs.
+mismatch with a message that says what differs. A checkpoint written by :func:`scale_checkpoint`
+(``scripts/scale_checkpoint.py``: some inputs' fitted laws weakened or held) records it in
+``config["scaled_inputs"]``: ``{"source": path, "factors": {input: factor}}``.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from .config import ConfigError
+
+if TYPE_CHECKING:
+    from .plants import Plant
 
 FORMAT_VERSION = 1
 
@@ -127,3 +134,156 @@ def warm_equals_cold(ck: dict[str, Any]) -> bool:
     start" — the cold start's own weights, not a fit."""
     summary = (ck.get("config") or {}).get("pretrain_summary") or {}
     return bool(summary.get("warm_equals_cold"))
+
+
+# ---- an input's fitted law weakened or held --------------------------------------------------
+def input_factors(hold: Sequence[str], scale: Sequence[str]) -> dict[str, float]:
+    """``--hold-inputs NAME …`` and ``--scale-inputs NAME=FACTOR …`` as one map input → factor
+    (0 for a held input). :class:`ConfigError` for a malformed ``NAME=FACTOR``, a factor that is
+    not a finite number ≥ 0, or an input named twice."""
+    factors: dict[str, float] = {}
+    for name, spec in [*((n, None) for n in hold), *(kv.partition("=")[::2] for kv in scale)]:
+        if spec is None:  # --hold-inputs NAME
+            if not name:
+                raise ConfigError("--hold-inputs: expected input names, got ''")
+            spec = "0"
+        try:
+            f = float(spec)
+        except ValueError:
+            f = math.nan
+        if not name or not math.isfinite(f) or f < 0:
+            raise ConfigError(
+                f"--scale-inputs: expected INPUT=FACTOR with a finite FACTOR ≥ 0, got {name}={spec!r}"
+            )
+        if name in factors:
+            raise ConfigError(f"--hold-inputs/--scale-inputs: input {name!r} named twice")
+        factors[name] = f
+    return factors
+
+
+def scale_input_weights(
+    plant: Plant, ck: dict[str, Any], theta: torch.Tensor, factors: Mapping[str, float]
+) -> torch.Tensor:
+    """``theta (B, Z)``, network weights of checkpoint ``ck``'s network (its ``neurons`` and
+    ``features``), with the output weights of each input ``name`` of ``factors`` multiplied by
+    ``factors[name]`` (centres, widths and the other inputs' weights kept; a new tensor).
+
+    Each RK stage's slope of an input is a sum of the RBFs weighted by its output weights — row
+    ``W[i]`` of (67) — so a factor below 1 weakens its fitted law (not an exact scaling of the
+    step: the later stages see the changed u); at 0 (set, not multiplied: exact zeros) its slopes
+    are 0 for any features and the network holds it at u[n−1] from the first step, as a cold
+    start does (W = 0). The online LM adapts every weight from there. Raises
+    :class:`ConfigError` for an input ``plant`` lacks, naming its inputs, and for a Θ whose size
+    is not the checkpoint's network's."""
+    from .control.rbf import RBFLayout
+
+    try:
+        idx = plant.input_index(list(factors))
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    S, R = int(ck["neurons"]), plant.n_u
+    layout = RBFLayout(S, R, R + len(ck["features"]))  # N = n_u + |Ω|: C[n] = [u[n−1]; Ω[n]]
+    if layout.Z != theta.shape[-1]:
+        raise ConfigError(
+            f"Θ has {theta.shape[-1]} weights, not the {layout.Z} = S(R + N + 1) "
+            f"of the checkpoint's network (S = {S}, R = {R}, N = {layout.N})"
+        )
+    out = theta.clone()
+    w = layout.blocks(out)[0].view(-1, R, S)  # a view into out
+    for i, f in zip(idx, factors.values(), strict=True):
+        if f == 0:
+            w[:, i, :] = 0.0
+        else:
+            w[:, i, :] *= f
+    return out
+
+
+def scale_checkpoint(
+    source: str | Path,
+    out: str | Path,
+    factors: Mapping[str, float],
+    plant: Plant | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write to ``out`` the network checkpoint ``source`` with some inputs' fitted laws weakened
+    or held (:func:`scale_input_weights`; ``factors``: input name → factor ≥ 0, 0 holds it), for
+    ``controller.init`` or :meth:`~rknn_torch.control.RKNNController.from_checkpoint`. Every
+    other key is the source's; ``config["scaled_inputs"]`` records the source and the factors
+    (a source that was itself scaled: the factors multiply, the source named is the first).
+    ``plant``: the checkpoint's plant (default: the registered plant of its name).
+
+    Refused (:class:`ConfigError`, nothing written) where the result would mislead or lose
+    something: a prior law's checkpoint (its weights are not a network's fitted law), a
+    pretraining's "warm start = cold start" (the cold start's weights, W = 0: no law to scale),
+    factors that change no weight, ``out`` naming ``source``, and an existing ``out`` unless
+    ``overwrite``."""
+    source, out = Path(source), Path(out)
+    ck = read_controller(source, "scale_checkpoint")
+    if is_prior(ck):
+        raise ConfigError(f"scale_checkpoint: {source} holds a prior law, not the network's weights")
+    if warm_equals_cold(ck):
+        raise ConfigError(
+            f"scale_checkpoint: {source} holds the cold start's weights (its pretraining found none "
+            "better: warm start = cold start), whose output weights are 0: there is no fitted law to scale"
+        )
+    if not factors:
+        raise ConfigError("scale_checkpoint: no input to scale or hold")
+    if plant is None:
+        from .plants import PLANTS, make_plant
+
+        if ck["plant"] not in PLANTS:
+            raise ConfigError(
+                f"scale_checkpoint: {source} is a checkpoint of plant {ck['plant']!r}, which is not "
+                f"registered (built-in: {sorted(PLANTS)}): import its module first, or pass the plant"
+            )
+        plant = make_plant(ck["plant"])
+    if plant.name != ck["plant"]:
+        raise ConfigError(
+            f"scale_checkpoint: {source} is a checkpoint of plant {ck['plant']!r}, not {plant.name!r}"
+        )
+    try:
+        theta = scale_input_weights(plant, ck, ck["theta"], factors)
+    except ConfigError as err:
+        raise ConfigError(f"scale_checkpoint: {source}: {err}") from None
+    if torch.equal(theta, ck["theta"]):
+        raise ConfigError(
+            f"scale_checkpoint: the factors change no weight of {source} (its output weights of "
+            f"{', '.join(factors)} are 0, or the factors 1)"
+        )
+    if out.resolve() == source.resolve():
+        raise ConfigError(f"scale_checkpoint: the output {out} is the source checkpoint; name another file")
+    if out.exists() and not overwrite:
+        raise ConfigError(
+            f"scale_checkpoint: {out} exists: name another file, or pass --overwrite (overwrite=True in Python)"
+        )
+    config = dict(ck.get("config") or {})
+    before = config.get("scaled_inputs") or {"source": str(source), "factors": {}}
+    merged = dict(before["factors"])
+    for name, f in factors.items():
+        merged[name] = merged.get(name, 1.0) * float(f)
+    config["scaled_inputs"] = {"source": before["source"], "factors": merged}
+    return save_controller(
+        out,
+        theta,
+        ck["plant"],
+        tuple(ck["features"]),
+        ck["n_u"],
+        ck["neurons"],
+        ck["T_c"],
+        config,
+        with_prior=ck.get("with_prior"),
+    )
+
+
+def scaled_note(ck: dict[str, Any]) -> str | None:
+    """What :func:`scale_checkpoint` did to checkpoint ``ck`` (:func:`read_controller`), in words,
+    or None for a checkpoint it did not write."""
+    scaled = (ck.get("config") or {}).get("scaled_inputs")
+    if not scaled:
+        return None
+    held = [n for n, f in scaled["factors"].items() if f == 0]
+    times = [f"{n} × {f:g}" for n, f in scaled["factors"].items() if f != 0]
+    parts = ([f"the output weights of {', '.join(times)}"] if times else []) + (
+        [f"{', '.join(held)} held at u[n−1] (output weights 0)"] if held else []
+    )
+    return f"{scaled['source']}'s weights with {' and '.join(parts)}"

@@ -31,7 +31,8 @@ pretraining with the defaults, ≤ 100 s a plant):
 - **one input's fitted law at a time** (``--hold-inputs NAME …``): the checkpoint's output
   weights of those inputs set to 0 (:func:`scale_inputs`), so the warm network holds them at
   u[n−1] as a cold start does and fits the others — which input's fitted slope costs what;
-  ``--scale-inputs NAME=FACTOR …`` multiplies them instead (an input's fitted law weakened);
+  ``--scale-inputs NAME=FACTOR …`` multiplies them instead (an input's fitted law weakened;
+  ``scripts/scale_checkpoint.py`` writes such weights as a checkpoint a run can load);
 - **the frozen-network test**: the warm weights with the online LM and δu both off (the network
   alone) on the nominal staircase: steady-state error and whether everything stays finite;
 - **the rest gain** (:func:`rknn_torch.control.diagnostics.rest_gain`): how hard the warm network
@@ -86,12 +87,11 @@ from rknn_torch.app.runner import (  # noqa: E402
 )
 from rknn_torch.baselines import baseline_metrics  # noqa: E402
 from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
-from rknn_torch.checkpoint import is_prior, read_controller  # noqa: E402
+from rknn_torch.checkpoint import input_factors, is_prior, read_controller, scale_input_weights  # noqa: E402
 from rknn_torch.config import prediction_margin  # noqa: E402
 from rknn_torch.control import RKNNController  # noqa: E402
 from rknn_torch.control.diagnostics import format_gain, optimum_rest_gain, rest_gain  # noqa: E402
 from rknn_torch.control.objective import bounded_correction, stationary_point  # noqa: E402
-from rknn_torch.control.rbf import RBFLayout  # noqa: E402
 from rknn_torch.control.retarget import Retarget  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
 from rknn_torch.sim import Simulation, Trajectory  # noqa: E402
@@ -180,54 +180,12 @@ def cold_theta(plain: dict, batch: int, seed: int) -> torch.Tensor:
 
 def scale_inputs(plant, ck: dict, theta: torch.Tensor, factors: dict[str, float]) -> torch.Tensor:
     """``theta (1, Z)``, the network weights of checkpoint ``ck``, with the output weights of each
-    input ``name`` of ``factors`` multiplied by ``factors[name]`` (centres, widths and the other
-    inputs' weights kept). Each RK stage's slope of an input is a sum of the RBFs weighted by its
-    output weights, so a factor below 1 weakens its fitted law (not an exact scaling of the
-    step: the later stages see the changed u); at 0 (set, not multiplied: exact zeros) its slopes
-    are 0 for any features and the network holds it at u[n−1] from the first step, as a cold
-    start does (W = 0). The online LM adapts every weight from there. Raises
-    :class:`ConfigError` for an unknown input, naming the plant's, and for a Θ whose size is not
-    the checkpoint's network's (its ``neurons`` and ``features``)."""
-    idx = input_indices(plant, list(factors))
-    S, R = int(ck["neurons"]), plant.n_u
-    layout = RBFLayout(S, R, R + len(ck["features"]))  # N = n_u + |Ω|: C[n] = [u[n−1]; Ω[n]]
-    if layout.Z != theta.shape[-1]:
-        raise ConfigError(
-            f"--hold-inputs/--scale-inputs: Θ has {theta.shape[-1]} weights, not the {layout.Z} = S(R + N + 1) "
-            f"of the checkpoint's network (S = {S}, R = {R}, N = {layout.N})"
-        )
-    out = theta.clone()
-    w = layout.blocks(out)[0].view(-1, R, S)  # a view into out
-    for i, f in zip(idx, factors.values(), strict=True):
-        if f == 0:
-            w[:, i, :] = 0.0
-        else:
-            w[:, i, :] *= f
-    return out
-
-
-def input_factors(hold: list[str], scale: list[str]) -> dict[str, float]:
-    """``--hold-inputs NAME …`` and ``--scale-inputs NAME=FACTOR …`` as one map input → factor
-    (0 for a held input). :class:`ConfigError` for a malformed ``NAME=FACTOR``, a factor that is
-    not a finite number ≥ 0, or an input named twice."""
-    factors: dict[str, float] = {}
-    for name, spec in [*((n, None) for n in hold), *(kv.partition("=")[::2] for kv in scale)]:
-        if spec is None:  # --hold-inputs NAME
-            if not name:
-                raise ConfigError("--hold-inputs: expected input names, got ''")
-            spec = "0"
-        try:
-            f = float(spec)
-        except ValueError:
-            f = math.nan
-        if not name or not math.isfinite(f) or f < 0:
-            raise ConfigError(
-                f"--scale-inputs: expected INPUT=FACTOR with a finite FACTOR ≥ 0, got {name}={spec!r}"
-            )
-        if name in factors:
-            raise ConfigError(f"--hold-inputs/--scale-inputs: input {name!r} named twice")
-        factors[name] = f
-    return factors
+    input ``name`` of ``factors`` multiplied by ``factors[name]`` (0 holds it at u[n−1]):
+    :func:`rknn_torch.checkpoint.scale_input_weights`, its errors named by the options."""
+    try:
+        return scale_input_weights(plant, ck, theta, factors)
+    except ConfigError as err:
+        raise ConfigError(f"--hold-inputs/--scale-inputs: {err}") from None
 
 
 def check_scalable(name: str, checkpoint: str | None, pretrain: list[str], inputs: list[str]) -> None:

@@ -89,6 +89,19 @@ def short(cmd: str, tmp: Path) -> list[str]:
         env_prefix.append(argv.pop(0))
     assert argv[0] in ("python", "python3"), f"a documented command should start with python: {cmd}"
     script = argv[1]
+    if script == "scripts/scale_checkpoint.py":  # a tiny fit in (not a "warm = cold"), a temporary file out
+        src = argv[2]
+        if not (ROOT / src).exists():
+            src = str(tiny_checkpoint(plant_of_checkpoint(src, argv), fitted=True))
+        return [
+            *env_prefix,
+            sys.executable,
+            script,
+            src,
+            *_without_out(argv[3:]),
+            "--out",
+            str(tmp / "scaled.pt"),
+        ]
     rest = [stand_in_checkpoints(a, argv) for a in argv[2:]]
     if script == "scripts/run.py":
         multirun = "-m" in rest or "--multirun" in rest
@@ -144,7 +157,7 @@ def short(cmd: str, tmp: Path) -> list[str]:
 
 
 PLANTS = {"tts": "three_tank", "vdv": "van_de_vusse", "cstr": "cstr"}
-_CHECKPOINTS: dict[str, Path] = {}
+_CHECKPOINTS: dict[tuple[str, bool], Path] = {}
 
 
 def stand_in_checkpoints(arg: str, argv: list[str]) -> str:
@@ -155,27 +168,41 @@ def stand_in_checkpoints(arg: str, argv: list[str]) -> str:
     if m is None or (ROOT / m.group(2)).exists():
         return arg
     prefix = m.group(1) or ""
+    return prefix + str(tiny_checkpoint(plant_of_checkpoint(arg, argv)))
+
+
+def plant_of_checkpoint(arg: str, argv: list[str]) -> str:
+    """The plant of the checkpoint ``arg`` (``[PREFIX=]PATH``) of a documented command ``argv``: its
+    prefix, a plant named in its path, or the command's ``plant=``/``experiment=``."""
+    prefix, _, path = arg.rpartition("=")
     names = set(PLANTS.values())
-    plant = prefix[:-1] if prefix[:-1] in names else None
-    plant = plant or next((n for n in names if n in m.group(2)), None)
+    plant = prefix if prefix in names else None
+    plant = plant or next((n for n in names if n in path), None)
     for a in argv:
         if plant is None and a.startswith("plant="):
             plant = a.split("=", 1)[1]
         if plant is None and a.startswith("experiment="):
             plant = PLANTS[a.split("=", 1)[1].split("_")[0]]
     assert plant is not None, f"which plant's checkpoint is {arg}?"
-    return prefix + str(tiny_checkpoint(plant))
+    return plant
 
 
-def tiny_checkpoint(plant: str) -> Path:
-    if plant not in _CHECKPOINTS:
+def tiny_checkpoint(plant: str, fitted: bool = False) -> Path:
+    """A tiny pretraining's checkpoint of ``plant`` (made once per session); ``fitted``: the fit
+    kept without the selection (``pretrain.validate_batch=0``), which at these sizes would keep
+    the cold start's weights ("warm start = cold start")."""
+    if (plant, fitted) not in _CHECKPOINTS:
         import tempfile
 
         out = Path(tempfile.mkdtemp(prefix=f"rknn_docs_ckpt_{plant}_"))
-        cmd = [sys.executable, "scripts/pretrain.py", f"plant={plant}", *TINY_PRETRAIN, "logger=none"]
+        sizes = [
+            a if not (fitted and a.startswith("pretrain.validate_batch=")) else "pretrain.validate_batch=0"
+            for a in TINY_PRETRAIN
+        ]
+        cmd = [sys.executable, "scripts/pretrain.py", f"plant={plant}", *sizes, "logger=none"]
         subprocess.run([*cmd, f"hydra.run.dir={out}"], cwd=ROOT, check=True, capture_output=True, timeout=600)
-        _CHECKPOINTS[plant] = out / "controller.pt"
-    return _CHECKPOINTS[plant]
+        _CHECKPOINTS[plant, fitted] = out / "controller.pt"
+    return _CHECKPOINTS[plant, fitted]
 
 
 _RUNS: list[Path] = []

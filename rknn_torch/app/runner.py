@@ -260,7 +260,8 @@ def adopt_init_network(cfg: dict) -> list[str]:
     """With ``controller.init``: the run takes the checkpoint's network — its neurons S and its
     features Ω (a pretraining may choose them per plant) — in place of ``controller.neurons`` and
     ``controller.features`` (``cfg`` is changed). Returns the lines that say so, and
-    "warm start = cold start" when the checkpoint's pretraining kept the cold start's weights.
+    "warm start = cold start" when the checkpoint's pretraining kept the cold start's weights,
+    and what :func:`~rknn_torch.checkpoint.scale_checkpoint` changed in a checkpoint it wrote.
     A checkpoint of a prior law (:mod:`rknn_torch.control.prior`) is not a network: it becomes
     ``controller.prior``, ``controller.init`` null, the configured network (a line says so).
     Otherwise the weights are a fit, and a null ``lm.stall_rest_du`` becomes
@@ -269,7 +270,7 @@ def adopt_init_network(cfg: dict) -> list[str]:
     init = cfg["controller"].get("init")
     if not init:
         return []
-    from ..checkpoint import is_prior, warm_equals_cold
+    from ..checkpoint import is_prior, scaled_note, warm_equals_cold
 
     ck = read_controller(init)
     cc = cfg["controller"]
@@ -312,6 +313,9 @@ def adopt_init_network(cfg: dict) -> list[str]:
                 f"controller.init: {init}'s weights were adapted with the prior law {ck['with_prior']} "
                 "added, and so is it here (controller.prior)"
             )
+    scaled = scaled_note(ck) if ck["plant"] == plant else None
+    if scaled:
+        lines.append(f"controller.init: {init} holds {scaled} (scripts/scale_checkpoint.py)")
     if warm_equals_cold(ck):
         lines.append(
             f"controller.init: warm start = cold start ({init}: its pretraining found no weights "
