@@ -168,8 +168,8 @@ def scale_input_weights(
     ``features``), with the output weights of each input ``name`` of ``factors`` multiplied by
     ``factors[name]`` (centres, widths and the other inputs' weights kept; a new tensor).
 
-    Each RK stage's slope of an input is a sum of the RBFs weighted by its output weights — row
-    ``W[i]`` of (67) — so a factor below 1 weakens its fitted law (not an exact scaling of the
+    Each RK stage's slope of an input is a sum of the RBFs weighted by its output weights w_i,s —
+    eqs. (64)–(65) — so a factor below 1 weakens its fitted law (not an exact scaling of the
     step: the later stages see the changed u); at 0 (set, not multiplied: exact zeros) its slopes
     are 0 for any features and the network holds it at u[n−1] from the first step, as a cold
     start does (W = 0). The online LM adapts every weight from there. Raises

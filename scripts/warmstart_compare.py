@@ -87,7 +87,13 @@ from rknn_torch.app.runner import (  # noqa: E402
 )
 from rknn_torch.baselines import baseline_metrics  # noqa: E402
 from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
-from rknn_torch.checkpoint import input_factors, is_prior, read_controller, scale_input_weights  # noqa: E402
+from rknn_torch.checkpoint import (  # noqa: E402
+    input_factors,
+    is_prior,
+    read_controller,
+    scale_input_weights,
+    scaled_note,
+)
 from rknn_torch.config import prediction_margin  # noqa: E402
 from rknn_torch.control import RKNNController  # noqa: E402
 from rknn_torch.control.diagnostics import format_gain, optimum_rest_gain, rest_gain  # noqa: E402
@@ -616,6 +622,8 @@ def main(argv: list[str] | None = None) -> int:
         summary = (ck.get("config") or {}).get("pretrain_summary") or {}
         if summary.get("verdict"):
             notes.append(f"{name}: {summary['verdict']}")
+        if scaled := scaled_note(ck):
+            notes.append(f"{name}: the checkpoint holds {scaled}")
         warm = None if is_prior(ck) else ck["theta"][:1]  # a prior's warm half: the cold draw + the prior
         if factors:
             scaled = scale_inputs(plant, ck, warm, factors)

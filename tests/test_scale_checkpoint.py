@@ -29,12 +29,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def fitted_checkpoint(tmp_path: Path, config: dict | None = None, name: str = "fit.pt") -> Path:
-    """A CSTR checkpoint of its default network with random weights (a stand-in for a fit)."""
+    """A CSTR checkpoint of its default network (a stand-in for a fit): a cold start's centres
+    and widths, around the operating point, with random output weights (the first R·S of Θ, (68)),
+    so that the network moves the inputs where the loop runs."""
     plant = make_plant("cstr")
     ctrl = RKNNController(plant, batch=1)
-    Z = ctrl.network.layout.Z
-    theta = torch.randn(1, Z, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
-    S = ctrl.network.layout.S
+    S, R = ctrl.network.layout.S, plant.n_u
+    theta = ctrl.theta.clone()
+    theta[:, : R * S] = 0.3 * torch.randn(
+        1, R * S, generator=torch.Generator().manual_seed(5), dtype=torch.float64
+    )
     return save_controller(
         tmp_path / name, theta, "cstr", ctrl.features.names, plant.n_u, S, ctrl.config.controller.T_c, config
     )
@@ -168,3 +172,28 @@ def test_a_scaling_that_would_mislead_or_lose_something_is_refused_and_writes_no
     )
     assert res.returncode == 2 and "Traceback" not in res.stderr
     assert res.stderr.strip().startswith("error: scale_checkpoint:") and "no input 'Q'" in res.stderr
+
+
+def test_warmstart_compare_of_a_scaled_checkpoint_is_its_scale_inputs_of_the_source(tmp_path, capsys):
+    """The written checkpoint is the warm half that ``warmstart_compare.py --scale-inputs``
+    measures: the same table, to the digit, and a note that names what the checkpoint holds."""
+    import warmstart_compare as wc
+
+    src = fitted_checkpoint(tmp_path)
+    out = tmp_path / "q.pt"
+    scale_checkpoint(src, out, {"Q_dot": 0.25})
+    common = ["--plants", "cstr", "--experiments", "cstr_nominal_staircase", "--steps", "10", "--batch", "2"]
+    tables = []
+    for extra in (
+        ["--checkpoint", f"cstr={src}", "--scale-inputs", "Q_dot=0.25"],
+        ["--checkpoint", f"cstr={out}"],
+    ):
+        md = tmp_path / "t.md"
+        wc.main([*common, "--no-limit", *extra, "--out", str(md)])
+        tables.append(md.read_text())
+    capsys.readouterr()
+    rows = [[ln for ln in t.splitlines() if ln.startswith(("| cstr", "- cstr: frozen"))] for t in tables]
+    assert len(rows[0]) == 3 and rows[0] == rows[1]
+    assert (
+        f"- cstr: the checkpoint holds {src}'s weights with the output weights of Q_dot × 0.25" in tables[1]
+    )
