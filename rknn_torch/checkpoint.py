@@ -16,6 +16,7 @@ mismatch with a message that says what differs. A checkpoint written by :func:`s
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -44,6 +45,9 @@ def save_controller(
 ) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(
+        path.name + ".tmp"
+    )  # written whole, then renamed: an interrupted save keeps the old file
     torch.save(
         {
             "format_version": FORMAT_VERSION,
@@ -58,8 +62,9 @@ def save_controller(
             "prior": bool(prior),
             "with_prior": with_prior,
         },
-        path,
+        tmp,
     )
+    os.replace(tmp, path)
     return path
 
 
@@ -141,6 +146,8 @@ def input_factors(hold: Sequence[str], scale: Sequence[str]) -> dict[str, float]
     """``--hold-inputs NAME …`` and ``--scale-inputs NAME=FACTOR …`` as one map input → factor
     (0 for a held input). :class:`ConfigError` for a malformed ``NAME=FACTOR``, a factor that is
     not a finite number ≥ 0, or an input named twice."""
+    if isinstance(hold, str) or isinstance(scale, str):
+        raise TypeError("input_factors: hold and scale are lists of strings, not a string")
     factors: dict[str, float] = {}
     for name, spec in [*((n, None) for n in hold), *(kv.partition("=")[::2] for kv in scale)]:
         if spec is None:  # --hold-inputs NAME
@@ -202,6 +209,7 @@ def scale_checkpoint(
     source: str | Path,
     out: str | Path,
     factors: Mapping[str, float],
+    *,
     plant: Plant | None = None,
     overwrite: bool = False,
 ) -> Path:
@@ -212,11 +220,15 @@ def scale_checkpoint(
     (a source that was itself scaled: the factors multiply, the source named is the first).
     ``plant``: the checkpoint's plant (default: the registered plant of its name).
 
+    The source's pretraining summary, which describes the unscaled fit, moves to
+    ``config["scaled_inputs"]["source_summary"]``; the source is recorded as a resolved path.
+
     Refused (:class:`ConfigError`, nothing written) where the result would mislead or lose
-    something: a prior law's checkpoint (its weights are not a network's fitted law), a
-    pretraining's "warm start = cold start" (the cold start's weights, W = 0: no law to scale),
-    factors that change no weight, ``out`` naming ``source``, and an existing ``out`` unless
-    ``overwrite``."""
+    something: a factor that is not a finite number ≥ 0, an input the plant lacks, a prior law's
+    checkpoint (its weights are not a network's fitted law), a pretraining's "warm start = cold
+    start" (the cold start's weights, W = 0: no law to scale), factors that change no weight,
+    ``out`` naming ``source`` or the unscaled checkpoint it was scaled from (even with
+    ``overwrite``), and an existing ``out`` unless ``overwrite``."""
     source, out = Path(source), Path(out)
     ck = read_controller(source, "scale_checkpoint")
     if is_prior(ck):
@@ -228,6 +240,11 @@ def scale_checkpoint(
         )
     if not factors:
         raise ConfigError("scale_checkpoint: no input to scale or hold")
+    for name, f in factors.items():
+        if not isinstance(f, int | float) or not math.isfinite(f) or f < 0:
+            raise ConfigError(
+                f"scale_checkpoint: the factor of {name!r} must be a finite number ≥ 0, got {f!r}"
+            )
     if plant is None:
         from .plants import PLANTS, make_plant
 
@@ -250,18 +267,27 @@ def scale_checkpoint(
             f"scale_checkpoint: the factors change no weight of {source} (its output weights of "
             f"{', '.join(factors)} are 0, or the factors 1)"
         )
-    if out.resolve() == source.resolve():
-        raise ConfigError(f"scale_checkpoint: the output {out} is the source checkpoint; name another file")
+    config = dict(ck.get("config") or {})
+    before = config.pop("scaled_inputs", None) or {
+        "source": str(source.resolve()),
+        "factors": {},
+        "source_summary": config.pop("pretrain_summary", None),
+    }
+    first = Path(before["source"])
+    for kept, what in (
+        (source, "the source checkpoint"),
+        (first, f"the unscaled checkpoint {source} was made from"),
+    ):
+        if out.resolve() == kept.resolve():
+            raise ConfigError(f"scale_checkpoint: the output {out} is {what}; name another file")
     if out.exists() and not overwrite:
         raise ConfigError(
             f"scale_checkpoint: {out} exists: name another file, or pass --overwrite (overwrite=True in Python)"
         )
-    config = dict(ck.get("config") or {})
-    before = config.get("scaled_inputs") or {"source": str(source), "factors": {}}
     merged = dict(before["factors"])
     for name, f in factors.items():
         merged[name] = merged.get(name, 1.0) * float(f)
-    config["scaled_inputs"] = {"source": before["source"], "factors": merged}
+    config["scaled_inputs"] = {**before, "factors": merged}
     return save_controller(
         out,
         theta,
@@ -282,8 +308,8 @@ def scaled_note(ck: dict[str, Any]) -> str | None:
     if not scaled:
         return None
     held = [n for n, f in scaled["factors"].items() if f == 0]
-    times = [f"{n} × {f:g}" for n, f in scaled["factors"].items() if f != 0]
+    times = [f"{n} × {f:g}" for n, f in scaled["factors"].items() if f != 0 and f != 1]
     parts = ([f"the output weights of {', '.join(times)}"] if times else []) + (
         [f"{', '.join(held)} held at u[n−1] (output weights 0)"] if held else []
     )
-    return f"{scaled['source']}'s weights with {' and '.join(parts)}"
+    return f"{scaled['source']}'s weights with {' and '.join(parts) or 'its output weights as they were'}"

@@ -8,9 +8,10 @@ NAME``: factor 0) are multiplied by the factor; centres, widths and the other in
 kept (:func:`rknn_torch.checkpoint.scale_checkpoint`). It is what ``scripts/warmstart_compare.py
 --scale-inputs`` measures, written as a checkpoint a run can load: docs/pretraining.md shows where
 a weakened law is the better warm start (the CSTR's Q̇). The new checkpoint records its source
-and factors; a run that loads it says so. A prior law's checkpoint, a "warm start = cold start"
-(no fitted law), factors that change no weight and an existing ``--out`` (without
-``--overwrite``) are refused with one ``error:`` line, nothing written.
+and factors; a run that loads it says so. Refused with one ``error:`` line, nothing written: a
+prior law's checkpoint, a "warm start = cold start" (no fitted law), an unknown input or a factor
+that is not a number ≥ 0, factors that change no weight, an ``--out`` that is the source or the
+unscaled checkpoint it was made from, and an existing ``--out`` without ``--overwrite``.
 """
 
 from __future__ import annotations

@@ -622,8 +622,8 @@ def main(argv: list[str] | None = None) -> int:
         summary = (ck.get("config") or {}).get("pretrain_summary") or {}
         if summary.get("verdict"):
             notes.append(f"{name}: {summary['verdict']}")
-        if scaled := scaled_note(ck):
-            notes.append(f"{name}: the checkpoint holds {scaled}")
+        if held_note := scaled_note(ck):
+            notes.append(f"{name}: the checkpoint holds {held_note}")
         warm = None if is_prior(ck) else ck["theta"][:1]  # a prior's warm half: the cold draw + the prior
         if factors:
             scaled = scale_inputs(plant, ck, warm, factors)

@@ -92,7 +92,7 @@ def short(cmd: str, tmp: Path) -> list[str]:
     if script == "scripts/scale_checkpoint.py":  # a tiny fit in (not a "warm = cold"), a temporary file out
         src = argv[2]
         if not (ROOT / src).exists():
-            src = str(tiny_checkpoint(plant_of_checkpoint(src, argv), fitted=True))
+            src = str(tiny_checkpoint(plant_of_checkpoint("", src, argv), fitted=True))
         return [
             *env_prefix,
             sys.executable,
@@ -168,22 +168,22 @@ def stand_in_checkpoints(arg: str, argv: list[str]) -> str:
     if m is None or (ROOT / m.group(2)).exists():
         return arg
     prefix = m.group(1) or ""
-    return prefix + str(tiny_checkpoint(plant_of_checkpoint(arg, argv)))
+    return prefix + str(tiny_checkpoint(plant_of_checkpoint(prefix, m.group(2), argv)))
 
 
-def plant_of_checkpoint(arg: str, argv: list[str]) -> str:
-    """The plant of the checkpoint ``arg`` (``[PREFIX=]PATH``) of a documented command ``argv``: its
-    prefix, a plant named in its path, or the command's ``plant=``/``experiment=``."""
-    prefix, _, path = arg.rpartition("=")
+def plant_of_checkpoint(prefix: str, path: str, argv: list[str]) -> str:
+    """The plant of the checkpoint ``path`` (given as ``prefix`` + ``path``, the prefix ``NAME=``
+    or empty) of a documented command ``argv``: the prefix's name, a plant named in the path, or
+    the command's ``plant=``/``experiment=``."""
     names = set(PLANTS.values())
-    plant = prefix if prefix in names else None
+    plant = prefix[:-1] if prefix[:-1] in names else None
     plant = plant or next((n for n in names if n in path), None)
     for a in argv:
         if plant is None and a.startswith("plant="):
             plant = a.split("=", 1)[1]
         if plant is None and a.startswith("experiment="):
             plant = PLANTS[a.split("=", 1)[1].split("_")[0]]
-    assert plant is not None, f"which plant's checkpoint is {arg}?"
+    assert plant is not None, f"which plant's checkpoint is {prefix}{path}?"
     return plant
 
 
