@@ -180,10 +180,13 @@ def scale_input_weights(
     step: the later stages see the changed u); at 0 (set, not multiplied: exact zeros) its slopes
     are 0 for any features and the network holds it at u[n−1] from the first step, as a cold
     start does (W = 0). The online LM adapts every weight from there. Raises
-    :class:`ConfigError` for an input ``plant`` lacks, naming its inputs, and for a Θ whose size
-    is not the checkpoint's network's."""
+    :class:`ConfigError` for a factor that is not a finite number ≥ 0, for an input ``plant``
+    lacks, naming its inputs, and for a Θ whose size is not the checkpoint's network's."""
     from .control.rbf import RBFLayout
 
+    for name, f in factors.items():
+        if not isinstance(f, int | float) or not math.isfinite(f) or f < 0:
+            raise ConfigError(f"the factor of {name!r} must be a finite number ≥ 0, got {f!r}")
     try:
         idx = plant.input_index(list(factors))
     except ValueError as err:
@@ -240,11 +243,6 @@ def scale_checkpoint(
         )
     if not factors:
         raise ConfigError("scale_checkpoint: no input to scale or hold")
-    for name, f in factors.items():
-        if not isinstance(f, int | float) or not math.isfinite(f) or f < 0:
-            raise ConfigError(
-                f"scale_checkpoint: the factor of {name!r} must be a finite number ≥ 0, got {f!r}"
-            )
     if plant is None:
         from .plants import PLANTS, make_plant
 
