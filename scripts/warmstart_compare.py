@@ -54,7 +54,8 @@ warm ÷ cold per input; the ISE of every set-point change separately, the larges
 twice: per output (``ise_per_stretch``) and of all outputs together in scaled coordinates
 (``ise_per_stretch_scaled``: an output held while another steps has a coupling error far below
 the stepping output's, whose ratio the first column shows and the second weighs by its size);
-the final metrics of metrics.json in two groups, the largest warm ÷ cold of each: tracking (ISE, IAE, late RMSE, steady-state error) and the rest (late δu share, parameter
+the final metrics of metrics.json in two groups, the largest warm ÷ cold of each (with the cold and
+the warm value): tracking (ISE, IAE, late RMSE, steady-state error) and the rest (late δu share, parameter
 error), apart because a ratio of the cold start's tiny late δu share can hide a worse tracking
 metric; and the frozen test. Ratios of quantities that are zero to round-off for the cold start
 (below 1e-9) are not formed.
@@ -376,16 +377,18 @@ def event_notes(label: str, cold: Trajectory, warm: Trajectory) -> list[str]:
     return [n for n in (restart_note(label, cold, warm), rest_stall_note(label, cold, warm)) if n]
 
 
-def worst_ratio(cold: dict, warm: dict, keep) -> tuple[float, str] | None:
-    """The largest warm ÷ cold over the flattened metrics whose key ``keep`` accepts, with its key;
-    None if no ratio is formed (a cold value ≤ ``ZERO`` or a missing or non-finite one)."""
+def worst_ratio(cold: dict, warm: dict, keep) -> tuple[float, str, float, float] | None:
+    """The largest warm ÷ cold over the flattened metrics whose key ``keep`` accepts: (ratio, key,
+    cold value, warm value); None if no ratio is formed (a cold value ≤ ``ZERO`` or a missing or
+    non-finite one). The values go into the table beside the ratio: a large ratio of a tiny cold
+    value (a steady-state error of 1e-9) reads differently from one of a real error."""
     worst = None
     for key, c in cold.items():
         if not keep(key):
             continue
         r = ratio(c, warm.get(key))
         if r is not None and (worst is None or r > worst[0]):
-            worst = (r, key)
+            worst = (r, key, c, warm[key])
     return worst
 
 
@@ -511,7 +514,10 @@ def worst_cells(res: dict) -> tuple[str, str, str, str]:
     metric" and "worst other final metric" cells of a comparison."""
 
     def cell(w):
-        return "–" if w is None else f"{w[0]:.2f} ({w[1]})"
+        if w is None:
+            return "–"
+        values = f": {w[2]:.3g} → {w[3]:.3g}" if len(w) == 4 else ""  # a final metric's cold → warm
+        return f"{w[0]:.2f} ({w[1]}{values})"
 
     return cell(res["switch"]), cell(res["switch_all"]), cell(res["tracking"]), cell(res["other"])
 

@@ -159,6 +159,12 @@ def test_the_compare_script_reports_tracking_apart_from_the_late_du_share():
     tracking = wc.worst_ratio(cold, warm, wc.is_tracking)
     other = wc.worst_ratio(cold, warm, wc.is_other)
     assert tracking[1] == "outputs/T_R/ise/worst" and abs(tracking[0] - 15.0) < 1e-9
+    # the cell shows the cold and warm values beside the ratio: 15× of 1e-5 is not 15× of 1
+    assert tracking[2:] == (1e-5, 1.5e-4)
+    cells = wc.worst_cells(
+        {"switch": None, "switch_all": (1.5, "change 2"), "tracking": tracking, "other": None}
+    )
+    assert cells == ("–", "1.50 (change 2)", "15.00 (outputs/T_R/ise/worst: 1e-05 → 0.00015)", "–")
     # the parameter error (rmse_late, like the outputs') belongs to the second group, not the first
     assert other[1] == "inputs/F/du_share_late/worst" and abs(other[0] - 100.0) < 1e-9
     assert not wc.is_tracking("params/beta/rmse_late/worst") and wc.is_other("params/beta/rmse_late/worst")
