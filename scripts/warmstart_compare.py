@@ -513,13 +513,13 @@ def worst_cells(res: dict) -> tuple[str, str, str, str]:
     """The table's "worst set-point change" (per output, then all outputs), "worst tracking
     metric" and "worst other final metric" cells of a comparison."""
 
-    def cell(w):
-        if w is None:
-            return "–"
-        values = f": {w[2]:.3g} → {w[3]:.3g}" if len(w) == 4 else ""  # a final metric's cold → warm
-        return f"{w[0]:.2f} ({w[1]}{values})"
+    def change(w):  # (ratio, which change)
+        return "–" if w is None else f"{w[0]:.2f} ({w[1]})"
 
-    return cell(res["switch"]), cell(res["switch_all"]), cell(res["tracking"]), cell(res["other"])
+    def final(w):  # (ratio, metric, cold value, warm value): worst_ratio
+        return "–" if w is None else f"{w[0]:.2f} ({w[1]}: {w[2]:.3g} → {w[3]:.3g})"
+
+    return change(res["switch"]), change(res["switch_all"]), final(res["tracking"]), final(res["other"])
 
 
 def fmt_ratio(r) -> str:
