@@ -116,9 +116,13 @@ class CompiledJacobians:
     (wrt, shapes, dtype, device) compiles once per plant instance, 2–5 s on a CPU, with static
     shapes (a run's shapes do not change); each key gets its own code object, so Dynamo's
     per-function recompile limit never falls back silently. The ``f`` it returns is the compiled
-    graph's: equal to the eager ``f`` in float64 on the machines measured, while in float32
-    inductor's ``sqrt`` differed from the eager kernel's by an ulp on an AVX2 CPU
-    (``tests/test_plants.py`` allows a few ulps there).
+    graph's, within a few ulps of the eager ``f`` but not always bit for bit: inductor's
+    vectorised ``sqrt`` rounded differently from the eager kernel by an ulp, in float32 on an
+    AVX2 CPU and in float64 for a plant's ``k·sqrt(h)`` (``tests/test_plants.py`` allows 4 ulps
+    for this default; hand partials must give ``f`` exactly). Returning the eager ``f`` instead
+    would cost one more evaluation of ``f`` per call, about as much as the compiled graph
+    itself at B = 1 (measured on the quadruple tank: 180 against 204 µs), for a difference the
+    LM's gain ratio already meets at rest as round-off.
 
     It runs eagerly (:func:`torch_func_f_jac`, the earlier default, bit for bit) where a compiled
     graph cannot serve: an argument that requires grad or is wrapped by a ``torch.func``

@@ -442,22 +442,28 @@ def _jac_points(name: str, n: int = 6):
     return plant, *(torch.from_numpy(v) for v in (x, u, p))
 
 
+def assert_f_jac_f_is_f(got: torch.Tensor, ref: torch.Tensor, compiled: bool, what: str) -> None:
+    """``f_jac``'s own f against ``f``: bit for bit for hand partials (the LM's gain ratio compares
+    the two); within a few ulps of the row's scale for the compiled torch.func default, whose
+    kernels need not round as the eager ones do (inductor's vectorised ``sqrt`` differed from the
+    eager one by an ulp, in float32 on an AVX2 CPU and in float64 for a plant's ``k·sqrt(h)``)."""
+    if compiled:
+        tol = 4 * torch.finfo(got.dtype).eps * ref.abs().amax(1, keepdim=True)
+        assert ((got - ref).abs() <= tol).all(), f"{what}: more than 4 ulps apart"
+    else:
+        assert torch.equal(got, ref), what
+
+
 @pytest.mark.parametrize("wrt", ["x", "u", "p"])
 def test_hand_derived_partials_match_central_differences_of_f(plant, wrt):
     # independent of autograd: every column of ∂f/∂x, ∂f/∂u, ∂f/∂p by a central difference of f
     pl, x, u, p = _jac_points(plant.name)
     f, fx, fw = pl.f_jac(x, u, p, wrt)
     compiled = type(pl).f_jac is Plant.f_jac  # no hand partials: the compiled torch.func graph
-    for dt in (torch.float64, torch.float32):  # bit-identical: the LM's gain ratio compares both
+    for dt in (torch.float64, torch.float32):
         got = pl.f_jac(x.to(dt), u.to(dt), p.to(dt), wrt)[0]
         ref = pl.f(x.to(dt), u.to(dt), p.to(dt))
-        if compiled and dt == torch.float32:
-            # inductor's float32 sqrt is not the eager kernel's on every CPU (measured on an AVX2
-            # machine: 1 ulp apart), and f sums such terms: within a few ulps of the row's scale
-            tol = 4 * torch.finfo(dt).eps * ref.abs().amax(1, keepdim=True)
-            assert ((got - ref).abs() <= tol).all(), f"{plant.name}: f_jac's f ≠ f ({dt})"
-        else:
-            assert torch.equal(got, ref), f"{plant.name}: f_jac's f ≠ f ({dt})"
+        assert_f_jac_f_is_f(got, ref, compiled, f"{plant.name}: f_jac's f ≠ f ({dt})")
     args = {"x": x, "u": u, "p": p}
     cols = {"x": fx} if wrt == "x" else {"x": fx, wrt: fw}
     for name, jac in cols.items():
@@ -540,6 +546,7 @@ def test_held_dynamics_reused_over_many_states_match_fresh_evaluations(plant, wr
     of every RK stage: at each new state it must give what ``f``/``f_jac`` give from scratch (a
     term cached from the first state would show here), and its f must equal ``f`` bit for bit."""
     pl, x, u, p = _jac_points(plant.name)
+    compiled = type(pl).f_jac is Plant.f_jac  # no hand partials: the compiled torch.func graph
     held = pl.hold(u, p)
     if plant.name in ("three_tank", "van_de_vusse", "cstr"):
         assert type(held) is not HeldDynamics, "the built-in plants hold their parameter terms"
@@ -548,7 +555,7 @@ def test_held_dynamics_reused_over_many_states_match_fresh_evaluations(plant, wr
         f, fx, fw = held.f_jac(xs, wrt)
         ref = pl.f_jac(xs, u, p, wrt)
         assert torch.equal(held.f(xs), pl.f(xs, u, p)), f"held f ≠ f at scale {scale}"
-        assert torch.equal(f, held.f(xs)), f"held f_jac's f ≠ held f at scale {scale}"
+        assert_f_jac_f_is_f(f, held.f(xs), compiled, f"held f_jac's f ≠ held f at scale {scale}")
         torch.testing.assert_close(fx, ref[1], rtol=1e-13, atol=0, msg=f"∂f/∂x at scale {scale}")
         if wrt != "x":
             torch.testing.assert_close(fw, ref[2], rtol=1e-13, atol=0, msg=f"∂f/∂{wrt} at scale {scale}")

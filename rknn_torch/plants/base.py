@@ -78,7 +78,9 @@ class Plant(nn.Module):
         estimable:       names of the parameters an estimator may adapt.
         param_bounds:    physical bounds ``{name: (lo, hi)}`` used to clip estimates.
         u_min, u_max:    input bounds, physical units.
-        x_min, x_max:    physical state bounds the true plant keeps (``None`` = unbounded).
+        x_min, x_max:    physical state bounds the true plant keeps, per state (an entry ``None``
+                         = unbounded); optional: a plant that leaves them out (or sets ``None``)
+                         has every state unbounded.
         T_s:             sampling time, in the plant's time unit.
         time_unit:       ``"s"`` or ``"h"``.
         y_offset, y_scale: controller coordinates ``y_s = (y - y_offset) / y_scale``.
@@ -132,8 +134,8 @@ class Plant(nn.Module):
     param_bounds: ClassVar[dict[str, tuple[float, float]]]
     u_min: ClassVar[tuple[float, ...]]
     u_max: ClassVar[tuple[float, ...]]
-    x_min: ClassVar[tuple[float | None, ...]]
-    x_max: ClassVar[tuple[float | None, ...]]
+    x_min: ClassVar[tuple[float | None, ...]] = None  # type: ignore[assignment]  # see __init_subclass__
+    x_max: ClassVar[tuple[float | None, ...]] = None  # type: ignore[assignment]
     T_s: ClassVar[float]
     time_unit: ClassVar[str]
     y_offset: ClassVar[tuple[float, ...]]
@@ -153,8 +155,12 @@ class Plant(nn.Module):
         ``output_states``) must not inherit its parent's hand-written partials (or constant H):
         they describe the parent's equations. It falls back to the torch.func default. Likewise a
         subclass that redefines ``f`` or ``f_jac`` without its own ``hold`` gets the delegating
-        :class:`HeldDynamics`, not its parent's specialised one."""
+        :class:`HeldDynamics`, not its parent's specialised one. State bounds left out (or
+        ``None``) become a ``None`` per state: unbounded, in the form every consumer reads."""
         super().__init_subclass__(**kwargs)
+        for attr in ("x_min", "x_max"):
+            if getattr(cls, attr) is None and isinstance(getattr(cls, "states", None), tuple | list):
+                setattr(cls, attr, (None,) * len(cls.states))
         if "f" in cls.__dict__ and "f_jac" not in cls.__dict__:
             cls.f_jac = Plant.f_jac
         if ("f" in cls.__dict__ or "f_jac" in cls.__dict__) and "hold" not in cls.__dict__:
@@ -250,8 +256,9 @@ class Plant(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """``(y (B, n_y), H = ∂g/∂x (B, n_y, n_x), ∂g/∂u (B, n_y, n_u) | None)`` — eq. (30).
 
-        ``∂g/∂u`` is ``None`` where ``g`` does not depend on ``u``. With ``output_states`` set, H is
-        the constant selection matrix (no autograd); otherwise ``torch.func`` differentiates ``g``.
+        With ``output_states`` set, H is the constant selection matrix (no autograd) and ``∂g/∂u``
+        is ``None``; otherwise ``torch.func`` differentiates ``g`` and ``∂g/∂u`` is a tensor (zeros
+        where ``g`` does not depend on ``u``).
         """
         if self.output_states is not None:
             nx = x.shape[1]
