@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -161,3 +162,71 @@ def test_the_paper_presets_run_through_the_api():
     traj = sc.simulate(ctrl).run(30)
     m = sc.metrics(traj)
     assert set(m["params"]) == {"az13"} and m["batch"] == 2 and m["nonfinite_steps"]["worst"] == 0
+
+
+# ---- edges of the step interface -----------------------------------------------------------
+def test_a_one_environment_reading_is_refused_by_a_batched_controller():
+    # broadcasting one reading to B environments and returning the first's input would drop
+    # the others without a word
+    ctrl = rk.RKNNController("three_tank", batch=2)
+    with pytest.raises(ValueError, match=r"y: a 1-D reading .*batch=2.*\(2, 2\)"):
+        ctrl.step(torch.tensor([0.2, 0.15]), [0.22, 0.15])
+    assert ctrl.step(torch.tensor([[0.2, 0.15]] * 2), [0.22, 0.15]).shape == (2, 2)
+
+
+def test_one_parameter_name_as_a_string_is_that_parameter_not_its_letters():
+    one = rk.RKNNController("three_tank", estimate="az13")
+    assert one.estimated == ("az13",) == rk.RKNNController("three_tank", estimate=["az13"]).estimated
+    assert rk.Case(name="uncertain", estimate="az13").estimate == ("az13",)
+
+
+def test_the_guard_holds_an_out_of_bounds_readback_inside_the_input_bounds():
+    # non-finite weights: the guard holds u*[n−1], here an actuator readback outside the box
+    theta0 = torch.full_like(rk.RKNNController("three_tank").theta0, float("nan"))
+    ctrl = rk.RKNNController("three_tank", theta0=theta0)
+    y = torch.tensor([0.2, 0.15], dtype=torch.float64)
+    readback = torch.tensor([3e-4, -1e-4], dtype=torch.float64)  # the bounds are [0, 1e-4]
+    u = ctrl.step(y, [0.22, 0.15], u_applied=readback)
+    assert int(ctrl.counters()["nonfinite_steps"][0]) == 1, "the guard fired"
+    lo, hi = ctrl.plant.u_bounds(u)
+    assert torch.equal(u, torch.minimum(torch.maximum(readback, lo), hi)), u
+
+
+@dataclass(frozen=True)
+class _DecayParams:
+    a: float = -0.5  # 1/s
+    b: float = 1.0  # 1/s
+
+
+class _Decay(rk.Plant):
+    """dx/dt = a·x + b·u with y = x, and no state bounds given (not registered)."""
+
+    name = "decay_no_state_bounds"
+    states = (rk.Signal("x", "m"),)
+    inputs = (rk.Signal("u", "m/s"),)
+    outputs = (rk.Signal("y", "m"),)
+    params = (rk.Signal("a", "1/s"), rk.Signal("b", "1/s"))
+    nominal = _DecayParams()
+    estimable = ()
+    param_bounds = {}
+    u_min, u_max = (0.0,), (2.0,)
+    T_s, time_unit = 0.5, "s"
+    y_offset, y_scale = (1.0,), (0.2,)
+    x0, u0 = (1.0,), (0.5,)
+    output_states = (0,)
+
+    def f(self, x, u, p):
+        return p[:, 0:1] * x + p[:, 1:2] * u
+
+    def g(self, x, u):
+        return x[:, 0:1].clone()
+
+
+def test_a_plant_without_state_bounds_has_every_state_unbounded_and_runs():
+    assert _Decay.x_min == (None,) == _Decay.x_max
+    plant = _Decay()
+    x = torch.tensor([[-3.0], [7.0]], dtype=torch.float64)
+    assert torch.equal(plant.clip_x(x), x)
+    ctrl = rk.RKNNController(plant)
+    tr = rk.Simulation(ctrl, rk.Case(), rk.Constant((1.1,))).run(30)
+    assert torch.isfinite(tr.y).all() and abs(float(tr.y[0, -1, 0]) - 1.1) < 0.05, tr.y[0, -5:, 0]

@@ -98,3 +98,10 @@ def test_slice_trajectory_takes_one_environment_or_a_range():
         and torch.equal(one.u_nn, u_nn[2:3])
         and one.counters["nonfinite_steps"].tolist() == [1]
     )
+    last = slice_trajectory(tr, -1)  # as y[-1]: the last environment, not an empty slice
+    assert (
+        last.batch == 1 and torch.equal(last.y, y[3:4]) and last.counters["nonfinite_steps"].tolist() == [2]
+    )
+    for bad in (4, -5):
+        with pytest.raises(IndexError, match=f"environment {bad} of a batch of 4"):
+            slice_trajectory(tr, bad)

@@ -152,6 +152,8 @@ class ControllerBase:
         device: str | torch.device = "cpu",
     ) -> None:
         self.plant = pl = make_plant(plant) if isinstance(plant, str) else plant
+        if isinstance(estimate, str):  # one name, not its letters
+            estimate = (estimate,)
         self.config = cfg = config if config is not None else RKNNConfig()
         cfg.validate(pl)
         if int(batch) < 1:
@@ -237,6 +239,11 @@ class ControllerBase:
         pl, cc = self.plant, self.config.controller
         t0 = clock()
         flat = torch.as_tensor(y).dim() == 1
+        if flat and self.batch != 1:  # one reading cannot stand for B environments' readings
+            raise ValueError(
+                f"y: a 1-D reading (n_y,) is for a controller of one environment; this one has "
+                f"batch={self.batch}: pass y as (B, n_y) = ({self.batch}, {pl.n_y})"
+            )
         y = as_batch("y", y, pl.n_y, self.batch, self.x_ref)
         if u_applied is not None:
             self.u_prev = pl.scale_u(as_batch("u_applied", u_applied, pl.n_u, self.batch, self.x_ref))
@@ -310,7 +317,9 @@ class ControllerBase:
             ok = ok & finite_rows(out.theta)
         bad = ~ok if out.caught is None else ~ok | out.caught
         self.nonfinite += bad.long()
-        u_star = torch.where(ok.unsqueeze(-1), out.u, self.u_prev)
+        # the held u*[n−1] into the box too: after ``u_applied`` it is what the actuators reported,
+        # which may lie outside the bounds; the returned input never does
+        u_star = torch.where(ok.unsqueeze(-1), out.u, self.u_prev.clamp(0.0, 1.0))
         self._accept(ok, out)
         self.u_prev = u_star
         return u_star, x_hat, out, times

@@ -19,7 +19,7 @@ The RK-NN controller (:class:`~rknn_torch.control.RKNNController`) and every bas
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -32,8 +32,9 @@ OPERATIONS = ("ekf", "estimator", "prediction", "lm", "control_law", "misc")
 parameter estimator, K-step prediction (ŷ, ê, J_m, δu), LM training, control law (u⁻ and u⁺),
 miscellaneous. A controller reports those it has in :attr:`StepInfo.times` (0 for the others)."""
 
-Reference = torch.Tensor | Callable[[torch.Tensor], torch.Tensor]
-"""A reference as :meth:`Controller.step` takes it (physical units):
+Reference = torch.Tensor | Sequence | Callable[[torch.Tensor], torch.Tensor]
+"""A reference as :meth:`Controller.step` takes it (physical units), a tensor or anything
+``torch.as_tensor`` reads (a list such as ``[0.25, 0.2]``, nested lists, an array):
 
 - ``(Q,)`` or ``(B, Q)``: a set-point held over the horizon (every environment / per environment);
 - ``(B, H, Q)`` (or ``(1, H, Q)`` for all): r[n], r[n+1], …, r[n+H−1]; a controller that looks

@@ -68,13 +68,18 @@ class Case:
         name: ``nominal``, ``noise`` or ``uncertain`` (free text for custom cases).
         noise_std: per-output σ of additive Gaussian measurement noise (physical units); empty = none.
         param_laws: true time-varying parameters ``{name: ParameterLaw}``.
-        estimate: names of parameters the RK estimator adapts (empty = estimator off).
+        estimate: names of parameters the RK estimator adapts (empty = estimator off); one name
+            may be given as a string.
     """
 
     name: str = "nominal"
     noise_std: Sequence[float] = ()
     param_laws: Mapping[str, ParameterLaw] = field(default_factory=dict)
     estimate: Sequence[str] = ()
+
+    def __post_init__(self) -> None:
+        if isinstance(self.estimate, str):  # one name (``case.estimate=az13``), not its letters
+            object.__setattr__(self, "estimate", (self.estimate,))
 
     def validate(self, plant: Plant) -> None:
         if self.noise_std and len(self.noise_std) != plant.n_y:

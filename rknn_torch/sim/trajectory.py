@@ -61,8 +61,14 @@ class Trajectory:
 
 def slice_trajectory(traj: Trajectory, i: int, j: int | None = None) -> Trajectory:
     """Environment ``i`` of a batched trajectory, as a B = 1 trajectory — or environments
-    ``[i, j)`` when ``j`` is given."""
-    j = i + 1 if j is None else j
+    ``[i, j)`` when ``j`` is given. A negative ``i`` counts from the end, as in Python; an ``i``
+    outside the batch raises :class:`IndexError` (a plain slice would give B = 0 silently)."""
+    if j is None:
+        B = traj.batch
+        if not -B <= i < B:
+            raise IndexError(f"slice_trajectory: environment {i} of a batch of {B}")
+        i = i % B
+        j = i + 1
     out = {}
     for f in fields(Trajectory):
         v = getattr(traj, f.name)
