@@ -43,45 +43,127 @@ def save_controller(
     prior: bool = False,
     with_prior: str | None = None,
 ) -> Path:
+    """Write a controller checkpoint (the module's format) to ``path``, whole or not at all: a
+    ``.tmp`` file renamed over it, so an interrupted save keeps the old file."""
     path = Path(path)
+    if path.is_dir():  # before the .tmp file: os.replace onto a directory fails after the write
+        raise ConfigError(f"{path} is a directory; a controller checkpoint is written to a file")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(
         path.name + ".tmp"
     )  # written whole, then renamed: an interrupted save keeps the old file
-    torch.save(
-        {
-            "format_version": FORMAT_VERSION,
-            "plant": plant,
-            "features": list(features),
-            "n_u": int(n_u),
-            "neurons": int(neurons),
-            "Z": int(theta.shape[-1]),
-            "T_c": float(T_c),
-            "theta": theta.detach().cpu(),
-            "config": config or {},
-            "prior": bool(prior),
-            "with_prior": with_prior,
-        },
-        tmp,
-    )
-    os.replace(tmp, path)
+    data = {
+        "format_version": FORMAT_VERSION,
+        "plant": plant,
+        "features": list(features),
+        "n_u": int(n_u),
+        "neurons": int(neurons),
+        "Z": int(theta.shape[-1]),
+        "T_c": float(T_c),
+        "theta": theta.detach().cpu(),
+        "config": config or {},
+        "prior": bool(prior),
+        "with_prior": with_prior,
+    }
+    try:
+        torch.save(data, tmp)
+        os.replace(tmp, path)
+    except BaseException:  # no stray .tmp file left behind
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 
 def read_controller(path: str | Path, key: str = "controller.init") -> dict[str, Any]:
     """A controller checkpoint as saved (no fit checks): ``FileNotFoundError`` if missing,
-    :class:`ConfigError` if it is no checkpoint of this format (messages name ``key``)."""
+    :class:`ConfigError` if it is a directory, a file torch cannot read, a run's resume checkpoint
+    (``checkpoint.pt``) or no checkpoint of this format (messages name ``key``)."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{key}: no checkpoint at {path}")
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck = torch_load(path, key)
     if not isinstance(ck, dict) or "format_version" not in ck:
         raise ConfigError(f"{key}: {path} is not an rknn-torch controller checkpoint")
+    if is_resume_checkpoint(ck):
+        raise ConfigError(
+            f"{key}: {path} is a run's resume checkpoint (its whole loop state), not a controller "
+            f"checkpoint: continue that run with resume={path.parent}, or warm-start from the run's "
+            f"controller.pt ({path.parent / 'controller.pt'})"
+        )
     if ck["format_version"] != FORMAT_VERSION:
         raise ConfigError(
             f"{key}: checkpoint format {ck['format_version']}, this version reads {FORMAT_VERSION}"
         )
+    missing = [k for k in ("plant", "features", "neurons", "theta") if k not in ck]
+    if missing:
+        raise ConfigError(f"{key}: {path} is an incomplete controller checkpoint (no {', '.join(missing)})")
     return ck
+
+
+def torch_load(path: str | Path, key: str) -> Any:
+    """``torch.load`` of a checkpoint file the user named under ``key``, on the CPU: a missing file
+    is a ``FileNotFoundError``; a directory, or a file torch cannot read (empty, truncated, not
+    written by ``torch.save``), a :class:`ConfigError` with the reason — a user's mistake, not
+    a traceback."""
+    path = Path(path)
+    if path.is_dir():
+        inside = path / "controller.pt"
+        hint = f" (did you mean {inside}?)" if key != "resume" and inside.is_file() else ""
+        raise ConfigError(f"{key}: {path} is a directory, not a checkpoint file{hint}")
+    if not path.is_file():
+        raise FileNotFoundError(f"{key}: no checkpoint at {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except PermissionError:  # a user error the command line already shows in one line
+        raise
+    except Exception as err:  # noqa: BLE001 - a corrupt file raises many kinds (EOF, zip, pickle)
+        text = str(err).strip()
+        reason = text.splitlines()[0].split(". ")[0] if text else type(err).__name__
+        if path.stat().st_size == 0:
+            reason = "the file is empty"
+        raise ConfigError(f"{key}: {path} is not a readable checkpoint ({reason})") from err
+
+
+def is_resume_checkpoint(ck: Any) -> bool:
+    """Whether a loaded file is a run's ``checkpoint.pt`` (what ``resume=`` reads: the loop state
+    and the trajectory so far) rather than a controller checkpoint — a name easily confused."""
+    return isinstance(ck, dict) and {"state", "traj", "config", "wall_s"} <= ck.keys() and "theta" not in ck
+
+
+def check_not_source(out: str | Path, sources: Mapping[str, str | None], what: str) -> None:
+    """Refuse (:class:`ConfigError`, before anything is written) a checkpoint ``out`` that ``what``
+    would write over one of its own ``sources`` (key → path, e.g. ``controller.init``): the
+    weights the work starts from would be lost."""
+    out = Path(out)
+    for key, src in sources.items():
+        if not src:
+            continue
+        src_path = Path(src)
+        same = out.resolve() == src_path.resolve()
+        if not same and out.exists() and src_path.exists():
+            same = os.path.samefile(out, src_path)
+        if same:
+            raise ConfigError(
+                f"{key}: {src} is the file {what} writes ({out}), which would replace it: copy the "
+                "checkpoint elsewhere, or choose another output directory"
+            )
+
+
+def check_output_file(out: str | Path, key: str, example: str = "controller.pt") -> Path:
+    """The path of a file to write (a checkpoint, a script's Markdown), checked before any work:
+    not empty, not a directory, and every existing ancestor a directory (:class:`ConfigError`
+    naming ``key`` otherwise; ``example``: a file name the message suggests inside a directory)."""
+    if not os.fspath(out).strip():
+        raise ConfigError(f"{key}: the output path is empty; name the file to write")
+    out = Path(out)
+    if out.is_dir():
+        raise ConfigError(f"{key}: the output {out} is a directory; name a file (e.g. {out / example})")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(
+                    f"{key}: the output {out} cannot be written ({parent} is a file, not a directory)"
+                )
+            break
+    return out
 
 
 def is_prior(ck: dict[str, Any]) -> bool:
@@ -231,8 +313,10 @@ def scale_checkpoint(
     checkpoint (its weights are not a network's fitted law), a pretraining's "warm start = cold
     start" (the cold start's weights, W = 0: no law to scale), factors that change no weight,
     ``out`` naming ``source`` or the unscaled checkpoint it was scaled from (even with
-    ``overwrite``), and an existing ``out`` unless ``overwrite``."""
-    source, out = Path(source), Path(out)
+    ``overwrite``), an existing ``out`` unless ``overwrite``, and an ``out`` that is empty, a
+    directory or below a file (:func:`check_output_file`)."""
+    out = check_output_file(out, "scale_checkpoint")
+    source = Path(source)
     ck = read_controller(source, "scale_checkpoint")
     if is_prior(ck):
         raise ConfigError(f"scale_checkpoint: {source} holds a prior law, not the network's weights")

@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ..checkpoint import load_controller, read_controller, save_controller
+from ..checkpoint import check_not_source, load_controller, read_controller, save_controller, torch_load
 from ..config import (
     ConfigError,
     ControllerConfig,
@@ -342,8 +342,10 @@ def adopt_init_network(cfg: dict) -> list[str]:
     return lines
 
 
-def validate(cfg: dict) -> None:
-    """Check every key and range constraint before any work starts (raises :class:`ConfigError`)."""
+def validate(cfg: dict, *, init_batch: bool = True) -> None:
+    """Check every key and range constraint before any work starts (raises :class:`ConfigError`).
+    ``init_batch``: ``controller.init``'s weights must fit the run's ``batch`` (as the run loads
+    them); False for a caller that loads them for another batch."""
     check_keys(cfg)
     import_plant_module(cfg)
     adopt_init_network(cfg)
@@ -408,7 +410,10 @@ def validate(cfg: dict) -> None:
     init = cfg["controller"].get("init")
     if init:  # the warm start exists and fits (load_controller names what differs)
         feats = tuple(cfg["controller"]["features"] or plant.controller_features())
-        load_controller(init, plant.name, feats, cfg["controller"]["neurons"])
+        # the run's batch too (a grid's: one environment per point), unless the caller checks
+        # its own (a pretraining's, validate_pretrain)
+        batch = batch_and_envs(cfg)[0] if init_batch else None
+        load_controller(init, plant.name, feats, cfg["controller"]["neurons"], batch)
     prior = cfg["controller"].get("prior")
     if prior:  # the prior law's checkpoint exists, is one, is of this plant, and fits the horizon
         from ..control.prior import PriorLaw
@@ -538,13 +543,15 @@ def save_checkpoint(path: Path, plain: dict, sim: Simulation, traj: Trajectory, 
 
 
 def load_checkpoint(run_dir: str | Path) -> dict:
-    """Read ``<run_dir>/checkpoint.pt``; clear errors for a missing or foreign file."""
+    """Read ``<run_dir>/checkpoint.pt``; clear errors for a missing, unreadable or foreign file."""
+    if Path(run_dir).is_file():
+        raise ConfigError(f"resume: takes a run's directory, and {run_dir} is a file")
     path = Path(run_dir) / "checkpoint.pt"
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(
             f"resume: no checkpoint at {path} (was the run started with checkpoint_every > 0?)"
         )
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck = torch_load(path, "resume")
     if not isinstance(ck, dict) or "format_version" not in ck:
         raise ConfigError(f"resume: {path} is not an rknn-torch loop checkpoint")
     if ck["format_version"] != CHECKPOINT_VERSION:
@@ -620,6 +627,12 @@ def run(
         plain = ck["config"]
         wall0 = float(ck["wall_s"])
     out_dir = Path(out_dir)
+    cc = plain["controller"]  # a run writes controller.pt: never over the weights it starts from
+    check_not_source(
+        out_dir / "controller.pt",
+        {"controller.init": cc.get("init"), "controller.prior": cc.get("prior")},
+        "the run",
+    )
     _check_writable(out_dir)
     say = _Tee(out_dir / "run.log", quiet)
     if plain.get("threads"):

@@ -32,7 +32,7 @@ def validate_pretrain(plain: dict) -> None:
     init = plain["controller"].get("init")  # before validate(), which adopts a prior's into controller.prior
     if init and plain["pretrain"].get("prior"):
         raise ConfigError("pretrain.prior: fits a prior for the cold start; leave controller.init null")
-    validate(run_like)
+    validate(run_like, init_batch=False)  # its batch is the pretraining's: checked below
     # validate() adopts a controller.init checkpoint's network into ``plain`` (shared), which the
     # pretraining then loads; not a warm start's stall rule: every pretraining loop — the
     # selection's cold-start reference row among them — keeps a cold start's (null: 0)
@@ -58,6 +58,14 @@ def validate_pretrain(plain: dict) -> None:
             raise ConfigError(f"pretrain.{key}: must be {constraint}, got {got}")
 
     need(st["batch"] >= 1, "batch", "≥ 1")
+    if plain["controller"].get("init"):  # a network's warm start (a prior's is refused below)
+        from ...checkpoint import read_controller
+
+        rows = int(read_controller(plain["controller"]["init"])["theta"].shape[0])
+        if rows not in (1, st["batch"]):  # load_controller's message, before any work
+            raise ConfigError(
+                f"controller.init: checkpoint holds {rows} environments' weights, run has {st['batch']}"
+            )
     need(st["steps"] >= 1, "steps", "≥ 1")
     need(
         1 <= st["hold_min"] <= st["hold_max"],
@@ -143,8 +151,48 @@ def validate_pretrain(plain: dict) -> None:
     n_y = plant.n_y  # validate() has refused an unknown plant
     for key in ("r_min", "r_max"):
         need(st[key] is None or len(st[key]) == n_y, key, f"null or {n_y} values")
+        need(st[key] is None or all(_finite(v) for v in st[key]), key, "null or finite numbers")
+    if st["r_min"] is not None or st["r_max"] is not None:  # an empty range draws no reference
+        from .references import operating_range
+
+        lo, hi = operating_range(plant, plain["plant"], st["range_margin"])
+        lo = list(st["r_min"]) if st["r_min"] is not None else lo
+        hi = list(st["r_max"]) if st["r_max"] is not None else hi
+        key = "r_max" if st["r_min"] is None else "r_min"
+        other = {"r_min": "r_max", "r_max": "r_min"}[key]
+        derived = (
+            ""
+            if st[other] is not None
+            else f" (pretrain.{other} null: the derived range's {hi if key == 'r_min' else lo})"
+        )
+        for q, (a, b) in enumerate(zip(lo, hi, strict=True)):
+            if a > b:
+                raise ConfigError(
+                    f"pretrain.{key}: must keep r_min ≤ r_max for every output, got r_min {a!r} > r_max "
+                    f"{b!r} at output {q} ({plant.outputs[q].name}): pretrain.{key} = {st[key]}{derived}"
+                )
+    need(
+        isinstance(st["newton_iterations"], int) and st["newton_iterations"] >= 1,
+        "newton_iterations",
+        "≥ 1 (the steady-state solves of the references' levels)",
+    )
+    scales = list(st["select_scales"])
+    need(all(_finite(a) and a >= 0 for a in scales), "select_scales", "finite weight scales α ≥ 0")
+    # empty: no fit is a candidate of the selection; with fit_start=pi the unfitted PI law still
+    # is (a documented "no fitted candidate" pretraining), otherwise only the cold start is left
+    need(
+        bool(scales) or st["validate_batch"] == 0 or st["fit_start"] == "pi",
+        "select_scales",
+        f"non-empty with validate_batch > 0 and fit_start={st['fit_start']} (the selection's only "
+        "candidate would be the cold start: the fit is never kept)",
+    )
     if plain["controller"]["horizon"] > 63:
         raise ConfigError("controller.horizon: pretraining supports K ≤ 63")
+
+
+def _finite(v: object) -> bool:
+    """A finite real number (no bool)."""
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _check_laws(plant: Plant, laws: dict, pname: str, key: str) -> None:

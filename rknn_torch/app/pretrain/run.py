@@ -12,7 +12,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from ...checkpoint import load_controller, save_controller
+from ...checkpoint import check_not_source, load_controller, save_controller
 from ...control import RKNNController
 from ...control.diagnostics import rest_gain
 from ...control.prior import PriorLaw
@@ -38,6 +38,12 @@ def _plain(cfg: Any) -> dict:
 def pretrain(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> Path:
     """Pretrain Θ on the nominal model (:mod:`rknn_torch.app.pretrain`); returns the checkpoint's path."""
     plain = _plain(cfg)
+    # the pretraining writes <out_dir>/controller.pt: never over the checkpoint it starts from
+    check_not_source(
+        Path(out_dir) / "controller.pt",
+        {"controller.init": plain["controller"].get("init")},
+        "the pretraining",
+    )
     validate_pretrain(plain)
     # the checkpoint's config records the lengths the pretraining ran with
     plain["pretrain"] = resolve_run_lengths(plain["pretrain"], plain["plant"])
