@@ -33,7 +33,7 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
 import warmstart_compare as wc  # noqa: E402  (a sibling script: scripts/ is on the path)
 from warmstart_compare import cold_theta  # noqa: E402
 
-from rknn_torch.app.cli import emit_markdown  # noqa: E402
+from rknn_torch.app.cli import emit_markdown, positive_int  # noqa: E402
 from rknn_torch.app.compose import compose_config  # noqa: E402
 from rknn_torch.app.runner import build_case, build_simulation  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
@@ -76,9 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plants", nargs="+", default=["three_tank", "van_de_vusse", "cstr"])
     ap.add_argument("--experiments", nargs="+", default=None, help="default: warmstart_compare's")
     ap.add_argument("--seeds", nargs="+", type=int, default=[1], help="the other draws, against seed 0's")
-    ap.add_argument("--batch", type=int, default=1, help="environments per draw in each experiment")
-    ap.add_argument("--steps", type=int, default=None, help="shorten every run")
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--batch", type=positive_int, default=1, help="environments per draw in each experiment")
+    ap.add_argument("--steps", type=positive_int, default=None, help="shorten every run")
+    ap.add_argument("--threads", type=positive_int, default=1)
     ap.add_argument("--out", type=Path, default=None, help="also write the Markdown here")
     ap.add_argument(
         "--no-heldout",
@@ -91,16 +91,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--seeds: distinct seeds ≥ 1 (0 is the reference draw), got {args.seeds}")
     if any(o.split("=", 1)[0].lstrip("+~") == "seed" for o in args.overrides):
         ap.error("seed=…: the reference draw is seed 0's and the other draws are --seeds; no seed override")
+    wc.check_arguments(ap, args.plants, args.experiments, args.out)  # before any work
     if args.steps is not None:
         args.overrides = [*args.overrides, f"steps={args.steps}"]
+    wc.check_runs(args.plants, args.experiments, args.overrides, args.batch, args.heldout)
     torch.set_num_threads(args.threads)
-    if args.experiments:
-        plants = {
-            e: compose_config([f"experiment={e}", "logger=none"])["plant"]["name"] for e in args.experiments
-        }
-        stray = [e for e, p in plants.items() if p not in args.plants]
-        if stray:
-            ap.error(f"--experiments {stray}: not of --plants {args.plants}")
     lines = [
         "| plant | run | early δu share, S ÷ 0 (unsaturated steps, per input) | worst set-point change ISE per output, S ÷ 0 · 0 ÷ S | worst set-point change ISE of all outputs (scaled), S ÷ 0 · 0 ÷ S | worst final tracking metric, S ÷ 0 · 0 ÷ S | worst late δu share or parameter error, S ÷ 0 · 0 ÷ S |",
         "|---|---|---|---|---|---|---|",

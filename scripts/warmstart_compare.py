@@ -67,6 +67,7 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Iterable
 from datetime import datetime
 from pathlib import Path
 
@@ -77,7 +78,7 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
 import rknn_torch.app.pretrain as pt  # noqa: E402
-from rknn_torch.app.cli import emit_markdown  # noqa: E402
+from rknn_torch.app.cli import check_out, describe, emit_markdown, positive_int  # noqa: E402
 from rknn_torch.app.compose import compose_config, run_steps  # noqa: E402
 from rknn_torch.app.runner import (  # noqa: E402
     ConfigError,
@@ -85,6 +86,7 @@ from rknn_torch.app.runner import (  # noqa: E402
     build_case,
     build_simulation,
     rknn_config,
+    validate,
 )
 from rknn_torch.baselines import baseline_metrics  # noqa: E402
 from rknn_torch.baselines.nmpc_rk import NMPCConfig  # noqa: E402
@@ -101,6 +103,7 @@ from rknn_torch.control.diagnostics import format_gain, optimum_rest_gain, rest_
 from rknn_torch.control.objective import bounded_correction, stationary_point  # noqa: E402
 from rknn_torch.control.retarget import Retarget  # noqa: E402
 from rknn_torch.plants import make_plant  # noqa: E402
+from rknn_torch.plants.registry import PLANTS as REGISTERED  # noqa: E402
 from rknn_torch.sim import Simulation, Trajectory  # noqa: E402
 from rknn_torch.sim.metrics import compute_metrics, flatten_metrics  # noqa: E402
 from rknn_torch.sim.trajectory import slice_trajectory  # noqa: E402
@@ -531,6 +534,79 @@ def early_cell(res: dict) -> str:
     return ", ".join(f"{u} {fmt_ratio(r)} ({c:.3g} → {w:.3g})" for u, (c, w, r) in res["early"].items())
 
 
+def check_arguments(
+    ap: argparse.ArgumentParser,
+    plants: list[str],
+    experiments: list[str] | None,
+    out: Path | None,
+    inputs: Iterable[str] = (),
+) -> None:
+    """Before any work (shared with ``scripts/cold_spread.py``): every plant of ``--plants`` is
+    registered, every experiment of ``--experiments`` exists and is of one of them, and ``--out``
+    can be written and is none of the ``inputs`` (the checkpoints); ``ap.error`` (status 2) otherwise."""
+    from hydra.errors import HydraException
+
+    hint = " (an override? give overrides before the options, or after --)"
+    unknown = [name for name in plants if name not in REGISTERED]
+    if unknown:
+        why = hint if any("=" in name for name in unknown) else ""
+        ap.error(f"--plants {unknown}: no such plant; registered: {sorted(REGISTERED)}{why}")
+    of = {}
+    for exp in experiments or []:
+        if "=" in exp:
+            ap.error(f"--experiments {exp}: no such experiment{hint}")
+        try:
+            of[exp] = compose_config([f"experiment={exp}", "logger=none"])["plant"]["name"]
+        except HydraException as err:
+            ap.error(f"--experiments {exp}: {describe(err)}")
+    stray = [e for e, p in of.items() if p not in plants]
+    if stray:
+        ap.error(f"--experiments {stray}: not of --plants {plants}")
+    try:
+        check_out(out, inputs)
+    except ConfigError as err:
+        ap.error(str(err))
+
+
+def check_runs(
+    plants: list[str], experiments: list[str] | None, overrides: list[str], batch: int, heldout: bool = True
+) -> None:
+    """Before any work (a pretraining included; shared with ``scripts/cold_spread.py``): the cold
+    run of every experiment of every plant (``experiments``, default :data:`EXPERIMENTS`; ``batch``
+    environments) and, ``heldout``, the held-out staircase's, composed with ``overrides``, pass
+    :func:`rknn_torch.app.runner.validate`: a bad override is :class:`ConfigError` or Hydra's
+    error (``run_script`` prints either as one line), not a failure after other plants' work."""
+
+    def cold(cfg: dict, **kw) -> dict:  # the configuration cold_theta builds its simulation of
+        return {**cfg, **kw, "controller": {**cfg["controller"], "init": None}}
+
+    for name in plants:
+        for exp in EXPERIMENTS.get(name, []) if experiments is None else experiments:
+            cfg = compose_config([f"experiment={exp}", "logger=none", *overrides])
+            if cfg["plant"]["name"] == name:
+                validate(cold(cfg, batch=batch))
+        if heldout:
+            cfg = compose_config([f"plant={name}", "logger=none", *overrides])
+            case = compose_config([f"plant={name}", "case=nominal"])["case"]
+            validate(cold(cfg, batch=HELDOUT_BATCH, case=case))
+
+
+def parse_checkpoints(ap: argparse.ArgumentParser, given: list[str], plants: list[str]) -> dict[str, str]:
+    """``--checkpoint PLANT=PATH …`` as ``{plant: path}`` (a later one of a plant replaces an
+    earlier one); ``ap.error`` for one not of that form or of a plant not in ``plants``."""
+    ckpts = {}
+    for kv in given:
+        name, sep, path = kv.partition("=")
+        if not (sep and name and path):
+            ap.error(
+                f"--checkpoint {kv}: expected PLANT=PATH, e.g. three_tank=outputs/pretrain/<dir>/controller.pt"
+            )
+        if name not in plants:
+            ap.error(f"--checkpoint {kv}: plant {name!r} is not of --plants {plants}")
+        ckpts[name] = path
+    return ckpts
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument(
@@ -544,11 +620,11 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="default: the plant's (module docstring); none: only the held-out staircase and the notes",
     )
-    ap.add_argument("--batch", type=int, default=1, help="environments per start in each experiment")
+    ap.add_argument("--batch", type=positive_int, default=1, help="environments per start in each experiment")
     ap.add_argument("--out", type=Path, default=None, help="also write the Markdown here")
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=positive_int, default=1)
     ap.add_argument(
-        "--steps", type=int, default=None, help="shorten every run (experiments, held-out, frozen)"
+        "--steps", type=positive_int, default=None, help="shorten every run (experiments, held-out, frozen)"
     )
     ap.add_argument("--no-limit", action="store_true", help="skip the zero-δu limit rows")
     ap.add_argument(
@@ -594,13 +670,24 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.cold_seeds is not None and len(set(args.cold_seeds)) < len(args.cold_seeds):
         ap.error(f"--cold-seeds: distinct seeds, got {args.cold_seeds}")
+    # before any pretraining or comparison: the arguments, the checkpoints' plants, every run's
+    # configuration and the pretraining's
+    ckpts = parse_checkpoints(ap, args.checkpoint, args.plants)
+    check_arguments(ap, args.plants, args.experiments, args.out, list(ckpts.values()))
+    for name, path in ckpts.items():
+        if (of := read_controller(path, key=f"--checkpoint {name}")["plant"]) != name:
+            ap.error(f"--checkpoint {name}={path}: a checkpoint of plant {of!r}, not of {name!r}")
     if args.steps is not None:
         args.overrides = [*args.overrides, f"steps={args.steps}"]
     factors = input_factors(args.hold_inputs, args.scale_inputs)
     torch.set_num_threads(args.threads)
-    ckpts = dict(kv.split("=", 1) for kv in args.checkpoint)
-    for name in args.plants if factors else ():  # before any pretraining or comparison
+    for name in args.plants if factors else ():
         check_scalable(name, ckpts.get(name), args.pretrain, list(factors))
+    check_runs(args.plants, args.experiments, args.overrides, args.batch)
+    for name in args.plants:
+        if name not in ckpts:
+            cfg = compose_config([f"plant={name}", "logger=none", *args.pretrain], config_name="pretrain")
+            pt.validate_pretrain(cfg)
     lines = [
         "| plant | run | early δu share, warm ÷ cold (unsaturated steps, per input) | worst set-point change ISE per output, warm ÷ cold | worst set-point change ISE of all outputs (scaled), warm ÷ cold | worst final tracking metric, warm ÷ cold | worst late δu share or parameter error, warm ÷ cold |",
         "|---|---|---|---|---|---|---|",

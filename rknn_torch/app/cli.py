@@ -10,10 +10,11 @@ then hands the command line to Hydra.
 
 from __future__ import annotations
 
+import argparse
 import os
 import re
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from ..config import ConfigError
@@ -253,17 +254,54 @@ class record_failure:  # noqa: N801 - a context manager used like a function
 
 def run_script(fn: Callable[[], object]) -> None:
     """Run an argparse script's ``main`` with the same user-error handling as :func:`main`:
-    ``error: …`` and exit status 2 (``--debug`` or HYDRA_FULL_ERROR=1 for the traceback)."""
+    ``error: …`` and exit status 2 (``--debug`` or HYDRA_FULL_ERROR=1 for the traceback), Hydra's
+    composition errors (an unknown key or config group option in the overrides) included."""
+    from hydra.errors import HydraException
+
     debug = debug_requested(sys.argv)
     if "--debug" in sys.argv:
         sys.argv.remove("--debug")
     try:
         fn()
-    except USER_ERRORS as err:
+    except (*USER_ERRORS, HydraException) as err:
         if debug:
             raise
         print(f"error: {describe(err)}", file=sys.stderr)
         sys.exit(2)
+
+
+def positive_int(text: str) -> int:
+    """An argparse ``type``: an integer ≥ 1 (a count of threads, environments, steps)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer ≥ 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be ≥ 1, got {value}")
+    return value
+
+
+def check_out(out: Path | None, inputs: Iterable[str | Path] = (), key: str = "--out") -> None:
+    """Before any work: a script's Markdown output ``out`` can be written — not a directory, no
+    file on the way to it, permission to write — and is none of its ``inputs`` (files it reads,
+    which the Markdown would overwrite). An existing file is rewritten, as documented commands do.
+    :class:`ConfigError` otherwise, naming ``key``."""
+    if out is None:
+        return
+    from ..checkpoint import check_output_file
+
+    check_output_file(out, key, example="result.md")
+    p = out.parent
+    while not p.exists() and p.parent != p:
+        p = p.parent
+    if out.exists():
+        for path in inputs:
+            if Path(path).exists() and os.path.samefile(out, path):
+                raise ConfigError(f"{key}: {out} is the input {path}, which the Markdown would overwrite")
+        if not os.access(out, os.W_OK):
+            raise ConfigError(f"{key}: {out} is not writable (no permission)")
+    elif p.exists() and not os.access(p, os.W_OK | os.X_OK):
+        raise ConfigError(f"{key}: {out} cannot be written (no permission in {p})")
 
 
 def emit_markdown(md: str, out: Path | None) -> None:
