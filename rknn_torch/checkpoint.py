@@ -204,16 +204,19 @@ def load_controller(
         diffs.append(f"neurons {ck['neurons']} ≠ {neurons}")
     if diffs:
         raise ConfigError(f"{key}: checkpoint {path} does not fit this run: " + "; ".join(diffs))
-    theta = ck["theta"]
     if batch is not None:
-        if theta.shape[0] == 1:
-            theta = theta.expand(batch, -1).clone()
-        elif theta.shape[0] != batch:
-            raise ConfigError(
-                f"{key}: checkpoint holds {theta.shape[0]} environments' weights, run has {batch}"
-            )
-    ck["theta"] = theta
+        ck["theta"] = fit_batch(ck["theta"], batch, key)
     return ck
+
+
+def fit_batch(theta: torch.Tensor, batch: int, key: str = "controller.init") -> torch.Tensor:
+    """A checkpoint's ``theta (1 or batch, Z)`` as ``(batch, Z)``: one row broadcast to every
+    environment, ``batch`` rows kept; :class:`ConfigError` naming ``key`` for any other count."""
+    if theta.shape[0] == 1:
+        return theta.expand(batch, -1).clone()
+    if theta.shape[0] != batch:
+        raise ConfigError(f"{key}: checkpoint holds {theta.shape[0]} environments' weights, run has {batch}")
+    return theta
 
 
 def warm_equals_cold(ck: dict[str, Any]) -> bool:

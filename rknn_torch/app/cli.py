@@ -290,17 +290,16 @@ def check_out(out: Path | None, inputs: Iterable[str | Path] = (), key: str = "-
         return
     from ..checkpoint import check_output_file
 
-    check_output_file(out, key, example="result.md")
-    p = out.parent
-    while not p.exists() and p.parent != p:
-        p = p.parent
+    check_output_file(out, key, example="result.md")  # not a directory, no file on the way
     if out.exists():
         for path in inputs:
             if Path(path).exists() and os.path.samefile(out, path):
                 raise ConfigError(f"{key}: {out} is the input {path}, which the Markdown would overwrite")
         if not os.access(out, os.W_OK):
             raise ConfigError(f"{key}: {out} is not writable (no permission)")
-    elif p.exists() and not os.access(p, os.W_OK | os.X_OK):
+        return
+    p = next(a for a in out.parents if a.exists())  # a directory: check_output_file saw to that
+    if not os.access(p, os.W_OK | os.X_OK):
         raise ConfigError(f"{key}: {out} cannot be written (no permission in {p})")
 
 

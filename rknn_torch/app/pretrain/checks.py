@@ -59,13 +59,9 @@ def validate_pretrain(plain: dict) -> None:
 
     need(st["batch"] >= 1, "batch", "≥ 1")
     if plain["controller"].get("init"):  # a network's warm start (a prior's is refused below)
-        from ...checkpoint import read_controller
+        from ...checkpoint import fit_batch, read_controller
 
-        rows = int(read_controller(plain["controller"]["init"])["theta"].shape[0])
-        if rows not in (1, st["batch"]):  # load_controller's message, before any work
-            raise ConfigError(
-                f"controller.init: checkpoint holds {rows} environments' weights, run has {st['batch']}"
-            )
+        fit_batch(read_controller(plain["controller"]["init"])["theta"], st["batch"])  # before any work
     need(st["steps"] >= 1, "steps", "≥ 1")
     need(
         1 <= st["hold_min"] <= st["hold_max"],
