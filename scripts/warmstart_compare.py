@@ -64,6 +64,7 @@ metric; and the frozen test. Ratios of quantities that are zero to round-off for
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import sys
 import time
@@ -198,10 +199,10 @@ def scale_inputs(plant, ck: dict, theta: torch.Tensor, factors: dict[str, float]
         raise ConfigError(f"--hold-inputs/--scale-inputs: {err}") from None
 
 
-def check_scalable(name: str, checkpoint: str | None, pretrain: list[str], inputs: list[str]) -> None:
+def check_scalable(name: str, checkpoint: str | None, pretrain: dict | None, inputs: list[str]) -> None:
     """Before any work: plant ``name`` has the ``inputs`` to hold or scale, and its warm half is
     a network's weights — not a prior law (``checkpoint``, or the pretraining the comparison would
-    run with the overrides ``pretrain``), whose weights are the cold draw's. :class:`ConfigError`
+    run, of configuration ``pretrain``), whose weights are the cold draw's. :class:`ConfigError`
     otherwise, naming the checkpoint or the option."""
     input_indices(make_plant(name), inputs)
     if checkpoint is not None:
@@ -209,9 +210,7 @@ def check_scalable(name: str, checkpoint: str | None, pretrain: list[str], input
             raise ConfigError(
                 f"--hold-inputs/--scale-inputs: {checkpoint} holds a prior law, not the network's weights"
             )
-    elif compose_config([f"plant={name}", "logger=none", *pretrain], config_name="pretrain")["pretrain"].get(
-        "prior"
-    ):
+    elif pretrain is not None and pretrain["pretrain"].get("prior"):
         raise ConfigError(
             "--hold-inputs/--scale-inputs: pretrain.prior=true pretrains a prior law, not the network's weights"
         )
@@ -466,6 +465,11 @@ def frozen(plant, network: dict, warm: torch.Tensor | None, steps: int | None = 
     return sse, ok
 
 
+def heldout_case(name: str) -> dict:
+    """The case the held-out staircase runs in, whatever the overrides: the nominal one."""
+    return compose_config([f"plant={name}", "case=nominal"])["case"]
+
+
 def heldout(
     plant,
     cold_plain: dict,
@@ -490,7 +494,7 @@ def heldout(
     cfg = {
         **plain,
         "steps": int(ref.shape[1]),
-        "case": compose_config([f"plant={plant.name}", "case=nominal"])["case"],
+        "case": heldout_case(plant.name),
     }
     cold_cfg = {**cold_plain, "steps": cfg["steps"], "case": cfg["case"]}
     case = build_case(cfg["case"])
@@ -587,14 +591,13 @@ def check_runs(
                 validate(cold(cfg, batch=batch))
         if heldout:
             cfg = compose_config([f"plant={name}", "logger=none", *overrides])
-            case = compose_config([f"plant={name}", "case=nominal"])["case"]
-            validate(cold(cfg, batch=HELDOUT_BATCH, case=case))
+            validate(cold(cfg, batch=HELDOUT_BATCH, case=heldout_case(name)))
 
 
 def parse_checkpoints(ap: argparse.ArgumentParser, given: list[str], plants: list[str]) -> dict[str, str]:
-    """``--checkpoint PLANT=PATH …`` as ``{plant: path}`` (a later one of a plant replaces an
-    earlier one); ``ap.error`` for one not of that form or of a plant not in ``plants``."""
-    ckpts = {}
+    """``--checkpoint PLANT=PATH …`` as ``{plant: path}``; ``ap.error`` for one not of that form,
+    of a plant not in ``plants`` or of a plant given twice (which of the two was meant?)."""
+    ckpts: dict[str, str] = {}
     for kv in given:
         name, sep, path = kv.partition("=")
         if not (sep and name and path):
@@ -603,6 +606,8 @@ def parse_checkpoints(ap: argparse.ArgumentParser, given: list[str], plants: lis
             )
         if name not in plants:
             ap.error(f"--checkpoint {kv}: plant {name!r} is not of --plants {plants}")
+        if name in ckpts:
+            ap.error(f"--checkpoint {kv}: plant {name!r} already has one ({ckpts[name]}); give one per plant")
         ckpts[name] = path
     return ckpts
 
@@ -673,6 +678,11 @@ def main(argv: list[str] | None = None) -> int:
     # before any pretraining or comparison: the arguments, the checkpoints' plants, every run's
     # configuration and the pretraining's
     ckpts = parse_checkpoints(ap, args.checkpoint, args.plants)
+    if args.pretrain and all(name in ckpts for name in args.plants):
+        ap.error(
+            f"--pretrain {' '.join(args.pretrain)}: nothing is pretrained, every plant of --plants "
+            "has a --checkpoint"
+        )
     check_arguments(ap, args.plants, args.experiments, args.out, list(ckpts.values()))
     for name, path in ckpts.items():
         if (of := read_controller(path, key=f"--checkpoint {name}")["plant"]) != name:
@@ -681,13 +691,16 @@ def main(argv: list[str] | None = None) -> int:
         args.overrides = [*args.overrides, f"steps={args.steps}"]
     factors = input_factors(args.hold_inputs, args.scale_inputs)
     torch.set_num_threads(args.threads)
+    pretrain_cfgs = {  # composed once, checked below (a copy: the check adopts into it), run after
+        name: compose_config([f"plant={name}", "logger=none", *args.pretrain], config_name="pretrain")
+        for name in args.plants
+        if name not in ckpts
+    }
     for name in args.plants if factors else ():
-        check_scalable(name, ckpts.get(name), args.pretrain, list(factors))
+        check_scalable(name, ckpts.get(name), pretrain_cfgs.get(name), list(factors))
     check_runs(args.plants, args.experiments, args.overrides, args.batch)
-    for name in args.plants:
-        if name not in ckpts:
-            cfg = compose_config([f"plant={name}", "logger=none", *args.pretrain], config_name="pretrain")
-            pt.validate_pretrain(cfg)
+    for cfg in pretrain_cfgs.values():
+        pt.validate_pretrain(copy.deepcopy(cfg))
     lines = [
         "| plant | run | early δu share, warm ÷ cold (unsaturated steps, per input) | worst set-point change ISE per output, warm ÷ cold | worst set-point change ISE of all outputs (scaled), warm ÷ cold | worst final tracking metric, warm ÷ cold | worst late δu share or parameter error, warm ÷ cold |",
         "|---|---|---|---|---|---|---|",
@@ -706,8 +719,7 @@ def main(argv: list[str] | None = None) -> int:
             # second must not share (and overwrite) a checkpoint
             stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S-%f")
             out = ROOT / "outputs" / "pretrain" / f"{stamp}_{name}"
-            cfg = compose_config([f"plant={name}", "logger=none", *args.pretrain], config_name="pretrain")
-            ckpts[name] = str(pt.pretrain(cfg, out, quiet=True))
+            ckpts[name] = str(pt.pretrain(pretrain_cfgs[name], out, quiet=True))
             how = f"with {' '.join(args.pretrain)}" if args.pretrain else "with the defaults"
             notes.append(f"{name}: pretrained {how} in {time.perf_counter() - t0:.0f} s")
             print(notes[-1], file=sys.stderr)

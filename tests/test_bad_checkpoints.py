@@ -147,6 +147,34 @@ def test_a_pretraining_refuses_to_write_over_its_own_warm_start(tmp_path):
     assert src.read_bytes() == before and sorted(os.listdir(out)) == ["controller.pt"]
 
 
+@pytest.mark.parametrize("script", ["run.py", "pretrain.py"])
+def test_the_command_line_refuses_its_own_source_before_hydra_writes(tmp_path, script):
+    """The preflight sees ``hydra.run.dir``: Hydra writes no .hydra/ nor error.txt beside the
+    checkpoint it refuses to replace (relative paths as well: the check resolves them)."""
+    out = tmp_path / "own"
+    src = three_tank_checkpoint(out / "controller.pt")
+    before = src.read_bytes()
+    rel = os.path.relpath(out, ROOT)
+    res = subprocess.run(
+        [
+            sys.executable,
+            f"scripts/{script}",
+            f"controller.init={src}",
+            "logger=none",
+            f"hydra.run.dir={rel}",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 2, res.stderr
+    what = "the run" if script == "run.py" else "the pretraining"
+    assert res.stderr.startswith(f"error: controller.init: {src} is the file {what} writes"), res.stderr
+    assert "Traceback" not in res.stderr
+    assert sorted(os.listdir(out)) == ["controller.pt"] and src.read_bytes() == before
+
+
 def test_the_source_check_sees_through_a_link(tmp_path, good):
     link = tmp_path / "out" / "controller.pt"
     link.parent.mkdir()

@@ -213,6 +213,26 @@ def test_a_checkpoint_that_does_not_fit_the_plants_is_refused(given, says, check
     assert says in refused("warmstart_compare", argv, capsys)
 
 
+def test_a_plant_given_two_checkpoints_is_refused(checkpoints, no_work, capsys):
+    """Which of the two was meant? (Before, the last one was compared without a word.)"""
+    first, second = checkpoints["three_tank"], checkpoints["three_tank"].with_name("other.pt")
+    argv = [*warm(checkpoints), "--checkpoint", f"three_tank={second}", *FAST["warmstart_compare"]]
+    err = refused("warmstart_compare", argv, capsys)
+    assert err.endswith(
+        f"error: --checkpoint three_tank={second}: plant 'three_tank' already has one ({first}); "
+        "give one per plant"
+    ), err
+
+
+def test_pretrain_overrides_with_nothing_to_pretrain_are_refused(checkpoints, no_work, capsys):
+    """Every plant has a checkpoint: the --pretrain overrides would be ignored."""
+    argv = [*warm(checkpoints), "--pretrain", "pretrain.steps=50", *FAST["warmstart_compare"]]
+    err = refused("warmstart_compare", argv, capsys)
+    assert err.endswith(
+        "error: --pretrain pretrain.steps=50: nothing is pretrained, every plant of --plants has a --checkpoint"
+    ), err
+
+
 @pytest.mark.parametrize("script", sorted(SCRIPTS))
 def test_an_experiment_of_another_plant_is_refused(script, checkpoints, no_work, capsys):
     start = warm(checkpoints) if script == "warmstart_compare" else ["--plants", "three_tank"]

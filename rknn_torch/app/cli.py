@@ -122,9 +122,20 @@ def check_output_dir(path: Path, key: str) -> None:
         )
 
 
-def preflight(argv: list[str], config_name: str, check: Callable[[dict], None]) -> int:
+def _job_dir(hydra_ov: list[str], multirun: bool) -> Path | None:
+    """A single run's own directory when the command line names it (``hydra.run.dir=`` without
+    interpolation), else None: the default's ``${now:…}`` and a sweep's job directories are new."""
+    if multirun or not any(o.startswith("hydra.run.dir=") for o in hydra_ov):
+        return None
+    path = _run_dir(hydra_ov, multirun)
+    return None if "${" in str(path) else path
+
+
+def preflight(argv: list[str], config_name: str, check: Callable[[dict, Path | None], None]) -> int:
     """Compose and ``check`` every job of the command line; raise the first user error, naming
-    the sweep point. Returns the number of jobs checked (0 when the line is left to Hydra)."""
+    the sweep point. ``check(cfg, job_dir)`` gets a single run's directory when the command line
+    names it (None otherwise), so that what the job would refuse there is refused before Hydra
+    writes into it. Returns the number of jobs checked (0 when the line is left to Hydra)."""
     from .compose import compose_config
 
     plan = job_overrides(argv)
@@ -134,10 +145,11 @@ def preflight(argv: list[str], config_name: str, check: Callable[[dict], None]) 
     key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
     check_output_dir(_run_dir(hydra_ov, multirun), key)
     extra = _searchpath(hydra_ov)
+    job_dir = _job_dir(hydra_ov, multirun)
     for i, job in enumerate(jobs):
         try:
             cfg = compose_config([*job, *extra], config_name=config_name)
-            check(cfg)
+            check(cfg, job_dir)
         except Exception as err:  # noqa: BLE001 - re-raised as a user error naming the job, or as is
             from hydra.errors import HydraException
 
@@ -148,7 +160,9 @@ def preflight(argv: list[str], config_name: str, check: Callable[[dict], None]) 
     return len(jobs)
 
 
-def main(hydra_main: Callable[[], object], config_name: str, check: Callable[[dict], None]) -> None:
+def main(
+    hydra_main: Callable[[], object], config_name: str, check: Callable[[dict, Path | None], None]
+) -> None:
     """Preflight, then Hydra; user errors as ``error: …`` with exit status 2, an interrupted run
     with status 130 after its resume hint."""
     argv = sys.argv[1:]
@@ -186,17 +200,24 @@ def main(hydra_main: Callable[[], object], config_name: str, check: Callable[[di
         sys.exit(2)
 
 
-def check_run(cfg: dict) -> None:
-    """Everything :func:`rknn_torch.app.runner.run` checks before its first step, for one job."""
-    from .runner import check_before_run
+def check_run(cfg: dict, job_dir: Path | None = None) -> None:
+    """Everything :func:`rknn_torch.app.runner.run` checks before its first step, for one job
+    (writing into ``job_dir``, when known)."""
+    from .runner import check_before_run, check_own_sources
 
     check_before_run(cfg)
+    if job_dir is not None and not cfg.get("resume"):  # a resumed run's config is its checkpoint's
+        check_own_sources(cfg, job_dir)
 
 
-def check_pretrain(cfg: dict) -> None:
-    from .pretrain import validate_pretrain
+def check_pretrain(cfg: dict, job_dir: Path | None = None) -> None:
+    """Everything :func:`rknn_torch.app.pretrain.pretrain` checks before any work (writing into
+    ``job_dir``, when known)."""
+    from .pretrain import check_own_source, validate_pretrain
 
     validate_pretrain(cfg)
+    if job_dir is not None:
+        check_own_source(cfg, job_dir)
 
 
 class record_failure:  # noqa: N801 - a context manager used like a function

@@ -435,6 +435,17 @@ def check_before_run(cfg: dict) -> None:
         validate(plain)
 
 
+def check_own_sources(cfg: dict, out_dir: str | Path) -> None:
+    """A run writes ``<out_dir>/controller.pt``: never over the weights it starts from
+    (``controller.init``, ``controller.prior``); :class:`ConfigError` before anything is written."""
+    cc = _plain(cfg)["controller"]
+    check_not_source(
+        Path(out_dir) / "controller.pt",
+        {"controller.init": cc.get("init"), "controller.prior": cc.get("prior")},
+        "the run",
+    )
+
+
 def active_grid(cfg: dict) -> dict[str, list[float]]:
     """The swept hyperparameters of ``cfg["grid"]`` (those with a non-empty list)."""
     return {k: list(v) for k, v in (cfg.get("grid") or {}).items() if v}
@@ -627,12 +638,7 @@ def run(
         plain = ck["config"]
         wall0 = float(ck["wall_s"])
     out_dir = Path(out_dir)
-    cc = plain["controller"]  # a run writes controller.pt: never over the weights it starts from
-    check_not_source(
-        out_dir / "controller.pt",
-        {"controller.init": cc.get("init"), "controller.prior": cc.get("prior")},
-        "the run",
-    )
+    check_own_sources(plain, out_dir)
     _check_writable(out_dir)
     say = _Tee(out_dir / "run.log", quiet)
     if plain.get("threads"):

@@ -157,7 +157,7 @@ from .fit import (
 )
 from .params import collect_shift, collected_params, law_range, param_features, shifted_params
 from .references import Scenario, operating_range, random_scenario, steady_states
-from .run import pretrain
+from .run import check_own_source, pretrain
 from .select import held_excess, scale_output_weights, validation_fitness
 from .settings import (
     RUN_LENGTHS,
@@ -179,6 +179,7 @@ __all__ = [
     "RestHold",
     "Samples",
     "Scenario",
+    "check_own_source",
     "collect",
     "collect_shift",
     "collected_params",

@@ -35,15 +35,20 @@ def _plain(cfg: Any) -> dict:
     return dict(cfg)
 
 
+def check_own_source(cfg: DictConfig | dict, out_dir: str | Path) -> None:
+    """The pretraining writes ``<out_dir>/controller.pt``: never over the checkpoint it starts
+    from (``controller.init``); :class:`ConfigError` before anything is written."""
+    check_not_source(
+        Path(out_dir) / "controller.pt",
+        {"controller.init": _plain(cfg)["controller"].get("init")},
+        "the pretraining",
+    )
+
+
 def pretrain(cfg: DictConfig | dict, out_dir: str | Path, quiet: bool = False) -> Path:
     """Pretrain Θ on the nominal model (:mod:`rknn_torch.app.pretrain`); returns the checkpoint's path."""
     plain = _plain(cfg)
-    # the pretraining writes <out_dir>/controller.pt: never over the checkpoint it starts from
-    check_not_source(
-        Path(out_dir) / "controller.pt",
-        {"controller.init": plain["controller"].get("init")},
-        "the pretraining",
-    )
+    check_own_source(plain, out_dir)
     validate_pretrain(plain)
     # the checkpoint's config records the lengths the pretraining ran with
     plain["pretrain"] = resolve_run_lengths(plain["pretrain"], plain["plant"])
