@@ -333,6 +333,99 @@ def test_clip_state_keeps_levels_non_negative():
     assert ekf.x[0, 0].item() == 0.0 and (ekf.x >= 0).all()
 
 
+def test_a_reading_whose_nis_overflows_is_refused_even_without_a_gate():
+    """y = 1e304 is finite, but νᵀS⁻¹ν overflows: no gate can judge it, and a filter without a
+    gate (or past its patience) must not accept it either; counted as a failed update."""
+    plant = LinearPlant()
+    for gate in (None, 30.0):
+        ekf = RKEKF(
+            RKModel(plant),
+            1e-6 * torch.eye(3, dtype=DT),
+            1e-4 * torch.eye(2, dtype=DT),
+            torch.zeros(2, 3, dtype=DT),
+            torch.eye(3, dtype=DT),
+            gate=gate,
+            gate_patience=1,
+        )
+        ekf.gated_run[:] = 1  # past its patience: the next reading would be accepted whatever its NIS
+        ekf.predict(torch.zeros(2, 2, dtype=DT), plant.nominal_params(2))
+        prior = ekf.x.clone()
+        y = torch.tensor([[1e304, -1e304], [0.0, 0.0]], dtype=DT)
+        assert not torch.isfinite((y[0] @ y[0]) / torch.tensor(4.0, dtype=DT)), "the NIS overflows"
+        ekf.update(y)
+        assert ekf.updated.tolist() == [False, True], gate
+        assert ekf.failed_updates.tolist() == [1, 0] and torch.equal(ekf.x[0], prior[0])
+        assert ekf.gated_updates.tolist() == [0, 0]
+
+
+def test_a_re_synchronisation_is_the_kalman_update_with_the_filters_own_covariance():
+    """A jump of the state: five readings gated, the sixth accepted whatever its NIS — the
+    textbook Kalman update with the filter's own covariance (numpy). With the small P of a
+    converged filter it moves the estimate a fraction of the jump, and the next readings are
+    gated again: re-synchronising takes several patience cycles (the class docstring says why P
+    is not widened there)."""
+    plant = LinearPlant()
+    Q, R, P0 = 1e-8 * np.eye(3), 1e-6 * np.eye(2), 1e-2 * np.eye(3)
+    ekf = RKEKF(
+        RKModel(plant),
+        torch.tensor(Q),
+        torch.tensor(R),
+        torch.zeros(1, 3, dtype=DT),
+        torch.tensor(P0),
+        gate=30.0,
+        gate_patience=5,
+    )
+    u, p = torch.zeros(1, 2, dtype=DT), plant.nominal_params(1)
+    F, _ = rk4_linear(plant.T_s)
+    x_true = np.zeros(3)
+    for _ in range(60):  # converge at rest: P shrinks far below P0
+        x_true = F @ x_true
+        ekf.step(torch.tensor(C_LIN @ x_true)[None], u, p)
+    x_true = x_true + np.array([0.3, 0.2, 0.1])  # the jump
+    for k in range(6):
+        x_true = F @ x_true
+        y = C_LIN @ x_true
+        ekf.predict(u, p)
+        x_pr, P_pr = ekf.x[0].numpy().copy(), ekf.P[0].numpy().copy()
+        ekf.update(torch.tensor(y)[None], u)
+        assert ekf.updated.item() == (k == 5), k
+    S = C_LIN @ P_pr @ C_LIN.T + R
+    K = P_pr @ C_LIN.T @ np.linalg.inv(S)
+    np.testing.assert_allclose(ekf.x[0].numpy(), x_pr + K @ (y - C_LIN @ x_pr), rtol=1e-10, atol=1e-12)
+    I_KH = np.eye(3) - K @ C_LIN
+    np.testing.assert_allclose(ekf.P[0].numpy(), I_KH @ P_pr @ I_KH.T + K @ R @ K.T, rtol=1e-8, atol=1e-14)
+    for _ in range(5):
+        x_true = F @ x_true
+        ekf.step(torch.tensor(C_LIN @ x_true)[None], u, p)
+    assert ekf.gated_updates.item() > 5, "with a converged P the readings after it are gated again"
+
+
+class NonNegativeLinearPlant(LinearPlant):
+    name = "linear_test_non_negative"
+    x_min = (0.0, 0.0, 0.0)
+
+
+def test_clip_state_keeps_the_prior_inside_the_bounds_too():
+    """The measurement equation is evaluated at the prior: a model step below x = 0 is clipped
+    before it, and a prior inside the bounds is left bit for bit."""
+    model = RKModel(NonNegativeLinearPlant())
+    x0 = torch.tensor([[1e-3, 1e-3, 1e-3], [1.0, 1.0, 1.0]], dtype=DT)
+    u = torch.tensor([[-1.0, -1.0], [0.0, 0.0]], dtype=DT)  # environment 0 is drained below 0
+    p = model.plant.nominal_params(2)
+    raw = model.step(x0, u, p)
+    assert (raw[0] < 0).any() and (raw[1] > 0).all(), "the unclipped model step leaves the bounds"
+    ekf = RKEKF(
+        model,
+        1e-6 * torch.eye(3, dtype=DT),
+        1e-8 * torch.eye(2, dtype=DT),
+        x0,
+        1e-4 * torch.eye(3),
+        clip_state=True,
+    )
+    ekf.predict(u, p)
+    assert torch.equal(ekf.x_prior[0], raw[0].clamp(min=0.0)) and torch.equal(ekf.x_prior[1], raw[1])
+
+
 # ---- validation of Q, R, P0 --------------------------------------------------------------------
 @pytest.mark.parametrize(
     "which, value, message",

@@ -34,8 +34,9 @@ from .protocol import Reference, StepInfo
 
 def as_batch(name: str, v, width: int, batch: int, like: torch.Tensor) -> torch.Tensor:
     """``v`` (tensor, array or sequence) as a ``(batch, width)`` tensor of ``like``'s dtype and device;
-    a 1-D ``(width,)`` value is broadcast over the batch."""
-    t = torch.as_tensor(v, dtype=like.dtype, device=like.device)
+    a 1-D ``(width,)`` value is broadcast over the batch. ``TypeError`` naming ``name`` for a value
+    that is not numbers (None, a string)."""
+    t = _numbers(name, v, like)
     if t.dim() == 1:
         check_shape(name, t, (width,))
         return t.unsqueeze(0).expand(batch, width)
@@ -49,10 +50,15 @@ def reference_window(
     """r[n..n+length−1] as ``(batch, length, n_y)`` from any :data:`~.protocol.Reference` form."""
     if callable(r):
         t = torch.arange(n, n + length, dtype=like.dtype, device=like.device) * T_s
-        r = torch.as_tensor(r(t), dtype=like.dtype, device=like.device)
+        r = _numbers("reference: the callable's value", r(t), like)
         if r.dim() == 2:  # (H, Q): the same reference for every environment
             r = r.unsqueeze(0)
-    r = torch.as_tensor(r, dtype=like.dtype, device=like.device)
+        if r.dim() != 3 or r.shape[1] != length:  # not padded as a short window: a wrong callable
+            raise ValueError(
+                f"reference: a callable must return (H, Q) or (B, H, Q) for its H = {length} times "
+                f"t (H,), with Q = {n_y}; got {tuple(r.shape)}"
+            )
+    r = _numbers("reference", r, like)
     if r.dim() == 1:
         r = r.reshape(1, 1, -1)
     elif r.dim() == 2:
@@ -66,6 +72,16 @@ def reference_window(
     else:  # a shorter window: the last value is held over the rest of the horizon
         r = torch.cat([r, r[:, -1:].expand(-1, length - r.shape[1], -1)], dim=1)
     return r if r.shape[0] == batch else r.expand(batch, -1, -1)
+
+
+def _numbers(name: str, v, like: torch.Tensor) -> torch.Tensor:
+    """``torch.as_tensor(v)`` in ``like``'s dtype and device, or ``TypeError`` naming ``name``."""
+    try:
+        return torch.as_tensor(v, dtype=like.dtype, device=like.device)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise TypeError(
+            f"{name}: expected numbers (a tensor, an array or a sequence), got {type(v).__name__} ({err})"
+        ) from None
 
 
 @dataclass
@@ -213,7 +229,7 @@ class ControllerBase:
             self.observer.reset(x0)
         self.u_prev = pl.scale_u(u0)  # u*[n−1] applied, scaled
         zeros = torch.zeros(B, dtype=torch.long, device=self.device)
-        self.nonfinite, self.meas_faults = zeros.clone(), zeros.clone()
+        self.nonfinite, self.meas_faults, self.ref_faults = zeros.clone(), zeros.clone(), zeros.clone()
         self.n = 0
         self.info = None
         self._reset_law()
@@ -233,22 +249,28 @@ class ControllerBase:
             r: the reference (:data:`~.protocol.Reference`): a set-point, a window r[n..] or a
                 callable of time.
             u_applied: what the actuators really applied over the last period ``(B, n_u)``, when it
-                differs from the last returned u (an actuator fault, a readback).
+                differs from the last returned u (an actuator fault, a readback). A row with a
+                NaN/Inf entry is a failed readback: the last returned u stands for it, counted in
+                ``measurement_faults``.
             state: the true state x[n] ``(B, n_x)``, read only by ``needs_state`` controllers.
         """
         pl, cc = self.plant, self.config.controller
         t0 = clock()
-        flat = torch.as_tensor(y).dim() == 1
+        y = _numbers("y", y, self.x_ref)
+        flat = y.dim() == 1
         if flat and self.batch != 1:  # one reading cannot stand for B environments' readings
             raise ValueError(
                 f"y: a 1-D reading (n_y,) is for a controller of one environment; this one has "
                 f"batch={self.batch}: pass y as (B, n_y) = ({self.batch}, {pl.n_y})"
             )
         y = as_batch("y", y, pl.n_y, self.batch, self.x_ref)
-        if u_applied is not None:
-            self.u_prev = pl.scale_u(as_batch("u_applied", u_applied, pl.n_u, self.batch, self.x_ref))
         K, n = cc.horizon, self.n
         r_s = pl.scale_y(reference_window(r, n, pl.T_s, self.batch, pl.n_y, K + 1, self.x_ref))
+        if u_applied is not None:
+            u_read = pl.scale_u(as_batch("u_applied", u_applied, pl.n_u, self.batch, self.x_ref))
+            read_ok = finite_rows(u_read)  # a failed readback: the last returned u stands for it
+            self.meas_faults += (~read_ok).long()
+            self.u_prev = torch.where(read_ok.unsqueeze(-1), u_read, self.u_prev)
         if not cc.preview:  # the controller knows only the current set-point
             r_s = r_s[:, :1].expand(-1, K + 1, -1)
         if self.observer is None and self.needs_state:
@@ -310,6 +332,7 @@ class ControllerBase:
         else:
             x_hat = state
             meas_used = torch.ones(self.batch, dtype=torch.bool, device=self.device)
+        r_s = self._fill_reference(r_s, y, x_hat, u_prev_phys)
         out = self._law(StepContext(y, r, r_s, u_prev_phys, x_hat, reading_ok, meas_used, first))
         # step 9's guard: a non-finite u* (or Θ) keeps u*[n−1] (and the previous weights)
         ok = finite_rows(out.u)
@@ -323,6 +346,25 @@ class ControllerBase:
         self._accept(ok, out)
         self.u_prev = u_star
         return u_star, x_hat, out, times
+
+    def _fill_reference(
+        self, r_s: torch.Tensor, y: torch.Tensor, x_hat: torch.Tensor | None, u_prev_phys: torch.Tensor
+    ) -> torch.Tensor:
+        """``r_s (B, K+1, Q)`` with its non-finite entries filled, counted in ``reference_faults``
+        per environment: a NaN or Inf set-point is bad input the step cannot refuse without
+        reading the reference back from the device, which it never does. An entry of r[n+k] is
+        held at r[n], and a non-finite r[n] at the output the loop is at (ŷ[n] = g(x̃[n]); the
+        reading without an observer), so that the law holds where it is instead of letting NaN
+        into its error history (which would restart the network after
+        ``lm.nonfinite_patience`` steps). A finite window is returned unchanged, bit for bit."""
+        pl = self.plant
+        if x_hat is not None:
+            here = pl.scale_y(self.model.plant.g(x_hat, u_prev_phys))
+        else:
+            here = pl.scale_y(y)
+        r0 = torch.where(torch.isfinite(r_s[:, 0]), r_s[:, 0], here)
+        self.ref_faults += (~finite_rows(r_s)).long()
+        return torch.where(torch.isfinite(r_s), r_s, r0.unsqueeze(1))
 
     def compile(self, **options: Any) -> ControllerBase:
         """Compile :meth:`_core` — observer, law and guard, one graph (``fullgraph=True``: a graph
@@ -378,24 +420,32 @@ class ControllerBase:
 
     def counters(self) -> dict[str, torch.Tensor]:
         """Per-environment fault and event counters ``(B,)``."""
-        out = {"nonfinite_steps": self.nonfinite.clone(), "measurement_faults": self.meas_faults.clone()}
+        out = {
+            "nonfinite_steps": self.nonfinite.clone(),
+            "measurement_faults": self.meas_faults.clone(),
+            "reference_faults": self.ref_faults.clone(),
+        }
         if self.observer is not None:
             out.update(self.observer.counters())
         return out
 
     _STATE: tuple[str, ...] = ("n", "u_prev", "nonfinite", "meas_faults")
     """Attributes :meth:`state_dict` saves; a subclass extends the tuple with its own."""
+    _FINITE: tuple[str, ...] = ("u_prev",)
+    """Those of :attr:`_STATE` a step never lets become non-finite: a state with NaN there is refused."""
 
     def state_dict(self) -> dict:
         """Everything the next step depends on (tensors cloned)."""
         out = {a: _clone(getattr(self, a)) for a in self._STATE}
+        out["ref_faults"] = self.ref_faults.clone()
         if self.observer is not None:
             out["observer"] = self.observer.state_dict()
         return out
 
     def load_state_dict(self, state: dict) -> None:
-        """Restore :meth:`state_dict`; ``ValueError`` naming a missing part or a shape mismatch,
-        and then the controller is as it was (nothing half-loaded)."""
+        """Restore :meth:`state_dict`; ``ValueError`` naming a missing part, a shape or dtype
+        mismatch or a non-finite belief or weight, and then the controller is as it was (nothing
+        half-loaded)."""
         backup = self.state_dict()
         try:
             self._load_state(state)
@@ -404,7 +454,12 @@ class ControllerBase:
             raise
 
     def _load_state(self, state: dict) -> None:
-        load_attrs(self, state, self._STATE, "controller")
+        load_attrs(self, state, self._STATE, "controller", finite=self._FINITE)
+        # counted since this version; a state saved before holds none: 0
+        if state.get("ref_faults") is None:
+            self.ref_faults = torch.zeros_like(self.meas_faults)
+        else:
+            load_attrs(self, state, ("ref_faults",), "controller")
         if self.observer is not None:
             if "observer" not in state:
                 raise ValueError("controller state: no 'observer' section")

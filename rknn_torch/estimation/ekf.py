@@ -40,15 +40,27 @@ Decisions where the paper is silent
       :meth:`update` (x0 is then the prior for y[0]) or :meth:`predict` (x0 is x̃[0]).
     * **Missing or non-finite measurements.** If any entry of ``y[b]`` is NaN/Inf, environment
       b is predict-only for that sample (posterior = prior), counted in ``skipped_updates``.
-      If ``S[b]`` is not positive definite (Cholesky fails) or the correction is non-finite,
-      the update of b is skipped the same way and also counted in ``failed_updates``.
+      If ``S[b]`` is not positive definite (Cholesky fails), the correction is non-finite or
+      the NIS overflows (a finite reading so far off that νᵀS⁻¹ν is Inf or NaN, e.g. 1e304 m:
+      no gate could judge it), the update of b is skipped the same way and also counted in
+      ``failed_updates``.
       A non-finite prediction (e.g. a NaN input) holds the previous posterior, inflates its
       covariance by Q and is counted in ``failed_predicts``. The state never becomes NaN.
-    * **State clipping** (``clip_state=True``, off by default): after the correction the
-      posterior mean is projected onto the plant's physical bounds (``plant.clip_x``, e.g.
-      levels ≥ 0). Only the mean is projected; the covariance is left as computed — a cheap
+    * **State clipping** (``clip_state=True``, off by default): after the prediction and
+      after the correction the mean is projected onto the plant's physical bounds
+      (``plant.clip_x``, e.g. levels ≥ 0), so the measurement equation is never evaluated
+      outside them (a ``√h`` sensor at h < 0) and a skipped update cannot leave the belief
+      there. Only the mean is projected; the covariance is left as computed — a cheap
       heuristic that keeps the model out of regions where it is undefined, not a constrained
-      filter.
+      filter. A mean inside the bounds is unchanged, bit for bit.
+    * **Re-synchronisation** (``gate``): after ``gate_patience`` gated readings in a row the
+      next one is accepted whatever its NIS, with the filter's own covariance. With the small P
+      of a converged filter that reading moves the mean by a fraction of a real jump, so the
+      readings after it may be gated again and the filter re-synchronises over several
+      patience cycles. Widening the prior by ``P0`` for that correction re-synchronises at
+      once, but it made the estimate unstable on the paper's three-tank uncertain case, whose
+      model mismatch gates readings (its ISE many times the filter's without it), so it is not
+      done.
 
 Diagnostics: ``innovation``, ``S``, ``K`` and the normalised innovation squared
 ``nis = νᵀ S⁻¹ ν`` (B,) of the last update; ``nis[b]`` is NaN where environment b skipped its
@@ -290,6 +302,8 @@ class RKEKF:
         if p.dtype != self.x.dtype:
             raise TypeError(f"p: expected dtype {self.x.dtype} (same as the filter), got {p.dtype}")
         A, x_new = state_jacobian(self.model, self.x, u, p, self.derivatives)  # eqs. (30)–(36)
+        if self.clip_state:  # g is evaluated at the prior: never outside the physical bounds
+            x_new = self.plant.clip_x(x_new)
         P_new = A @ self.P @ A.transpose(1, 2) + self.Q
         P_new = 0.5 * (P_new + P_new.transpose(1, 2))
         ok = finite_rows(x_new) & finite_rows(P_new)
@@ -341,7 +355,7 @@ class RKEKF:
         P_new = I_KH @ P_pr @ I_KH.transpose(1, 2) + K @ self.R @ K.transpose(1, 2)
         P_new = 0.5 * (P_new + P_new.transpose(1, 2))
         nis = sum_last(nu * sol[:, :, self.n_x])  # νᵀ S⁻¹ ν
-        numeric_ok = chol_ok & finite_rows(x_new) & finite_rows(P_new)
+        numeric_ok = chol_ok & finite_rows(x_new) & finite_rows(P_new) & torch.isfinite(nis)
         ok = measured & numeric_ok
         if self.gate is not None:
             gated = ok & (nis > self.gate) & (self.gated_run < self.gate_patience)

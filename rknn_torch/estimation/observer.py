@@ -13,8 +13,8 @@ Defaults where the configuration leaves a value open (``None``), relative to the
 point ``x_ref`` (the documented steady state unless the caller sets another): process noise
 σ_q = 1e-4·(|x_ref| + 0.01) per state and period, initial σ = 1e-2·(|x_ref| + 0.01), measurement
 σ_r = the expected sensor noise floored at ``r_floor``·y_scale (an isotropic relative Q: a larger
-Q on the unmeasured tank level alone made the az13 estimate fail). Posterior means are kept inside
-the plant's physical state bounds (``clip_state``); an innovation gate rejects outliers.
+Q on the unmeasured tank level alone made the az13 estimate fail). Prior and posterior means are
+kept inside the plant's physical state bounds (``clip_state``); an innovation gate rejects outliers.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ _EKF_STATE = (
     "gated_run",
     "_u_last",
 )
+_EKF_FINITE = _EKF_STATE[:6]  # the belief: the filter never lets it become non-finite
 _ESTIMATOR_STATE = ("p", "skipped_updates")
 
 
@@ -172,6 +173,7 @@ class Observer:
         out = {
             "ekf_skipped_updates": self.ekf.skipped_updates.clone(),
             "ekf_gated_updates": self.ekf.gated_updates.clone(),
+            "ekf_failed_predicts": self.ekf.failed_predicts.clone(),
         }
         if self.estimator is not None:
             out["estimator_skipped"] = self.estimator.skipped_updates.clone()
@@ -188,12 +190,14 @@ class Observer:
         return _cloned(out)
 
     def load_state_dict(self, state: dict) -> None:
-        load_attrs(self.ekf, state["ekf"], _EKF_STATE, "observer.ekf")
+        load_attrs(self.ekf, state["ekf"], _EKF_STATE, "observer.ekf", finite=_EKF_FINITE)
         if self.estimator is not None:
             if "estimator" not in state:
                 raise ValueError("controller state: no 'observer.estimator' section")
-            load_attrs(self.estimator, state["estimator"], _ESTIMATOR_STATE, "observer.estimator")
-        load_attrs(self, state, ("p_hat", "x_hat_prev"), "observer")
+            load_attrs(
+                self.estimator, state["estimator"], _ESTIMATOR_STATE, "observer.estimator", finite=("p",)
+            )
+        load_attrs(self, state, ("p_hat", "x_hat_prev"), "observer", finite=("p_hat", "x_hat_prev"))
         if self.estimator is not None:  # the estimator's θ̂ is p_hat (see reset); a saved state
             self.p_hat = self.estimator.p  # holds the two equal, the estimator's is the one kept
 
@@ -204,9 +208,13 @@ def _cloned(d):
     return d.clone() if isinstance(d, torch.Tensor) else d
 
 
-def load_attrs(obj: object, state: dict, names: Sequence[str], where: str) -> None:
-    """Set ``obj.<name> = state[name]`` for each name; ``ValueError`` naming a missing entry or a
-    shape that differs from the current one (a checkpoint of another batch or plant). ``None`` is
+def load_attrs(
+    obj: object, state: dict, names: Sequence[str], where: str, finite: Sequence[str] = ()
+) -> None:
+    """Set ``obj.<name> = state[name]`` for each name; ``ValueError`` naming a missing entry, a
+    shape or dtype that differs from the current one (a checkpoint of another batch, plant or
+    dtype), or a non-finite entry in one of ``finite`` (what the step never lets become
+    non-finite, so such a state was not saved by a controller). ``None`` is
     accepted for a tensor attribute: it is what a controller that has not stepped yet saves (the
     EKF's last input), so that state must load back. Every entry is checked before any is set,
     so a refused state leaves ``obj`` as it was."""
@@ -221,6 +229,10 @@ def load_attrs(obj: object, state: dict, names: Sequence[str], where: str) -> No
                 raise ValueError(
                     f"controller state: {where}.{a} expected shape {tuple(cur.shape)}, got {got}"
                 )
+            if new.dtype != cur.dtype:  # a state of a controller of another dtype
+                raise ValueError(f"controller state: {where}.{a} expected dtype {cur.dtype}, got {new.dtype}")
+            if a in finite and new.is_floating_point() and not bool(torch.isfinite(new).all()):
+                raise ValueError(f"controller state: {where}.{a} holds non-finite entries (NaN or Inf)")
             new = new.to(cur.device)
         new_values[a] = new.clone() if isinstance(new, torch.Tensor) else new
     for a, v in new_values.items():
