@@ -41,7 +41,14 @@ def per_input(value: float | Sequence[float] | None, n: int, key: str, default: 
         return [default] * n
     if isinstance(value, int | float):
         return [float(value)] * n
-    vals = [float(v) for v in value]
+    try:
+        vals = [float(v) for v in (value if isinstance(value, list | tuple) else [value])]
+    except (TypeError, ValueError):
+        raise ConfigError(
+            f"{key}: must be a number or a list of {n} numbers (one per input), got {value!r}"
+        ) from None
+    if not isinstance(value, list | tuple):  # a string that float() reads ('1e-2')
+        return [vals[0]] * n
     require(len(vals) == n, key, f"a number or a list of {n} values (one per input)", list(value))
     return vals
 
@@ -293,7 +300,9 @@ class EKFConfig:
                 continue
             n = plant.n_y if key == "r_std" else plant.n_x
             require(len(v) == n, f"{prefix}.{key}", f"{n} values", v)
-            if key != "x0_error":
+            if key == "r_std":  # R must be positive definite: a noiseless sensor has no σ of 0
+                require(all(s > 0 for s in v), f"{prefix}.{key}", "> 0 (R must be positive definite)", v)
+            elif key != "x0_error":
                 require(all(s >= 0 for s in v), f"{prefix}.{key}", "≥ 0", v)
 
 

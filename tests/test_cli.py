@@ -40,6 +40,11 @@ BAD = [
     (["dtype=float16"], "dtype: must be 'float64' or 'float32', got 'float16'"),
     (["controller.init=/no/such/checkpoint.pt"], "controller.init: no checkpoint at /no/such/checkpoint.pt"),
     (["controller.horizn=3"], "controller.horizn: unknown key"),
+    (
+        ["faults=[{kind: nan, strat: 1}]"],
+        "faults: strat: unknown key of a fault (a fault has kind, start, length, channel, value, envs)",
+    ),
+    (["faults=[{kind: nan, start: 1, channel: 7}]"], "faults[0].channel: must be an output index in [0, 1]"),
     (["reference=constant", "plant.constant.value=[.nan,0.2]"], "reference.value: must be finite numbers"),
     (["reference=constant", "plant.constant.value=[-0.1,0.2]"], "within the physical range of y1"),
     (["resume=/no/such/run"], "resume: no checkpoint at /no/such/run/checkpoint.pt"),

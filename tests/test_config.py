@@ -188,6 +188,52 @@ def test_a_bad_law_is_refused_naming_the_parameter(override, says):
         validate(compose_config([override, "logger=none"]))
 
 
+# ---- values that failed inside the run (a traceback after simulating) or ran without effect ---
+@pytest.mark.parametrize(
+    ("overrides", "says"),
+    [
+        (
+            ["faults=[{kind: nan, start: 5, channel: 7}]"],
+            r"faults\[0\]\.channel: must be an output index in \[0, 1\]",
+        ),
+        (
+            ["faults=[{kind: stuck, start: 5, channel: 2}]"],
+            r"faults\[0\]\.channel: must be an input index in \[0, 1\]",
+        ),
+        (
+            ["faults=[{kind: nan, start: 1, envs: [2]}]", "batch=2"],
+            r"faults\[0\]\.envs: .*\[0, 1\] \(the run has 2\)",
+        ),
+        (["ekf.r_std=[1e-3,0]"], r"ekf\.r_std: must be > 0 \(R must be positive definite\)"),
+        (["ekf.r_floor=0"], r"ekf\.r_floor: must be > 0 where an output has no measurement noise"),
+        (["reference=sinusoid", "reference.period=[0,300]"], r"reference\.period: must be > 0 per output"),
+        (["reference.levels=[[0.1,0.2],[0.15]]"], r"reference\.levels\[0\]: must be one level per time \(5"),
+        (
+            ["case=uncertain", "case.estimate=[az13,az13]"],
+            r"case\.estimate: must be distinct parameter names",
+        ),
+        (["threads=0"], r"threads: must be ≥ 1, or null"),
+        (["logger.flush_every=0"], r"logger\.flush_every: must be ≥ 1"),
+        (["controller.lam=abc"], r"controller\.lam: must be a number or a list of 2 numbers"),
+        (["controller.lam=[0.1,abc]"], r"controller\.lam: must be a number or a list of 2 numbers"),
+    ],
+)
+def test_a_value_the_run_would_fail_on_is_refused_before_it(overrides, says):
+    with pytest.raises(ConfigError, match=says):
+        validate(compose_config([*overrides, "logger=none"]))
+
+
+def test_the_checks_leave_what_is_valid_alone():
+    for ok in (
+        ["case=noise", "ekf.r_floor=0"],  # the noise gives R
+        ["faults=[{kind: stuck, start: 5, channel: 1, envs: [1]}]", "batch=2"],
+        ["reference.levels=[[0.1,0.2,0.1,0.2,0.1],[0.15]]"],  # one output held at a single level
+        ["controller.lam=0.05"],
+        ["threads=1", "logger.flush_every=1"],
+    ):
+        validate(compose_config([*ok, "logger=none"]))
+
+
 def test_the_schema_holds_no_plant_specific_controller_defaults():
     """The paper's feature lists live in the plant classes, not in the controller's config."""
     src = (Path(__file__).resolve().parents[1] / "rknn_torch" / "config.py").read_text()

@@ -181,7 +181,7 @@ def test_an_existing_markdown_file_is_rewritten_not_refused(tmp_path):
         (["--experiments", "tts_nominal_staircas"], "Could not find 'experiment/tts_nominal_staircas'"),
         (["controller.horizn=3"], "error: controller.horizn: unknown key"),
         (["controller.horizon=-3"], "error: controller.horizon: must be ≥ 2"),
-        (["--pretrain", "pretrain.foo=1"], "error: pretrain.foo: "),
+        (["--pretrain", "pretrain.foo=1"], "error: pretrain.foo: unknown key (no such setting"),
         (["--pretrain", "pretrain.batch=0"], "error: pretrain.batch: must be ≥ 1, got 0"),
     ],
 )

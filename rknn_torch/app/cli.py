@@ -46,6 +46,12 @@ class Interrupted(Exception):
     """A run stopped by SIGINT/SIGTERM after saving its state (the message says how to resume)."""
 
 
+class SweepInterrupted(KeyboardInterrupt):
+    """A sweep job stopped by SIGINT/SIGTERM: the sweep stops too. A ``KeyboardInterrupt``, so that
+    Hydra's launcher, which catches every ``Exception`` of a job to run the next one, lets it
+    through to :func:`main`."""
+
+
 def debug_requested(argv: list[str]) -> bool:
     return "--debug" in argv or os.environ.get("HYDRA_FULL_ERROR") == "1"
 
@@ -58,7 +64,14 @@ def describe(err: BaseException) -> str:
         text = f"{err}\n{err.__cause__ or ''}"
         key = re.search(r"full_key: ([\w.\[\]]+)", text)
         first = str(err).splitlines()[0] if str(err) else type(err).__name__
-        if key and ("not in struct" in text or re.search(r"Key .* not in .*Config", text)):
+        if key and ("not in struct" in text or re.search(r"Key '.*' not in '\w+'", text)):
+            if "'FaultConfig'" in text:  # an entry of the faults list: OmegaConf names the key alone
+                from dataclasses import fields
+
+                from .schema import FaultConfig
+
+                known = ", ".join(f.name for f in fields(FaultConfig))
+                return f"faults: {key.group(1)}: unknown key of a fault (a fault has {known})"
             return (
                 f"{key.group(1)}: unknown key (no such setting; see docs/configuration.md or "
                 "`python scripts/run.py --cfg job` for every key)"
@@ -172,15 +185,17 @@ def main(
     if "--debug" in sys.argv:
         sys.argv.remove("--debug")
     resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
-    if (
-        resume
-        and not any(a in _HYDRA_FLAGS for a in argv)
-        and not any(a.startswith("hydra.run.dir=") for a in argv)
-    ):
+    run_dirs = [a.split("=", 1)[1] for a in argv if a.startswith("hydra.run.dir=")]
+    if resume and not any(a in _HYDRA_FLAGS for a in argv) and not run_dirs:
         # a resumed run continues in its own directory; Hydra writes no second .hydra/ there
         sys.argv += [f"hydra.run.dir={resume[0]}", "hydra.output_subdir=null"]
     try:
         preflight(argv, config_name, check)
+        if resume and run_dirs and not any(a in _HYDRA_FLAGS for a in argv):
+            raise ConfigError(
+                f"hydra.run.dir: a resumed run continues in its own directory ({resume[0]}); "
+                "leave hydra.run.dir out"
+            )
         hydra_main()
         from .sweep import LAST_SWEEP
 
@@ -192,6 +207,18 @@ def main(
             sys.exit(1)
     except Interrupted as err:
         print(str(err), file=sys.stderr)
+        sys.exit(130)
+    except SweepInterrupted:  # the job printed its resume command, the summary is written
+        print("error: the sweep was interrupted; the jobs not started did not run", file=sys.stderr)
+        sys.exit(130)
+    except KeyboardInterrupt:  # a second Ctrl-C (at once), or a launcher's worker pool
+        if debug:
+            raise
+        print(
+            "error: interrupted at once; a run's checkpoint.pt, where it has one, resumes it "
+            "(python scripts/run.py resume=<run dir>)",
+            file=sys.stderr,
+        )
         sys.exit(130)
     except USER_ERRORS as err:
         if debug:
@@ -227,7 +254,9 @@ class record_failure:  # noqa: N801 - a context manager used like a function
     2 for a user error, the resume hint with status 130 for an interrupted run (Hydra would
     otherwise print a traceback). In a sweep the error is printed as ``error: job <dir>: …`` and
     swallowed (``failed`` is set; the job function returns without a result), so the other jobs
-    run, the sweep's summary gets a row for this one, and :func:`main` ends with status 1."""
+    run, the sweep's summary gets a row for this one, and :func:`main` ends with status 1; an
+    interrupted job prints its resume command, writes the summary so far and stops the sweep
+    (:class:`SweepInterrupted`, status 130)."""
 
     def __init__(self, out_dir, single: bool | None = None) -> None:
         self.out_dir = Path(out_dir)
@@ -246,10 +275,13 @@ class record_failure:  # noqa: N801 - a context manager used like a function
         if exc is None:
             return False
         if isinstance(exc, Interrupted):
+            print(str(exc), file=sys.stderr)
             if self.single:
-                print(str(exc), file=sys.stderr)
                 sys.exit(130)
-            return False
+            from .sweep import write_summary
+
+            write_summary(self.out_dir.parent)  # the jobs so far, this one as interrupted
+            raise SweepInterrupted(str(exc)) from exc
         if isinstance(exc, KeyboardInterrupt):
             return False
         import traceback

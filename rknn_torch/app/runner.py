@@ -217,6 +217,17 @@ def check_reference(ref: dict, plant: Plant) -> None:
         if f != "times":
             n = len(ref[f])
             require(n == plant.n_y, f"reference.{f}", f"{plant.n_y} entries (one per output)", ref[f])
+    if kind == "staircase":
+        n_t = len(ref["times"])
+        for q, lv in enumerate(ref["levels"]):
+            require(
+                len(lv) in (1, n_t),
+                f"reference.levels[{q}]",
+                f"one level per time ({n_t}, as reference.times) or a single level",
+                lv,
+            )
+    if kind == "sinusoid":
+        require(all(v > 0 for v in ref["period"]), "reference.period", "> 0 per output", ref["period"])
     if plant.output_states is None:
         return
     for sp in reference_setpoints(ref):
@@ -363,6 +374,17 @@ def validate(cfg: dict, *, init_batch: bool = True) -> None:
             name in plant.param_names, f"case.param_laws.{name}", f"one of {list(plant.param_names)}", name
         )
     build_case(case)
+    ec = cfg["ekf"]
+    if ec["r_std"] is None:  # the observer's R: the case's noise, floored (it must be positive definite)
+        noise = list(ns) or [0.0] * plant.n_y
+        require(
+            all(max(s, ec["r_floor"] * ys) > 0 for s, ys in zip(noise, plant.y_scale, strict=True)),
+            "ekf.r_floor",
+            "> 0 where an output has no measurement noise (R = 0 is not positive definite)",
+            ec["r_floor"],
+        )
+    est = case["estimate"]
+    require(len(set(est)) == len(est), "case.estimate", "distinct parameter names", list(est))
     if cfg["estimator"]["params"] is None:
         for name in case["estimate"]:
             require(
@@ -376,13 +398,29 @@ def validate(cfg: dict, *, init_batch: bool = True) -> None:
     steps = cfg["steps"] if cfg["steps"] is not None else cfg["reference"]["steps"]
     require(steps >= 1, "steps", "≥ 1", steps)
     require(cfg["batch"] >= 1, "batch", "≥ 1", cfg["batch"])
-    from ..sim.faults import Fault
+    from ..sim.faults import ACTUATOR_FAULTS, Fault
 
+    n_envs = batch_and_envs(cfg)[0] if active_grid(cfg) else cfg["batch"]
     for i, f in enumerate(cfg.get("faults") or []):
         try:
-            Fault(**f)
+            fault = Fault(**f)
         except (TypeError, ValueError) as err:
             raise ConfigError(f"faults[{i}]: {err}") from None
+        width, what = (plant.n_u, "input") if fault.kind in ACTUATOR_FAULTS else (plant.n_y, "output")
+        if fault.channel is not None:
+            require(
+                0 <= fault.channel < width,
+                f"faults[{i}].channel",
+                f"an {what} index in [0, {width - 1}] (kind {fault.kind})",
+                fault.channel,
+            )
+        if fault.envs is not None:
+            require(
+                all(0 <= e < n_envs for e in fault.envs),
+                f"faults[{i}].envs",
+                f"environment indices in [0, {n_envs - 1}] (the run has {n_envs})",
+                list(fault.envs),
+            )
     require(cfg.get("checkpoint_every", 0) >= 0, "checkpoint_every", "≥ 0", cfg.get("checkpoint_every"))
     grid = active_grid(cfg)
     for k, vals in grid.items():
@@ -404,6 +442,10 @@ def validate(cfg: dict, *, init_batch: bool = True) -> None:
             cfg["batch"],
         )
     require(cfg["logger"]["log_every"] >= 1, "logger.log_every", "≥ 1", cfg["logger"]["log_every"])
+    flush = cfg["logger"].get("flush_every")
+    require(flush is None or flush >= 1, "logger.flush_every", "≥ 1", flush)
+    threads = cfg.get("threads")
+    require(threads is None or threads >= 1, "threads", "≥ 1, or null for torch's default", threads)
     require(cfg["dtype"] in ("float64", "float32"), "dtype", "'float64' or 'float32'", cfg["dtype"])
     check_device(cfg["device"])
     operating_point(cfg, plant)
@@ -629,6 +671,7 @@ def run(
     (``overrides``: the command line's, for the HParams columns).
     """
     from .cli import Interrupted
+    from .sweep import resume_command
 
     plain = _plain(cfg)
     prior, wall0, ck = None, 0.0, None
@@ -658,8 +701,11 @@ def run(
         say(f"WARNING: {w}", err=True)
     log = plain["logger"]
     every = int(plain.get("checkpoint_every") or 0)
+    # a resume of a run that had finished writes its files again, but its TensorBoard run is
+    # complete: no second figures and HParams row
+    logged = ck is not None and sim.n >= steps and (out_dir / "metrics.json").is_file()
     tb = None
-    if log["tensorboard"]:
+    if log["tensorboard"] and not logged:
         from .tensorboard import RunLogger
 
         tb = RunLogger(
@@ -712,11 +758,29 @@ def run(
         name = signal.Signals(stop.signum).name
         msg = (
             f"{name}: stopped {plain['name']} at step {sim.n} of {steps}; its state and trajectory are in "
-            f"{out_dir / 'checkpoint.pt'}.\nresume with: python scripts/run.py resume={out_dir}"
+            f"{out_dir / 'checkpoint.pt'}.\nresume with: {resume_command(out_dir)}"
         )
         say(msg, echo=False)  # the caller shows it (the command line prints it and exits)
         raise Interrupted(msg)
-    if every:
+    with _StopOnSignal() as late:  # Ctrl-C while the products are written: they are completed first
+        metrics = _write_products(
+            plain, sim, traj, plant, reference, out_dir, steps, wall, tb, ref_warnings, overrides
+        )
+    (out_dir / "error.txt").unlink(missing_ok=True)  # an earlier failure of this run, now resumed
+    if late.signum is not None:
+        say(
+            f"{signal.Signals(late.signum).name}: arrived after the last step; the run's results are complete"
+        )
+    say(summary(metrics, out_dir))
+    return metrics
+
+
+def _write_products(
+    plain, sim, traj, plant, reference, out_dir, steps, wall, tb, ref_warnings, overrides
+) -> dict:
+    """The finished run's files (:func:`run`): checkpoint, metrics, trajectory, weights, figures,
+    TensorBoard's end; returns the metrics."""
+    if plain.get("checkpoint_every"):
         save_checkpoint(out_dir / "checkpoint.pt", plain, sim, traj, wall)
 
     t_grid = torch.arange(steps, dtype=torch.float64) * plant.T_s
@@ -758,7 +822,7 @@ def run(
     (out_dir / "config.json").write_text(json.dumps(plain, indent=2))
 
     figs = {}
-    if log["figures"]:
+    if plain["logger"]["figures"]:
         from ..figures import close_all, make_figures
 
         figs = make_figures(payload["traj"], payload["meta"], out_dir / "figures", title=figure_title(plain))
@@ -766,7 +830,6 @@ def run(
         tb.finish(metrics, plain, figs, last_step=steps - 1, overrides=overrides)
     if figs:
         close_all(figs)
-    say(summary(metrics, out_dir))
     return metrics
 
 

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import re
+import shlex
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +60,9 @@ def collect_runs(dirs: list[Path]) -> list[dict[str, Any]]:
                 lines = ef.read_text().splitlines()
                 first = lines[0] if lines else "error"
                 rows.append({"run": d.name, "dir": str(d), "overrides": _overrides(d), "status": first})
+            elif (d / "checkpoint.pt").is_file():  # stopped by Ctrl-C/SIGTERM (or killed) after a save
+                status = f"interrupted: {resume_command(d)}"
+                rows.append({"run": d.name, "dir": str(d), "overrides": _overrides(d), "status": status})
             continue
         m = json.loads(mf.read_text())
         flat = flatten_metrics({k: v for k, v in m.items() if isinstance(v, dict)})
@@ -113,12 +118,37 @@ class SweepSummaryCallback(Callback):
     row holds its error) and record how many failed in :data:`LAST_SWEEP`."""
 
     def on_multirun_end(self, config, **kwargs: Any) -> None:
-        sweep_dir = Path(config.hydra.sweep.dir)
-        dirs = sorted((p for p in sweep_dir.iterdir() if p.is_dir()), key=natural_key)
-        rows = collect_runs(dirs)
-        LAST_SWEEP.clear()
-        if rows:
-            csv_path, md_path = write_table(rows, sweep_dir / "summary")
-            failed = sum(r["status"] != "ok" for r in rows)
-            LAST_SWEEP.update(jobs=len(rows), failed=failed, summary=str(md_path))
-            print(f"sweep summary ({len(rows)} runs{f', {failed} failed' if failed else ''}): {md_path}")
+        write_summary(Path(config.hydra.sweep.dir))
+
+
+def write_summary(sweep_dir: Path) -> None:
+    """``summary.csv``/``summary.md`` of the job directories in ``sweep_dir`` so far (also when a
+    sweep is interrupted: its finished, failed and interrupted jobs), recorded in :data:`LAST_SWEEP`."""
+    dirs = sorted((p for p in sweep_dir.iterdir() if p.is_dir()), key=natural_key)
+    rows = collect_runs(dirs)
+    LAST_SWEEP.clear()
+    if rows:
+        csv_path, md_path = write_table(rows, sweep_dir / "summary")
+        failed = sum(r["status"] != "ok" for r in rows)
+        LAST_SWEEP.update(jobs=len(rows), failed=failed, summary=str(md_path))
+        print(f"sweep summary ({len(rows)} runs{f', {failed} failed' if failed else ''}): {md_path}")
+
+
+def resume_command(run_dir: str | Path) -> str:
+    """The shell command that resumes the run in ``run_dir``. A sweep job's directory name holds
+    ``=`` and ``,`` (``0_controller.horizon=3,case=noise``), which Hydra's override grammar reads
+    as syntax: such a path is quoted for Hydra, and the override for the shell."""
+    path = os.fspath(run_dir)
+    if re.fullmatch(r"[\w./~+-]+", path):
+        return f"python scripts/run.py resume={path}"
+    if not re.search(r"['\"$`\\]", path):
+        return f"python scripts/run.py \"resume='{path}'\""
+    return f"python scripts/run.py {shlex.quote(f'resume={_hydra_quoted(path)}')}"
+
+
+def _hydra_quoted(path: str) -> str:
+    """``path`` as a single-quoted value of Hydra's override grammar: a quote is escaped, and so
+    are the backslashes before a quote or at the end (the only ones the grammar reads)."""
+    body = re.sub(r"(\\*)'", lambda m: 2 * m.group(1) + "\\'", path)
+    body = re.sub(r"(\\+)$", lambda m: 2 * m.group(1), body)
+    return f"'{body}'"

@@ -20,7 +20,13 @@ def validate_pretrain(plain: dict) -> None:
 
     base = OmegaConf.to_container(OmegaConf.structured(RunConfig), resolve=True)
     run_like = {**base, **{k: plain[k] for k in ("plant", "case", "controller", "ekf", "estimator", "model")}}
-    run_like.update(seed=plain["seed"], dtype=plain["dtype"], device=plain["device"], batch=1)
+    run_like.update(
+        seed=plain["seed"],
+        dtype=plain["dtype"],
+        device=plain["device"],
+        batch=1,
+        threads=plain.get("threads"),
+    )
     import_plant_module(run_like)
     try:  # the reference is not used by pretraining: the plant's steady output stands in for it
         plant = make_plant(plain["plant"]["name"])

@@ -1,0 +1,140 @@
+"""Ctrl-C where a run is not between two steps: after the last step (while the results are
+written), in a sweep, and the resume command a sweep job's directory needs; a resume that
+rewrites a finished run's products and one that follows a failure."""
+
+from __future__ import annotations
+
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import rknn_torch.app.runner as runner_mod
+from rknn_torch.app.compose import compose_config
+from rknn_torch.app.runner import run
+from rknn_torch.app.sweep import resume_command
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "plain_run-1",
+        "0_controller.horizon=3,case=noise",
+        "a dir with spaces",
+        "it's $HOME",
+        'say "a\\b"',
+        "back\\'slash",
+        "end\\",
+    ],
+)
+def test_the_resume_command_gives_hydra_the_directory_as_it_is(tmp_path, name):
+    """The printed command, split as a shell splits it and parsed as Hydra parses it, names the
+    directory exactly (a sweep job's ``=`` and ``,`` are Hydra syntax unless quoted)."""
+    d = tmp_path / name
+    words = shlex.split(resume_command(d))
+    assert words[:2] == ["python", "scripts/run.py"] and len(words) == 3, words
+    (override,) = OverridesParser.create().parse_overrides([words[2]])
+    assert override.key_or_group == "resume" and override.value() == str(d)
+
+
+def test_ctrl_c_while_the_results_are_written_completes_them(tmp_path, monkeypatch):
+    """The signal arrives after the last step: the run's files are written in full (before, a raw
+    KeyboardInterrupt left the figures and run.log unwritten), and the run says so."""
+    original = runner_mod.save_controller
+
+    def signal_then_save(*a, **k):
+        os.kill(os.getpid(), signal.SIGINT)
+        return original(*a, **k)
+
+    monkeypatch.setattr(runner_mod, "save_controller", signal_then_save)
+    cfg = compose_config(["steps=8", "logger.tensorboard=false", "logger.progress=false"])
+    metrics = run(cfg, tmp_path, quiet=True)
+    assert metrics["steps"] == 8
+    for f in ("metrics.json", "trajectory.pt", "controller.pt", "config.json", "figures/outputs.png"):
+        assert (tmp_path / f).is_file(), f
+    log = (tmp_path / "run.log").read_text()
+    assert "SIGINT: arrived after the last step; the run's results are complete" in log
+
+
+def test_resuming_a_finished_run_logs_its_figures_and_hparams_once(tmp_path):
+    """Its files are written again; its TensorBoard run, complete, is left as it was (before, the
+    figures and the HParams row were logged a second time)."""
+    common = ["steps=6", "checkpoint_every=3", "logger.progress=false"]
+    run(compose_config(common), tmp_path, quiet=True)
+    events = {p: p.read_bytes() for p in (tmp_path / "tb").rglob("events.out.tfevents.*")}
+    (tmp_path / "error.txt").write_text("error: an earlier failure of this run\n")
+    run(compose_config([*common, f"resume={tmp_path}"]), tmp_path / "unused", quiet=True)
+    assert not (tmp_path / "error.txt").exists(), "the run succeeded: no error is left beside it"
+    after = {p: p.read_bytes() for p in (tmp_path / "tb").rglob("events.out.tfevents.*")}
+    assert after == events, "the resume wrote TensorBoard events"
+    images = 0
+    for path in after:
+        ea = EventAccumulator(str(path), size_guidance={"images": 0})
+        ea.Reload()
+        images += len(ea.Images("figures/outputs")) if "figures/outputs" in ea.Tags()["images"] else 0
+    assert images == 1, f"figures/outputs logged {images} times"
+
+
+def test_a_resume_into_another_directory_is_refused_before_hydra_writes_there(tmp_path):
+    run(compose_config(["steps=3", "logger=none"]), tmp_path / "done", quiet=True)
+    other = tmp_path / "other"
+    res = subprocess.run(
+        [sys.executable, "scripts/run.py", f"resume={tmp_path / 'done'}", f"hydra.run.dir={other}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.startswith("error: hydra.run.dir: a resumed run continues in its own directory")
+    assert not other.exists()
+
+
+@pytest.mark.slow  # ~40 s of subprocess runs (CI runs it)
+def test_ctrl_c_in_a_sweep_stops_it_writes_the_summary_and_the_printed_command_resumes(tmp_path):
+    """Job 0 is interrupted: the sweep does not go on to jobs 1 and 2 (before, Hydra's basic
+    launcher ran them and ended with a traceback and status 1), exits 130, its summary has the
+    interrupted job's row, and the resume command printed — a job directory holds ``=`` and
+    ``,`` — continues the job to its end."""
+    sweep = tmp_path / "sweep"
+    common = ["experiment=tts_noise_staircase", "steps=1500", "logger=none", "checkpoint_every=0"]
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "scripts/run.py",
+            "-m",
+            "controller.horizon=3,5,8",
+            *common,
+            f"hydra.sweep.dir={sweep}",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while not list(sweep.glob("0_*/run.log")) and time.time() < deadline:  # job 0 has started
+        time.sleep(0.05)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err, err
+    jobs = sorted(p.name for p in sweep.iterdir() if p.is_dir())
+    assert len(jobs) == 1 and jobs[0].startswith("0_") and "controller.horizon=3" in jobs[0], jobs
+    job = sweep / jobs[0]
+    hint = next(ln for ln in err.splitlines() if ln.startswith("resume with: "))[len("resume with: ") :]
+    assert hint == resume_command(job), hint
+    assert f"interrupted: {resume_command(job)}" in (sweep / "summary.md").read_text()
+    res = subprocess.run(shlex.split(hint), cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert (job / "metrics.json").is_file()
