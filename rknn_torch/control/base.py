@@ -357,14 +357,11 @@ class ControllerBase:
         reading without an observer), so that the law holds where it is instead of letting NaN
         into its error history (which would restart the network after
         ``lm.nonfinite_patience`` steps). A finite window is returned unchanged, bit for bit."""
-        pl = self.plant
-        if x_hat is not None:
-            here = pl.scale_y(self.model.plant.g(x_hat, u_prev_phys))
-        else:
-            here = pl.scale_y(y)
-        r0 = torch.where(torch.isfinite(r_s[:, 0]), r_s[:, 0], here)
-        self.ref_faults += (~finite_rows(r_s)).long()
-        return torch.where(torch.isfinite(r_s), r_s, r0.unsqueeze(1))
+        here = y if x_hat is None else self.model.plant.g(x_hat, u_prev_phys)
+        fin = torch.isfinite(r_s)
+        r0 = torch.where(fin[:, 0], r_s[:, 0], self.plant.scale_y(here))
+        self.ref_faults += fin.logical_not().any(dim=2).any(dim=1)
+        return torch.where(fin, r_s, r0.unsqueeze(1))
 
     def compile(self, **options: Any) -> ControllerBase:
         """Compile :meth:`_core` — observer, law and guard, one graph (``fullgraph=True``: a graph
