@@ -13,7 +13,7 @@ every range check, whether the object came from Python or from a YAML file.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -41,13 +41,14 @@ def per_input(value: float | Sequence[float] | None, n: int, key: str, default: 
         return [default] * n
     if isinstance(value, int | float):
         return [float(value)] * n
+    scalar = isinstance(value, str) or not isinstance(value, Iterable)  # '1e-2' is a number too
     try:
-        vals = [float(v) for v in (value if isinstance(value, list | tuple) else [value])]
+        vals = [float(v) for v in ([value] if scalar else value)]
     except (TypeError, ValueError):
         raise ConfigError(
             f"{key}: must be a number or a list of {n} numbers (one per input), got {value!r}"
         ) from None
-    if not isinstance(value, list | tuple):  # a string that float() reads ('1e-2')
+    if scalar:
         return [vals[0]] * n
     require(len(vals) == n, key, f"a number or a list of {n} values (one per input)", list(value))
     return vals

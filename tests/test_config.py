@@ -202,7 +202,11 @@ def test_a_bad_law_is_refused_naming_the_parameter(override, says):
         ),
         (
             ["faults=[{kind: nan, start: 1, envs: [2]}]", "batch=2"],
-            r"faults\[0\]\.envs: .*\[0, 1\] \(the run has 2\)",
+            r"faults\[0\]\.envs: must be environment ids of the run \(\[0, 1\]\), got \[2\]",
+        ),
+        (  # every grid point is environment 0: an id of 2 would never fire
+            ["faults=[{kind: nan, start: 1, envs: [2]}]", "grid.lam=[0.001,0.01,0.1]"],
+            r"faults\[0\]\.envs: must be environment ids of the run \(a grid run's, every point: \[0\]\)",
         ),
         (["ekf.r_std=[1e-3,0]"], r"ekf\.r_std: must be > 0 \(R must be positive definite\)"),
         (["ekf.r_floor=0"], r"ekf\.r_floor: must be > 0 where an output has no measurement noise"),
@@ -221,6 +225,26 @@ def test_a_bad_law_is_refused_naming_the_parameter(override, says):
 def test_a_value_the_run_would_fail_on_is_refused_before_it(overrides, says):
     with pytest.raises(ConfigError, match=says):
         validate(compose_config([*overrides, "logger=none"]))
+
+
+def test_a_per_input_setting_takes_any_sequence_of_numbers():
+    import numpy as np
+    from omegaconf import OmegaConf
+
+    from rknn_torch.config import per_input
+
+    for value in (
+        [0.1, 0.2],
+        (0.1, 0.2),
+        np.array([0.1, 0.2]),
+        torch.tensor([0.1, 0.2]),
+        OmegaConf.create([0.1, 0.2]),
+    ):
+        assert per_input(value, 2, "controller.lam", 1e-2) == pytest.approx([0.1, 0.2]), type(value)
+    assert per_input(0.3, 2, "controller.lam", 1e-2) == [0.3, 0.3]
+    assert per_input("0.3", 2, "controller.lam", 1e-2) == [0.3, 0.3]
+    with pytest.raises(ConfigError, match="controller.lam: must be a number or a list of 2 numbers"):
+        per_input({"a": 1}, 2, "controller.lam", 1e-2)
 
 
 def test_the_checks_leave_what_is_valid_alone():

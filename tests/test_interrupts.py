@@ -17,6 +17,7 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import rknn_torch.app.runner as runner_mod
+from rknn_torch.app.cli import Interrupted
 from rknn_torch.app.compose import compose_config
 from rknn_torch.app.runner import run
 from rknn_torch.app.sweep import resume_command
@@ -34,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
         'say "a\\b"',
         "back\\'slash",
         "end\\",
+        "home~run",
     ],
 )
 def test_the_resume_command_gives_hydra_the_directory_as_it_is(tmp_path, name):
@@ -46,9 +48,10 @@ def test_the_resume_command_gives_hydra_the_directory_as_it_is(tmp_path, name):
     assert override.key_or_group == "resume" and override.value() == str(d)
 
 
-def test_ctrl_c_while_the_results_are_written_completes_them(tmp_path, monkeypatch):
+def test_ctrl_c_while_the_results_are_written_completes_them_then_stops(tmp_path, monkeypatch):
     """The signal arrives after the last step: the run's files are written in full (before, a raw
-    KeyboardInterrupt left the figures and run.log unwritten), and the run says so."""
+    KeyboardInterrupt left the figures and run.log unwritten), and then it stops as a Ctrl-C
+    does, so that a sweep does not start its next job."""
     original = runner_mod.save_controller
 
     def signal_then_save(*a, **k):
@@ -57,12 +60,53 @@ def test_ctrl_c_while_the_results_are_written_completes_them(tmp_path, monkeypat
 
     monkeypatch.setattr(runner_mod, "save_controller", signal_then_save)
     cfg = compose_config(["steps=8", "logger.tensorboard=false", "logger.progress=false"])
-    metrics = run(cfg, tmp_path, quiet=True)
-    assert metrics["steps"] == 8
+    with pytest.raises(
+        Interrupted, match="SIGINT: arrived after the last step; the run's results are complete"
+    ):
+        run(cfg, tmp_path, quiet=True)
     for f in ("metrics.json", "trajectory.pt", "controller.pt", "config.json", "figures/outputs.png"):
         assert (tmp_path / f).is_file(), f
     log = (tmp_path / "run.log").read_text()
-    assert "SIGINT: arrived after the last step; the run's results are complete" in log
+    assert "run three_tank_nominal_staircase: 8 steps" in log and "arrived after the last step" in log
+
+
+def test_a_late_ctrl_c_in_a_sweep_stops_it_after_that_job(tmp_path):
+    """The sweep's first job is signalled while it writes its results (a sitecustomize hook in
+    the subprocess): it completes, the second job does not start, the command exits 130."""
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(
+        "import os, signal\n"
+        "import rknn_torch.app.runner as r\n"
+        "_orig = r.save_controller\n"
+        "def _late(*a, **k):\n"
+        "    os.kill(os.getpid(), signal.SIGINT)\n"
+        "    return _orig(*a, **k)\n"
+        "r.save_controller = _late\n"
+    )
+    sweep = tmp_path / "sweep"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(hook), os.environ.get("PYTHONPATH", "")])}
+    res = subprocess.run(
+        [
+            sys.executable,
+            "scripts/run.py",
+            "-m",
+            "seed=0,1",
+            "steps=4",
+            "logger=none",
+            f"hydra.sweep.dir={sweep}",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert res.returncode == 130, res.stderr
+    assert "Traceback" not in res.stderr, res.stderr
+    jobs = sorted(p.name for p in sweep.iterdir() if p.is_dir())
+    assert len(jobs) == 1 and (sweep / jobs[0] / "metrics.json").is_file(), jobs
+    assert "1 runs" in res.stdout and "interrupted" not in (sweep / "summary.md").read_text()
 
 
 def test_resuming_a_finished_run_logs_its_figures_and_hparams_once(tmp_path):

@@ -43,7 +43,8 @@ _PASS_THROUGH = (
 
 
 class Interrupted(Exception):
-    """A run stopped by SIGINT/SIGTERM after saving its state (the message says how to resume)."""
+    """A run stopped by SIGINT/SIGTERM after saving its state (the message says how to resume),
+    or one the signal reached after its last step, whose results are complete."""
 
 
 class SweepInterrupted(KeyboardInterrupt):
@@ -214,11 +215,10 @@ def main(
     except KeyboardInterrupt:  # a second Ctrl-C (at once), or a launcher's worker pool
         if debug:
             raise
-        print(
-            "error: interrupted at once; a run's checkpoint.pt, where it has one, resumes it "
-            "(python scripts/run.py resume=<run dir>)",
-            file=sys.stderr,
-        )
+        hint = ""
+        if config_name == "config":
+            hint = "; a run's checkpoint.pt, where it has one, resumes it (python scripts/run.py resume=<run dir>)"
+        print(f"error: interrupted at once{hint}", file=sys.stderr)
         sys.exit(130)
     except USER_ERRORS as err:
         if debug:

@@ -398,29 +398,6 @@ def validate(cfg: dict, *, init_batch: bool = True) -> None:
     steps = cfg["steps"] if cfg["steps"] is not None else cfg["reference"]["steps"]
     require(steps >= 1, "steps", "≥ 1", steps)
     require(cfg["batch"] >= 1, "batch", "≥ 1", cfg["batch"])
-    from ..sim.faults import ACTUATOR_FAULTS, Fault
-
-    n_envs = batch_and_envs(cfg)[0] if active_grid(cfg) else cfg["batch"]
-    for i, f in enumerate(cfg.get("faults") or []):
-        try:
-            fault = Fault(**f)
-        except (TypeError, ValueError) as err:
-            raise ConfigError(f"faults[{i}]: {err}") from None
-        width, what = (plant.n_u, "input") if fault.kind in ACTUATOR_FAULTS else (plant.n_y, "output")
-        if fault.channel is not None:
-            require(
-                0 <= fault.channel < width,
-                f"faults[{i}].channel",
-                f"an {what} index in [0, {width - 1}] (kind {fault.kind})",
-                fault.channel,
-            )
-        if fault.envs is not None:
-            require(
-                all(0 <= e < n_envs for e in fault.envs),
-                f"faults[{i}].envs",
-                f"environment indices in [0, {n_envs - 1}] (the run has {n_envs})",
-                list(fault.envs),
-            )
     require(cfg.get("checkpoint_every", 0) >= 0, "checkpoint_every", "≥ 0", cfg.get("checkpoint_every"))
     grid = active_grid(cfg)
     for k, vals in grid.items():
@@ -441,6 +418,31 @@ def validate(cfg: dict, *, init_batch: bool = True) -> None:
             "1 when a grid is given (one environment per grid point)",
             cfg["batch"],
         )
+    from ..sim.faults import ACTUATOR_FAULTS, Fault
+
+    B, env_ids, _ = batch_and_envs(cfg)  # a grid's environments all have id 0 (one noise stream)
+    ids = sorted(set(env_ids.tolist())) if env_ids is not None else list(range(B))
+    for i, f in enumerate(cfg.get("faults") or []):
+        try:
+            fault = Fault(**f)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"faults[{i}]: {err}") from None
+        width, what = (plant.n_u, "input") if fault.kind in ACTUATOR_FAULTS else (plant.n_y, "output")
+        if fault.channel is not None:
+            require(
+                0 <= fault.channel < width,
+                f"faults[{i}].channel",
+                f"an {what} index in [0, {width - 1}] (kind {fault.kind})",
+                fault.channel,
+            )
+        if fault.envs is not None:
+            has = f"a grid run's, every point: {ids}" if env_ids is not None else f"[0, {B - 1}]"
+            require(
+                all(e in ids for e in fault.envs),
+                f"faults[{i}].envs",
+                f"environment ids of the run ({has})",
+                list(fault.envs),
+            )
     require(cfg["logger"]["log_every"] >= 1, "logger.log_every", "≥ 1", cfg["logger"]["log_every"])
     flush = cfg["logger"].get("flush_every")
     require(flush is None or flush >= 1, "logger.flush_every", "≥ 1", flush)
@@ -767,11 +769,12 @@ def run(
             plain, sim, traj, plant, reference, out_dir, steps, wall, tb, ref_warnings, overrides
         )
     (out_dir / "error.txt").unlink(missing_ok=True)  # an earlier failure of this run, now resumed
-    if late.signum is not None:
-        say(
-            f"{signal.Signals(late.signum).name}: arrived after the last step; the run's results are complete"
-        )
     say(summary(metrics, out_dir))
+    signum = late.signum if late.signum is not None else stop.signum  # in the last step, or after it
+    if signum is not None:  # the run is complete, but a sweep must not start its next job
+        msg = f"{signal.Signals(signum).name}: arrived after the last step; the run's results are complete"
+        say(msg, echo=False)
+        raise Interrupted(msg)
     return metrics
 
 

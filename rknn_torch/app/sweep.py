@@ -129,9 +129,11 @@ def write_summary(sweep_dir: Path) -> None:
     LAST_SWEEP.clear()
     if rows:
         csv_path, md_path = write_table(rows, sweep_dir / "summary")
-        failed = sum(r["status"] != "ok" for r in rows)
+        stopped = sum(r["status"].startswith("interrupted") for r in rows)
+        failed = sum(r["status"] != "ok" for r in rows) - stopped
         LAST_SWEEP.update(jobs=len(rows), failed=failed, summary=str(md_path))
-        print(f"sweep summary ({len(rows)} runs{f', {failed} failed' if failed else ''}): {md_path}")
+        notes = (f", {failed} failed" if failed else "") + (f", {stopped} interrupted" if stopped else "")
+        print(f"sweep summary ({len(rows)} runs{notes}): {md_path}")
 
 
 def resume_command(run_dir: str | Path) -> str:
@@ -139,7 +141,7 @@ def resume_command(run_dir: str | Path) -> str:
     ``=`` and ``,`` (``0_controller.horizon=3,case=noise``), which Hydra's override grammar reads
     as syntax: such a path is quoted for Hydra, and the override for the shell."""
     path = os.fspath(run_dir)
-    if re.fullmatch(r"[\w./~+-]+", path):
+    if re.fullmatch(r"[\w./+-]+", path):  # not ~: Hydra's grammar reads it
         return f"python scripts/run.py resume={path}"
     if not re.search(r"['\"$`\\]", path):
         return f"python scripts/run.py \"resume='{path}'\""
