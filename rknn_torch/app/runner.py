@@ -668,7 +668,8 @@ def run(
     continues such a run in its own directory, with its saved configuration, and gives exactly
     the trajectory and metrics of the uninterrupted run. SIGINT/SIGTERM (Ctrl-C) stops between two
     steps, saves ``checkpoint.pt`` with the trajectory so far and raises
-    :class:`~rknn_torch.app.cli.Interrupted` with the ``resume=`` command. Everything printed is
+    :class:`~rknn_torch.app.cli.Interrupted` with the ``resume=`` command; during the last step or
+    while the results are written, it lets them be completed and then raises it. Everything printed is
     also appended to ``run.log``; TensorBoard's scalars are written as the run goes
     (``overrides``: the command line's, for the HParams columns).
     """
