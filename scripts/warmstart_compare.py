@@ -678,10 +678,11 @@ def main(argv: list[str] | None = None) -> int:
     # before any pretraining or comparison: the arguments, the checkpoints' plants, every run's
     # configuration and the pretraining's
     ckpts = parse_checkpoints(ap, args.checkpoint, args.plants)
-    if args.pretrain and all(name in ckpts for name in args.plants):
-        ap.error(
-            f"--pretrain {' '.join(args.pretrain)}: nothing is pretrained, every plant of --plants "
-            "has a --checkpoint"
+    if args.pretrain and all(name in ckpts for name in args.plants):  # said, not refused: harmless
+        print(
+            f"note: --pretrain {' '.join(args.pretrain)} is not used: every plant of --plants has a "
+            "--checkpoint",
+            file=sys.stderr,
         )
     check_arguments(ap, args.plants, args.experiments, args.out, list(ckpts.values()))
     for name, path in ckpts.items():

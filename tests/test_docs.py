@@ -108,7 +108,8 @@ def short(cmd: str, tmp: Path) -> list[str]:
         if not any(a.startswith("resume=") for a in rest):
             rest += ["steps=5"]
         key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
-        if not any(a.startswith(key) for a in rest):
+        resumed = not multirun and any(a.startswith("resume=") for a in rest)  # writes into its own
+        if not resumed and not any(a.startswith(key) for a in rest):
             rest += [f"{key}={tmp / 'out'}"]
     elif script == "scripts/pretrain.py":
         rest += [*TINY_PRETRAIN, f"hydra.run.dir={tmp / 'out'}"]

@@ -224,12 +224,15 @@ def test_a_plant_given_two_checkpoints_is_refused(checkpoints, no_work, capsys):
     ), err
 
 
-def test_pretrain_overrides_with_nothing_to_pretrain_are_refused(checkpoints, no_work, capsys):
-    """Every plant has a checkpoint: the --pretrain overrides would be ignored."""
+def test_pretrain_overrides_with_nothing_to_pretrain_are_named_as_unused(checkpoints, no_work, capsys):
+    """Every plant has a checkpoint: the --pretrain overrides are said to be unused (before, they
+    were ignored without a word) before the comparison starts, which ``no_work`` stops here."""
     argv = [*warm(checkpoints), "--pretrain", "pretrain.steps=50", *FAST["warmstart_compare"]]
-    err = refused("warmstart_compare", argv, capsys)
-    assert err.endswith(
-        "error: --pretrain pretrain.steps=50: nothing is pretrained, every plant of --plants has a --checkpoint"
+    with pytest.raises(pytest.fail.Exception, match="the work started"):
+        wc.main(argv)
+    err = capsys.readouterr().err
+    assert (
+        "note: --pretrain pretrain.steps=50 is not used: every plant of --plants has a --checkpoint" in err
     ), err
 
 
