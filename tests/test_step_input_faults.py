@@ -138,3 +138,22 @@ def test_a_state_saved_before_the_reference_counter_loads_with_it_at_zero():
     b.load_state_dict(state)
     assert b.counters()["reference_faults"].tolist() == [0, 0]
     torch.testing.assert_close(a.step(Y, R), b.step(Y, R), rtol=0, atol=0)
+
+
+def test_a_warm_start_of_the_wrong_shape_or_dtype_is_refused_though_the_controller_has_none_yet():
+    cfg = rk.RKNNConfig(controller=rk.ControllerConfig(terminal_weight=1.0))
+    a = rk.RKNNController("three_tank", cfg, batch=2)
+    for _ in range(2):
+        a.step(Y, R)
+    b = rk.RKNNController("three_tank", cfg, batch=2)
+    assert b.x_ss is None  # nothing to compare a loaded one with but the expected shape
+    for bad, what in (
+        (a.x_ss[:1], r"controller.x_ss expected shape \(2, 3\), got \(1, 3\)"),
+        (a.x_ss.float(), r"controller.x_ss expected dtype torch.float64, got torch.float32"),
+        ("x", r"controller.x_ss expected shape \(2, 3\), got str"),
+    ):
+        state = a.state_dict()
+        state["x_ss"] = bad
+        with pytest.raises(ValueError, match=what):
+            b.load_state_dict(state)
+        assert b.x_ss is None and int(b.n) == 0  # refused whole: nothing half-loaded

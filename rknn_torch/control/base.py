@@ -426,15 +426,24 @@ class ControllerBase:
             out.update(self.observer.counters())
         return out
 
-    _STATE: tuple[str, ...] = ("n", "u_prev", "nonfinite", "meas_faults")
+    _STATE: tuple[str, ...] = ("n", "u_prev", "nonfinite", "meas_faults", "ref_faults")
     """Attributes :meth:`state_dict` saves; a subclass extends the tuple with its own."""
     _FINITE: tuple[str, ...] = ("u_prev",)
     """Those of :attr:`_STATE` a step never lets become non-finite: a state with NaN there is refused."""
 
+    def _state_defaults(self) -> dict[str, Callable[[], object]]:
+        """Those of :attr:`_STATE` kept since an earlier version, with the value a state saved
+        before gets (its factory); a subclass adds its own."""
+        return {"ref_faults": lambda: torch.zeros_like(self.meas_faults)}  # counted since: 0
+
+    def _state_templates(self) -> dict[str, torch.Tensor]:
+        """The shape, dtype and device (as a tensor) of those of :attr:`_STATE` that may be
+        ``None`` here, so that a loaded one is checked all the same; a subclass adds its own."""
+        return {}
+
     def state_dict(self) -> dict:
         """Everything the next step depends on (tensors cloned)."""
         out = {a: _clone(getattr(self, a)) for a in self._STATE}
-        out["ref_faults"] = self.ref_faults.clone()
         if self.observer is not None:
             out["observer"] = self.observer.state_dict()
         return out
@@ -451,12 +460,15 @@ class ControllerBase:
             raise
 
     def _load_state(self, state: dict) -> None:
-        load_attrs(self, state, self._STATE, "controller", finite=self._FINITE)
-        # counted since this version; a state saved before holds none: 0
-        if state.get("ref_faults") is None:
-            self.ref_faults = torch.zeros_like(self.meas_faults)
-        else:
-            load_attrs(self, state, ("ref_faults",), "controller")
+        load_attrs(
+            self,
+            state,
+            self._STATE,
+            "controller",
+            finite=self._FINITE,
+            optional=self._state_defaults(),
+            like=self._state_templates(),
+        )
         if self.observer is not None:
             if "observer" not in state:
                 raise ValueError("controller state: no 'observer' section")

@@ -29,7 +29,7 @@ the EKF predict only and freezes the LM for that step (counted in ``measurement_
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 
@@ -186,8 +186,17 @@ class RKNNController(ControllerBase):
         "u_good",
         "nonfinite_run",
         "recoveries",
+        "x_ss",  # the terminal rows' Newton starts from it (controller.terminal_weight > 0; else None)
     )
     _FINITE = (*ControllerBase._FINITE, "u_net", "theta", "theta_init", "u_good")
+
+    def _state_defaults(self) -> dict[str, Callable[[], object]]:
+        # x_ss, absent from a state saved before it was kept: None, from which the Newton starts at x̂
+        return {**super()._state_defaults(), "x_ss": lambda: None}
+
+    def _state_templates(self) -> dict[str, torch.Tensor]:
+        x_ss = torch.empty(self.batch, self.model.plant.n_x, dtype=self.theta.dtype, device=self.device)
+        return {**super()._state_templates(), "x_ss": x_ss}
 
     # ---- weights: warm start and checkpoint ---------------------------------------------------
     def load_weights(self, path) -> None:
@@ -565,8 +574,6 @@ class RKNNController(ControllerBase):
         out["lm_state"] = {a: getattr(self.lm_state, a).clone() for a in self._lm_state_names}
         if self.retarget is not None:
             out["retarget"] = self.retarget.state_dict()
-        # the terminal rows' Newton starts from it (controller.terminal_weight > 0; else None)
-        out["x_ss"] = None if self.x_ss is None else self.x_ss.clone()
         return out
 
     def _load_state(self, state: dict) -> None:
@@ -578,22 +585,3 @@ class RKNNController(ControllerBase):
             if "retarget" not in state:
                 raise ValueError("controller state: no 'retarget' section")
             self.retarget.load_state_dict(state["retarget"])
-        # absent from a state saved before it was kept: None, from which the Newton starts at x̂
-        x_ss = state.get("x_ss")
-        if x_ss is not None:
-            want = (self.batch, self.model.plant.n_x)
-            if (
-                not isinstance(x_ss, torch.Tensor)
-                or tuple(x_ss.shape) != want
-                or x_ss.dtype != self.theta.dtype
-            ):
-                got = (
-                    f"{tuple(x_ss.shape)} {x_ss.dtype}"
-                    if isinstance(x_ss, torch.Tensor)
-                    else type(x_ss).__name__
-                )
-                raise ValueError(
-                    f"controller state: x_ss expected shape {want} of {self.theta.dtype}, got {got}"
-                )
-            x_ss = x_ss.to(self.device).clone()
-        self.x_ss = x_ss

@@ -19,7 +19,7 @@ kept inside the plant's physical state bounds (``clip_state``); an innovation ga
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import torch
 
@@ -209,7 +209,13 @@ def _cloned(d):
 
 
 def load_attrs(
-    obj: object, state: dict, names: Sequence[str], where: str, finite: Sequence[str] = ()
+    obj: object,
+    state: dict,
+    names: Sequence[str],
+    where: str,
+    finite: Sequence[str] = (),
+    optional: Mapping[str, Callable[[], object]] | None = None,
+    like: Mapping[str, torch.Tensor] | None = None,
 ) -> None:
     """Set ``obj.<name> = state[name]`` for each name; ``ValueError`` naming a missing entry, a
     shape or dtype that differs from the current one (a checkpoint of another batch, plant or
@@ -217,12 +223,21 @@ def load_attrs(
     non-finite, so such a state was not saved by a controller). ``None`` is
     accepted for a tensor attribute: it is what a controller that has not stepped yet saves (the
     EKF's last input), so that state must load back. Every entry is checked before any is set,
-    so a refused state leaves ``obj`` as it was."""
+    so a refused state leaves ``obj`` as it was.
+
+    ``optional`` maps the names a state saved by an earlier version lacks (kept since) to the
+    factory of their value then; an entry absent or ``None`` gets it. ``like`` gives the tensor
+    whose shape, dtype and device an entry must have where the attribute itself may be ``None``
+    (a warm start not made yet)."""
+    optional, like = optional or {}, like or {}
     new_values = {}
     for a in names:
+        if a in optional and state.get(a) is None:
+            new_values[a] = optional[a]()
+            continue
         if a not in state:
             raise ValueError(f"controller state: no {where}.{a}")
-        cur, new = getattr(obj, a), state[a]
+        cur, new = like.get(a, getattr(obj, a)), state[a]
         if isinstance(cur, torch.Tensor) and new is not None:
             if not isinstance(new, torch.Tensor) or new.shape != cur.shape:
                 got = tuple(new.shape) if isinstance(new, torch.Tensor) else type(new).__name__
