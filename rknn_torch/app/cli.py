@@ -187,12 +187,13 @@ def main(
         sys.argv.remove("--debug")
     resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
     run_dirs = [a.split("=", 1)[1] for a in argv if a.startswith("hydra.run.dir=")]
-    if resume and not any(a in _HYDRA_FLAGS for a in argv) and not run_dirs:
+    single_resume = bool(resume) and not any(a in _HYDRA_FLAGS for a in argv)
+    if single_resume and not run_dirs:
         # a resumed run continues in its own directory; Hydra writes no second .hydra/ there
         sys.argv += [f"hydra.run.dir={resume[0]}", "hydra.output_subdir=null"]
     try:
         preflight(argv, config_name, check)
-        if resume and run_dirs and not any(a in _HYDRA_FLAGS for a in argv):
+        if single_resume and run_dirs:
             raise ConfigError(
                 f"hydra.run.dir: a resumed run continues in its own directory ({resume[0]}); "
                 "leave hydra.run.dir out"

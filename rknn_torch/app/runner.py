@@ -21,7 +21,7 @@ import time
 import typing
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -41,11 +41,15 @@ from ..config import (
     warm_stall_rest_du,
 )
 from ..control import GRID_KEYS, OPERATIONS, Controller
+from ..estimation.observer import measurement_std
 from ..plants import PLANTS, Plant, make_plant
 from ..scenarios.cases import Case, ParameterLaw
-from ..scenarios.references import make_reference
+from ..scenarios.references import Constant, Sinusoid, Staircase, make_reference
 from ..sim import Simulation, Trajectory, compute_metrics, flatten_metrics, slice_trajectory
 from ..sim.trajectory import RECORDED
+
+if TYPE_CHECKING:
+    from .tensorboard import RunLogger
 
 
 def _plain(cfg: Any) -> dict:
@@ -376,9 +380,8 @@ def validate(cfg: dict, *, init_batch: bool = True) -> None:
     build_case(case)
     ec = cfg["ekf"]
     if ec["r_std"] is None:  # the observer's R: the case's noise, floored (it must be positive definite)
-        noise = list(ns) or [0.0] * plant.n_y
         require(
-            all(max(s, ec["r_floor"] * ys) > 0 for s, ys in zip(noise, plant.y_scale, strict=True)),
+            bool((measurement_std(None, ec["r_floor"], ns, plant.y_scale) > 0).all()),
             "ekf.r_floor",
             "> 0 where an output has no measurement noise (R = 0 is not positive definite)",
             ec["r_floor"],
@@ -428,13 +431,12 @@ def validate(cfg: dict, *, init_batch: bool = True) -> None:
         except (TypeError, ValueError) as err:
             raise ConfigError(f"faults[{i}]: {err}") from None
         width, what = (plant.n_u, "input") if fault.kind in ACTUATOR_FAULTS else (plant.n_y, "output")
-        if fault.channel is not None:
-            require(
-                0 <= fault.channel < width,
-                f"faults[{i}].channel",
-                f"an {what} index in [0, {width - 1}] (kind {fault.kind})",
-                fault.channel,
-            )
+        require(
+            fault.fits(width),
+            f"faults[{i}].channel",
+            f"an {what} index in [0, {width - 1}] (kind {fault.kind})",
+            fault.channel,
+        )
         if fault.envs is not None:
             has = f"a grid run's, every point: {ids}" if env_ids is not None else f"[0, {B - 1}]"
             require(
@@ -767,7 +769,17 @@ def run(
         raise Interrupted(msg)
     with _StopOnSignal() as late:  # Ctrl-C while the products are written: they are completed first
         metrics = _write_products(
-            plain, sim, traj, plant, reference, out_dir, steps, wall, tb, ref_warnings, overrides
+            plain,
+            sim,
+            traj,
+            out_dir,
+            plant=plant,
+            reference=reference,
+            steps=steps,
+            wall=wall,
+            tb=tb,
+            ref_warnings=ref_warnings,
+            overrides=overrides,
         )
     (out_dir / "error.txt").unlink(missing_ok=True)  # an earlier failure of this run, now resumed
     say(summary(metrics, out_dir))
@@ -780,10 +792,24 @@ def run(
 
 
 def _write_products(
-    plain, sim, traj, plant, reference, out_dir, steps, wall, tb, ref_warnings, overrides
+    plain: dict,
+    sim: Simulation,
+    traj: Trajectory,
+    out_dir: Path,
+    *,
+    plant: Plant,
+    reference: Constant | Staircase | Sinusoid,
+    steps: int,
+    wall: float,
+    tb: RunLogger | None,
+    ref_warnings: list[str],
+    overrides: list[str] | None,
 ) -> dict:
-    """The finished run's files (:func:`run`): checkpoint, metrics, trajectory, weights, figures,
-    TensorBoard's end; returns the metrics."""
+    """The finished run's files (:func:`run`) in ``out_dir``: checkpoint, metrics, trajectory,
+    weights, figures, TensorBoard's end (``tb``, None without a logger); returns the metrics.
+    ``reference`` gives the set-point stretches the metrics are taken over, ``wall`` the run's
+    seconds, ``ref_warnings`` the reference's warnings and ``overrides`` the command line's
+    overrides (TensorBoard's HParams row)."""
     if plain.get("checkpoint_every"):
         save_checkpoint(out_dir / "checkpoint.pt", plain, sim, traj, wall)
 

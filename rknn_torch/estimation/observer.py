@@ -47,6 +47,21 @@ _EKF_FINITE = _EKF_STATE[:6]  # the belief: the filter never lets it become non-
 _ESTIMATOR_STATE = ("p", "skipped_updates")
 
 
+def measurement_std(
+    r_std: Sequence[float] | None,
+    r_floor: float,
+    noise_std: Sequence[float] | None,
+    y_scale: Sequence[float],
+    dtype: torch.dtype = torch.float64,
+) -> torch.Tensor:
+    """The EKF's measurement σ_r ``(Q,)`` (physical; R = diag(σ_r²)): ``ekf.r_std`` where given,
+    else the expected sensor noise ``noise_std`` (none: 0) floored at ``r_floor``·y_scale."""
+    if r_std is not None:
+        return torch.tensor(r_std, dtype=dtype)
+    noise = torch.tensor(list(noise_std or ()) or [0.0] * len(y_scale), dtype=dtype)
+    return torch.maximum(noise, r_floor * torch.tensor(y_scale, dtype=dtype))
+
+
 class Observer:
     """RK-EKF + RK parameter estimator over B environments (see the module docstring).
 
@@ -88,11 +103,7 @@ class Observer:
             ys = torch.tensor(base.y_scale, dtype=dt)
             self.q_std = torch.cat([self.q_std, ekf.disturbance_std * ys])
             self.p0_std = torch.cat([self.p0_std, 10.0 * ekf.disturbance_std * ys])
-        if ekf.r_std is not None:
-            self.r_std = torch.tensor(ekf.r_std, dtype=dt)
-        else:
-            noise = torch.tensor(list(noise_std or ()) or [0.0] * pl.n_y, dtype=dt)
-            self.r_std = torch.maximum(noise, ekf.r_floor * torch.tensor(pl.y_scale, dtype=dt))
+        self.r_std = measurement_std(ekf.r_std, ekf.r_floor, noise_std, pl.y_scale, dt)
         self.x0_error = (
             torch.tensor(ekf.x0_error, dtype=dt, device=device) if ekf.x0_error is not None else 0.0
         )

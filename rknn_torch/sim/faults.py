@@ -49,15 +49,20 @@ class Fault:
     def active(self, n: int) -> bool:
         return self.start <= n < self.start + self.length
 
+    def fits(self, width: int) -> bool:
+        """Whether the channel (None: every one) is one of ``width`` (the plant's inputs for an
+        actuator fault, its outputs for a measurement fault)."""
+        return self.channel is None or 0 <= self.channel < width
+
     def mask(self, env_ids: torch.Tensor, width: int) -> torch.Tensor:
         """``(B, width)`` bool: which entries the fault hits."""
         rows = torch.ones_like(env_ids, dtype=torch.bool)
         if self.envs is not None:
             rows = torch.isin(env_ids, torch.tensor(self.envs, device=env_ids.device))
         cols = torch.ones(width, dtype=torch.bool, device=env_ids.device)
+        if not self.fits(width):
+            raise ValueError(f"fault {self.kind}: channel {self.channel} out of range 0..{width - 1}")
         if self.channel is not None:
-            if not 0 <= self.channel < width:
-                raise ValueError(f"fault {self.kind}: channel {self.channel} out of range 0..{width - 1}")
             cols = torch.zeros_like(cols)
             cols[self.channel] = True
         return rows.unsqueeze(1) & cols.unsqueeze(0)
