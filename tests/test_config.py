@@ -181,6 +181,7 @@ def test_a_law_for_any_parameter_can_be_added_on_the_command_line():
         ("+case.param_laws.nope={offset:1}", r"case\.param_laws\.nope: must be one of \['az13'"),
         ("+case.param_laws.az32={offset:1,kind:zigzag}", r"case\.param_laws\.az32: .*kind must be one of"),
         ("+case.param_laws.az32={offst:1}", r"case\.param_laws\.az32: .*offst"),
+        ("+case.param_laws.az13=0.5", r"case\.param_laws\.az13: must be a law, a mapping of \['offset'"),
     ],
 )
 def test_a_bad_law_is_refused_naming_the_parameter(override, says):

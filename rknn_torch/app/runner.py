@@ -19,6 +19,7 @@ import sys
 import threading
 import time
 import typing
+from collections.abc import Mapping
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -98,6 +99,13 @@ def build_case(case: dict) -> Case:
     """The :class:`~rknn_torch.scenarios.Case` of a plain ``case`` section."""
     laws = {}
     for n, law in case["param_laws"].items():
+        fields = [f.name for f in dataclasses.fields(ParameterLaw)]
+        require(
+            isinstance(law, Mapping),
+            f"case.param_laws.{n}",
+            f"a law, a mapping of {fields} (e.g. {{offset: 0.5}} for a constant)",
+            law,
+        )
         try:
             laws[n] = ParameterLaw(**law)
         except (TypeError, ValueError) as err:
