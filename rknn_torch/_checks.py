@@ -12,6 +12,12 @@ from collections.abc import Sequence
 import torch
 
 
+def as_names(value: str | Sequence[str]) -> tuple[str, ...]:
+    """Parameter names as a tuple: one name (``"az13"``, as ``case.estimate=az13`` gives it) or a
+    sequence of them; a lone string is one name, not its letters."""
+    return (value,) if isinstance(value, str) else tuple(value)
+
+
 def check_shape(name: str, t: torch.Tensor, expected: Sequence[int | str | None]) -> None:
     """Raise ``ValueError`` unless ``t.shape`` matches ``expected``.
 

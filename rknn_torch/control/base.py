@@ -21,7 +21,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from .._checks import check_shape
+from .._checks import as_names, check_shape
 from ..clock import clock
 from ..compile_options import compile_graph, fresh_method, warn_compile_failed
 from ..config import ConfigError, RKNNConfig, model_substeps, resolve_dtype
@@ -168,8 +168,7 @@ class ControllerBase:
         device: str | torch.device = "cpu",
     ) -> None:
         self.plant = pl = make_plant(plant) if isinstance(plant, str) else plant
-        if isinstance(estimate, str):  # one name, not its letters
-            estimate = (estimate,)
+        estimate = as_names(estimate)
         self.config = cfg = config if config is not None else RKNNConfig()
         cfg.validate(pl)
         if int(batch) < 1:

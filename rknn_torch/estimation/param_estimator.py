@@ -55,7 +55,7 @@ from collections.abc import Sequence
 
 import torch
 
-from .._checks import check_float, check_shape
+from .._checks import as_names, check_float, check_shape
 from ..jacobians import check_method, param_jacobian
 from ..model import RKModel
 
@@ -98,7 +98,7 @@ class RKParameterEstimator:
         self.derivatives = derivatives
         self.model = model
         plant = self.plant = model.plant
-        names = (names,) if isinstance(names, str) else tuple(names)
+        names = as_names(names)
         if not names:
             raise ValueError("names: give at least one parameter to estimate")
         if len(set(names)) != len(names):

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .._checks import as_names
 from ..plants.base import Plant
 
 LAW_KINDS = ("sinusoid", "step", "ramp")
@@ -78,8 +79,7 @@ class Case:
     estimate: Sequence[str] = ()
 
     def __post_init__(self) -> None:
-        if isinstance(self.estimate, str):  # one name (``case.estimate=az13``), not its letters
-            object.__setattr__(self, "estimate", (self.estimate,))
+        object.__setattr__(self, "estimate", as_names(self.estimate))
 
     def validate(self, plant: Plant) -> None:
         if self.noise_std and len(self.noise_std) != plant.n_y:
