@@ -4,6 +4,7 @@ rewrites a finished run's products and one that follows a failure."""
 
 from __future__ import annotations
 
+import json
 import os
 import shlex
 import signal
@@ -182,3 +183,52 @@ def test_ctrl_c_in_a_sweep_stops_it_writes_the_summary_and_the_printed_command_r
     res = subprocess.run(shlex.split(hint), cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert (job / "metrics.json").is_file()
+
+
+@pytest.mark.slow  # ~40 s: two joblib workers start and run, then one job is resumed
+def test_ctrl_c_at_the_terminal_stops_a_joblib_sweep_and_each_running_job_resumes(tmp_path):
+    """``launcher=local`` (joblib): a terminal's Ctrl-C reaches every process of the foreground
+    group, the workers among them. The command ends with status 130 and no traceback, the jobs
+    not started do not run, and each running job resumes: from the checkpoint it saved on the
+    signal or — joblib ends the other workers as soon as one job has stopped, or on its own
+    interrupt — from its last periodic one. The signal is sent once both jobs are stepping (each
+    has saved a periodic checkpoint)."""
+    sweep = tmp_path / "sweep"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "scripts/run.py",
+            "-m",
+            "launcher=local",
+            "controller.lam=0.1,0.2,0.3,0.4",
+            "steps=1500",
+            "batch=1",
+            "logger=none",
+            "checkpoint_every=100",
+            f"hydra.sweep.dir={sweep}",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own process group, as a terminal's foreground job has
+    )
+    deadline = time.time() + 180
+    while len(list(sweep.glob("[01]_*/checkpoint.pt"))) < 2 and time.time() < deadline:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C at the terminal does
+    out, err = proc.communicate(timeout=180)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err + out, err + out
+    jobs = sorted(p for p in sweep.iterdir() if p.is_dir())
+    assert [j.name[:2] for j in jobs] == ["0_", "1_"], jobs  # jobs 2 and 3 never started
+    for job in jobs:
+        assert (job / "checkpoint.pt").is_file() and not (job / "metrics.json").exists()
+    if (sweep / "summary.md").is_file():  # written by the first job to stop
+        summary = (sweep / "summary.md").read_text()
+        assert all(f"interrupted: {resume_command(job)}" in summary for job in jobs), summary
+    res = subprocess.run(
+        shlex.split(resume_command(jobs[0])), cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert res.returncode == 0, res.stderr
+    assert json.loads((jobs[0] / "metrics.json").read_text())["steps"] == 1500
