@@ -1,8 +1,16 @@
-"""Test helpers: the RK-NN controller in the simulation harness, built the way a user would."""
+"""Test helpers: the RK-NN controller in the simulation harness, built the way a user would, and
+the command line run as a user runs it."""
 
 from __future__ import annotations
 
 import functools
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -11,6 +19,42 @@ from rknn_torch.control import RKNNController
 from rknn_torch.control.protocol import OPERATIONS
 from rknn_torch.scenarios import Case
 from rknn_torch.sim import Simulation, Trajectory
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cli(*args: str, timeout: float = 120, env: dict | None = None) -> subprocess.CompletedProcess:
+    """``python scripts/run.py *args`` in the repository root, to its end; output captured as text,
+    ``env`` added to this process's environment."""
+    return subprocess.run(
+        [sys.executable, "scripts/run.py", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
+
+
+def start_cli(*args: str, **popen: Any) -> subprocess.Popen:
+    """``python scripts/run.py *args`` started in the repository root (to be signalled while it
+    runs); output captured as text, ``popen`` passed on to :class:`subprocess.Popen`."""
+    return subprocess.Popen(
+        [sys.executable, "scripts/run.py", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **popen,
+    )
+
+
+def wait_until(done: Callable[[], bool], timeout: float) -> None:
+    """Poll ``done`` every 50 ms until it holds or ``timeout`` seconds have passed (the caller's
+    assertions then say what did not happen)."""
+    deadline = time.time() + timeout
+    while not done() and time.time() < deadline:
+        time.sleep(0.05)
 
 
 def closed_loop(

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import scale_checkpoint as sc
 import torch
+from helpers import cli
 
 from rknn_torch.app.compose import compose_config
 from rknn_torch.app.pretrain import pretrain, validate_pretrain
@@ -111,14 +112,7 @@ def test_the_command_line_shows_a_truncated_warm_start_as_one_error_line(tmp_pat
     trunc = tmp_path / "trunc.pt"
     trunc.write_bytes(good.read_bytes()[:300])
     out = tmp_path / "r"
-    res = subprocess.run(
-        [sys.executable, "scripts/run.py", f"controller.init={trunc}", "steps=3", "logger=none"]
-        + [f"hydra.run.dir={out}"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    res = cli(f"controller.init={trunc}", "steps=3", "logger=none", f"hydra.run.dir={out}")
     assert res.returncode == 2, res.stderr
     assert res.stderr.startswith(f"error: controller.init: {trunc} is not a readable checkpoint")
     assert "Traceback" not in res.stderr and not out.exists()

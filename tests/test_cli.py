@@ -6,30 +6,14 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
 import torch
+from helpers import ROOT, cli, start_cli, wait_until
 
 from rknn_torch.app.cli import record_failure
 from rknn_torch.app.sweep import collect_runs
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def cli(*args: str, timeout: float = 120, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "scripts/run.py", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env={**os.environ, **(env or {})},
-    )
-
 
 BAD = [
     (
@@ -133,16 +117,8 @@ def test_ctrl_c_saves_the_step_prints_the_resume_command_and_the_resumed_run_is_
     the trajectory of an uninterrupted run to the last bit."""
     common = ["experiment=tts_noise_staircase", "steps=1500", "logger=none", "checkpoint_every=0"]
     run_dir = tmp_path / "interrupted"
-    proc = subprocess.Popen(
-        [sys.executable, "scripts/run.py", *common, f"hydra.run.dir={run_dir}"],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.time() + 120
-    while not (run_dir / "run.log").exists() and time.time() < deadline:  # the job has started
-        time.sleep(0.05)
+    proc = start_cli(*common, f"hydra.run.dir={run_dir}")
+    wait_until((run_dir / "run.log").exists, 120)  # the job has started
     time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)

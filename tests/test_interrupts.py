@@ -9,11 +9,10 @@ import os
 import shlex
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
+from helpers import ROOT, cli, start_cli, wait_until
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -22,8 +21,6 @@ from rknn_torch.app.cli import Interrupted
 from rknn_torch.app.compose import compose_config
 from rknn_torch.app.runner import run
 from rknn_torch.app.sweep import resume_command
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize(
@@ -86,23 +83,8 @@ def test_a_late_ctrl_c_in_a_sweep_stops_it_after_that_job(tmp_path):
         "r.save_controller = _late\n"
     )
     sweep = tmp_path / "sweep"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(hook), os.environ.get("PYTHONPATH", "")])}
-    res = subprocess.run(
-        [
-            sys.executable,
-            "scripts/run.py",
-            "-m",
-            "seed=0,1",
-            "steps=4",
-            "logger=none",
-            f"hydra.sweep.dir={sweep}",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env=env,
-    )
+    env = {"PYTHONPATH": os.pathsep.join([str(hook), os.environ.get("PYTHONPATH", "")])}
+    res = cli("-m", "seed=0,1", "steps=4", "logger=none", f"hydra.sweep.dir={sweep}", timeout=300, env=env)
     assert res.returncode == 130, res.stderr
     assert "Traceback" not in res.stderr, res.stderr
     jobs = sorted(p.name for p in sweep.iterdir() if p.is_dir())
@@ -132,13 +114,7 @@ def test_resuming_a_finished_run_logs_its_figures_and_hparams_once(tmp_path):
 def test_a_resume_into_another_directory_is_refused_before_hydra_writes_there(tmp_path):
     run(compose_config(["steps=3", "logger=none"]), tmp_path / "done", quiet=True)
     other = tmp_path / "other"
-    res = subprocess.run(
-        [sys.executable, "scripts/run.py", f"resume={tmp_path / 'done'}", f"hydra.run.dir={other}"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    res = cli(f"resume={tmp_path / 'done'}", f"hydra.run.dir={other}")
     assert res.returncode == 2, res.stderr
     assert res.stderr.startswith("error: hydra.run.dir: a resumed run continues in its own directory")
     assert not other.exists()
@@ -152,23 +128,8 @@ def test_ctrl_c_in_a_sweep_stops_it_writes_the_summary_and_the_printed_command_r
     ``,`` — continues the job to its end."""
     sweep = tmp_path / "sweep"
     common = ["experiment=tts_noise_staircase", "steps=1500", "logger=none", "checkpoint_every=0"]
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "scripts/run.py",
-            "-m",
-            "controller.horizon=3,5,8",
-            *common,
-            f"hydra.sweep.dir={sweep}",
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.time() + 120
-    while not list(sweep.glob("0_*/run.log")) and time.time() < deadline:  # job 0 has started
-        time.sleep(0.05)
+    proc = start_cli("-m", "controller.horizon=3,5,8", *common, f"hydra.sweep.dir={sweep}")
+    wait_until(lambda: any(sweep.glob("0_*/run.log")), 120)  # job 0 has started
     time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
@@ -194,28 +155,18 @@ def test_ctrl_c_at_the_terminal_stops_a_joblib_sweep_and_each_running_job_resume
     interrupt — from its last periodic one. The signal is sent once both jobs are stepping (each
     has saved a periodic checkpoint)."""
     sweep = tmp_path / "sweep"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "scripts/run.py",
-            "-m",
-            "launcher=local",
-            "controller.lam=0.1,0.2,0.3,0.4",
-            "steps=1500",
-            "batch=1",
-            "logger=none",
-            "checkpoint_every=100",
-            f"hydra.sweep.dir={sweep}",
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+    proc = start_cli(
+        "-m",
+        "launcher=local",
+        "controller.lam=0.1,0.2,0.3,0.4",
+        "steps=1500",
+        "batch=1",
+        "logger=none",
+        "checkpoint_every=100",
+        f"hydra.sweep.dir={sweep}",
         start_new_session=True,  # its own process group, as a terminal's foreground job has
     )
-    deadline = time.time() + 180
-    while len(list(sweep.glob("[01]_*/checkpoint.pt"))) < 2 and time.time() < deadline:
-        time.sleep(0.05)
+    wait_until(lambda: len(list(sweep.glob("[01]_*/checkpoint.pt"))) >= 2, 180)
     os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C at the terminal does
     out, err = proc.communicate(timeout=180)
     assert proc.returncode == 130, err

@@ -6,14 +6,10 @@ from __future__ import annotations
 
 import csv
 import importlib.util
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from helpers import cli
 
 
 @pytest.mark.slow
@@ -22,20 +18,13 @@ def test_a_sweep_runs_through_submitits_local_executor_and_writes_its_summary(tm
         pytest.skip("needs the slurm extra: pip install -e '.[slurm]'")
     sweep = tmp_path / "sweep"
     t0 = time.perf_counter()
-    res = subprocess.run(
-        [
-            sys.executable,
-            "scripts/run.py",
-            "-m",
-            "hydra/launcher=submitit_local",
-            "controller.horizon=3,5",
-            "steps=50",
-            "logger=none",
-            f"hydra.sweep.dir={sweep}",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
+    res = cli(
+        "-m",
+        "hydra/launcher=submitit_local",
+        "controller.horizon=3,5",
+        "steps=50",
+        "logger=none",
+        f"hydra.sweep.dir={sweep}",
         timeout=600,
     )
     wall = time.perf_counter() - t0
