@@ -98,8 +98,8 @@ def rknn_config(cfg: dict) -> RKNNConfig:
 def build_case(case: dict) -> Case:
     """The :class:`~rknn_torch.scenarios.Case` of a plain ``case`` section."""
     laws = {}
+    fields = [f.name for f in dataclasses.fields(ParameterLaw)]
     for n, law in case["param_laws"].items():
-        fields = [f.name for f in dataclasses.fields(ParameterLaw)]
         require(
             isinstance(law, Mapping),
             f"case.param_laws.{n}",

@@ -56,12 +56,12 @@ class Fault:
 
     def mask(self, env_ids: torch.Tensor, width: int) -> torch.Tensor:
         """``(B, width)`` bool: which entries the fault hits."""
+        if not self.fits(width):
+            raise ValueError(f"fault {self.kind}: channel {self.channel} out of range 0..{width - 1}")
         rows = torch.ones_like(env_ids, dtype=torch.bool)
         if self.envs is not None:
             rows = torch.isin(env_ids, torch.tensor(self.envs, device=env_ids.device))
         cols = torch.ones(width, dtype=torch.bool, device=env_ids.device)
-        if not self.fits(width):
-            raise ValueError(f"fault {self.kind}: channel {self.channel} out of range 0..{width - 1}")
         if self.channel is not None:
             cols = torch.zeros_like(cols)
             cols[self.channel] = True
